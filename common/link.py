@@ -1,0 +1,423 @@
+"""Receiving side of the state link: where a controller gets X_d (DESIGN.md).
+
+``Link.receive(data, now_ns)`` decodes and validates one packet from the peer
+and stores it; ``Link.reference(now_ns)`` gives what the controller tracks now.
+Pure: no I/O, no clock reads (time is passed in as integer ns on the shared clock
+the peer stamps its samples with).
+
+Modes
+- ``latest``: the newest sample (by sample index) wins; older ones and duplicates
+  are counted and dropped; on loss the last value is held.
+- ``playout``: de-jitter buffer; the sample stamped t is released at t + D, so the
+  controller sees the constant delay D the paper assumes. A packet arriving after
+  a newer sample was released is dropped as ``late``; one that arrives after its
+  release time while nothing newer was released is used at once (delay > D).
+
+X_d(j+1): the next buffered sample if its index is j+1 (``buffer``), a linear
+interpolation towards the next buffered sample over a gap of lost indices
+(``interpolated``), else the one-step extrapolation [chi + h chi_dot, chi_dot]
+(``extrapolated``).
+
+Each received packet ends up in exactly one of ``accepted`` or ``dropped[reason]``
+(so ``received == accepted + sum(dropped.values())``). Event counters on top:
+``lost`` (sequence gaps net of later reordered arrivals), ``reordered`` (arrived
+after a higher sequence number), ``peer_restarts``, ``safe_state_entries``.
+
+Ordering and restarts. Within a peer session, sample index and sample time grow
+together. A packet whose time is newer than the newest seen but whose index is
+not (or whose session nonce differs) is a restarted peer: tracking restarts from
+it. A packet that is older in time than the newest and of another session, or
+newer in index but not in time, is a leftover or a replay: dropped as ``stale``.
+Exact copies within the last ``seq_window`` sequence numbers are ``duplicate``;
+copies older than that are ``stale`` or, past ``max_age_ms``, ``too_old``. If the
+watchdog has expired, a new session nonce is taken even with an older clock.
+
+Drop reasons (``dropped``): every decode reason of ``common.packet``, and
+``wrong_side`` (not from ``peer``), ``from_future`` (sample time > now +
+max_clock_skew_ms), ``too_old`` (now - sample time > max_age_ms),
+``out_of_range`` (|value| > max_abs_state), ``duplicate``, ``stale`` (older than
+the newest, or inconsistent with it), ``late`` (playout: a newer sample was
+already released), ``buffer_full`` (playout), ``internal_error`` (a bug; 0).
+
+Watchdog: stale when ``now - last accepted arrival > watchdog_timeout_ms`` (and
+before the first packet); fresh again on the next accepted packet. The side, not
+the link, applies the safe state.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from common.errors import ConfigError
+from common.packet import FLAG_SAFE_STATE, REASONS, Codec, PacketError, Side, StatePacket
+
+NextSource = Literal["buffer", "interpolated", "extrapolated", "none"]
+
+
+def _check_ms(name: str, value: float, allow_zero: bool) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or value < 0 or (value == 0 and not allow_zero):
+        raise ConfigError(name, f"must be a finite number {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+
+
+def _check_count(name: str, value: int, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ConfigError(name, f"must be an integer >= {minimum}, got {value!r}")
+
+
+@dataclass
+class LinkConfig:
+    """How a side turns received state packets into its reference X_d."""
+    # latest: lowest delay, varying; playout: constant delay D (the paper's assumption)
+    mode: Literal["latest", "playout"] = "latest"
+    # D: the constant delay the controller sees in playout mode
+    playout_delay_ms: float = 300.0
+    # no accepted packet for this long -> stale (the side enters its safe state)
+    watchdog_timeout_ms: float = 500.0
+    # sample time > now + this -> "from_future" (clock offset between the hosts)
+    max_clock_skew_ms: float = 50.0
+    # measured delay (now - sample time) > this -> "too_old"; bounds replays in time
+    max_age_ms: float = 2000.0
+    # |any state value| > this -> "out_of_range" (keeps extrapolation finite; m, rad, m/s)
+    max_abs_state: float = 1.0e6
+    # playout buffer capacity in packets (D/h packets are pending in steady state)
+    playout_buffer_size: int = 4096
+    # sequence numbers remembered for duplicate/reorder detection
+    seq_window: int = 4096
+    # arrivals kept for the delay quantiles
+    delay_window: int = 4096
+
+    def __post_init__(self):
+        if self.mode not in ("latest", "playout"):
+            raise ConfigError("mode", f"must be 'latest' or 'playout', got {self.mode!r}")
+        _check_ms("playout_delay_ms", self.playout_delay_ms, allow_zero=True)
+        _check_ms("watchdog_timeout_ms", self.watchdog_timeout_ms, allow_zero=False)
+        _check_ms("max_clock_skew_ms", self.max_clock_skew_ms, allow_zero=True)
+        _check_ms("max_age_ms", self.max_age_ms, allow_zero=False)
+        _check_ms("max_abs_state", self.max_abs_state, allow_zero=False)
+        _check_count("playout_buffer_size", self.playout_buffer_size, 1)
+        _check_count("seq_window", self.seq_window, 2)
+        _check_count("delay_window", self.delay_window, 1)
+
+
+@dataclass(slots=True)
+class Reference:
+    """What the controller tracks at one step. Arrays are read-only; they may be shared
+    between calls while the underlying sample does not change."""
+    # X_d(j), (chi, chi_dot)
+    x_d: np.ndarray
+    # X_d(j+1); see next_source
+    x_d_next: np.ndarray
+    next_source: NextSource
+    sample_index: int
+    # sender's clock; age_ns = now - sample_time_ns (== D in steady playout)
+    sample_time_ns: int
+    age_ns: int
+    # False until a first sample is available (playout: released)
+    valid: bool
+    # watchdog expired (or nothing received yet): the side should enter its safe state
+    stale: bool
+    # the peer reports it is in its safe state
+    peer_safe_state: bool
+    peer_restarts: int
+
+    @property
+    def usable(self) -> bool:
+        return self.valid and not self.stale
+
+
+def _frozen(values) -> np.ndarray:
+    a = np.array(values, dtype=float)
+    a.flags.writeable = False
+    return a
+
+
+_ZEROS = _frozen([0.0] * 6)
+_U32 = 1 << 32
+_HALF = 1 << 31
+
+# entries stored per sample: (sample_time_ns, sample_index, x tuple, flags, epoch);
+# epoch counts the peer sessions seen by this link (not the wire nonce)
+_T, _J, _X, _F, _S = range(5)
+
+
+class Link:
+    """Receiver of the peer's state packets (see the module docstring)."""
+
+    def __init__(self, config: LinkConfig, h_s: float, peer: Side, key: bytes | None = None):
+        if isinstance(h_s, bool) or not isinstance(h_s, (int, float)) or not math.isfinite(h_s) or h_s <= 0:
+            raise ConfigError("h_s", f"must be a finite number > 0, got {h_s!r}")
+        self.config = config
+        self.h_s = float(h_s)
+        self.peer = Side(peer)
+        self._codec = Codec(key)
+        self._playout = config.mode == "playout"
+        self._d_ns = round(config.playout_delay_ms * 1e6)
+        self._timeout_ns = round(config.watchdog_timeout_ms * 1e6)
+        self._skew_ns = round(config.max_clock_skew_ms * 1e6)
+        self._max_age_ns = round(config.max_age_ms * 1e6)
+        self._max_abs = float(config.max_abs_state)
+
+        self.received = 0
+        self.accepted = 0
+        self.dropped: dict[str, int] = {r: 0 for r in REASONS}
+        self.lost = 0
+        self.reordered = 0
+        self.peer_restarts = 0
+        self.safe_state_entries = 0
+        self.next_sources: dict[str, int] = {"buffer": 0, "interpolated": 0, "extrapolated": 0, "none": 0}
+
+        # peer session: newest (time, index) seen, sequence tracking
+        self._have_peer = False
+        self._session = 0
+        self._epoch = 0
+        self._newest_t = 0
+        self._newest_j = 0
+        self._seq_w = config.seq_window
+        self._seq_ring: list[int | None] = [None] * config.seq_window  # ring[ext % W] == ext: seen
+        self._seq_high = 0  # highest unwrapped sequence number of the session
+        self._seq_first = 0  # first one of the session (reorders below it were never "lost")
+
+        # current sample (x_d) and the playout buffer, sorted by sample time
+        self._cur: tuple | None = None
+        self._pending: deque[tuple] = deque()
+        self._late_floor_t: int | None = None  # time of the newest released sample (this session)
+        self._buf_cap = config.playout_buffer_size
+
+        # watchdog
+        self._stale = True
+        self._last_fresh_ns = 0
+
+        # delay window (ns), ring
+        self._delays = [0] * config.delay_window
+        self._delay_i = 0
+        self._delay_n = 0
+
+        # reference() cache: arrays rebuilt only when (cur, next) change
+        self._cache_cur: tuple | None = None
+        self._cache_next: tuple | None = None
+        self._cache = (_ZEROS, _ZEROS, "none")
+
+    @property
+    def bad(self) -> dict[str, int]:
+        """Alias of ``dropped``."""
+        return self.dropped
+
+    @property
+    def duplicates(self) -> int:
+        return self.dropped["duplicate"]
+
+    # ------------------------------------------------------------------ receive
+    def receive(self, data: bytes, now_ns: int) -> bool:
+        """Decode, validate and store one packet; True if accepted. Never raises."""
+        self.received += 1
+        try:
+            pkt = self._codec.decode(data)
+        except PacketError as exc:
+            self.dropped[exc.reason] += 1
+            return False
+        try:
+            reason = self._admit(pkt, now_ns)
+        except Exception:  # a bug must not stop a control loop; tests assert this stays 0
+            reason = "internal_error"
+        if reason is None:
+            self.accepted += 1
+            return True
+        self.dropped[reason] += 1
+        return False
+
+    def _admit(self, pkt: StatePacket, now_ns: int) -> str | None:
+        """None if ``pkt`` is taken, else the drop reason."""
+        if pkt.side != self.peer:
+            return "wrong_side"
+        t = pkt.sample_time_ns
+        delay = now_ns - t
+        if delay < -self._skew_ns:
+            return "from_future"
+        if delay > self._max_age_ns:
+            return "too_old"
+        x = pkt.x
+        m = self._max_abs
+        if not (-m <= x[0] <= m and -m <= x[1] <= m and -m <= x[2] <= m
+                and -m <= x[3] <= m and -m <= x[4] <= m and -m <= x[5] <= m):
+            return "out_of_range"
+        self._delays[self._delay_i] = delay
+        self._delay_i = (self._delay_i + 1) % len(self._delays)
+        if self._delay_n < len(self._delays):
+            self._delay_n += 1
+
+        j = pkt.sample_index
+        if not self._have_peer:
+            self._new_session(pkt, now_ns, restart=False)
+        else:
+            dt = t - self._newest_t
+            same = pkt.session == self._session
+            if dt > 0 and (not same or j <= self._newest_j):
+                self._new_session(pkt, now_ns, restart=True)
+            elif not same:
+                if now_ns - self._last_fresh_ns > self._timeout_ns:
+                    self._new_session(pkt, now_ns, restart=True)  # peer back, its clock behind
+                else:
+                    return "stale"  # an old session's leftover or replay
+            elif j > self._newest_j and dt <= 0:
+                return "stale"  # inconsistent with the newest (a replay across a restart)
+            else:
+                reason = self._track_seq(pkt.seq)
+                if reason is not None:
+                    return reason
+                if self._playout:
+                    floor = self._late_floor_t
+                    if floor is not None and t <= floor:
+                        return "late"
+                    pending = self._pending
+                    if len(pending) >= self._buf_cap:
+                        return "buffer_full"
+                    entry = (t, j, x, pkt.flags, self._epoch)
+                    if not pending or t >= pending[-1][_T]:
+                        pending.append(entry)
+                    else:
+                        i = len(pending) - 1
+                        while i >= 0 and pending[i][_T] > t:
+                            i -= 1
+                        pending.insert(i + 1, entry)
+                elif j > self._newest_j:
+                    self._cur = (t, j, x, pkt.flags, self._epoch)
+                else:
+                    return "stale"  # older than the newest: reordered
+                if j > self._newest_j:
+                    self._newest_j = j
+                    self._newest_t = t
+        self._fresh(now_ns)
+        return None
+
+    def _new_session(self, pkt: StatePacket, now_ns: int, restart: bool) -> None:
+        if restart:
+            self.peer_restarts += 1
+        self._have_peer = True
+        self._session = pkt.session
+        self._newest_t = pkt.sample_time_ns
+        self._newest_j = pkt.sample_index
+        seq = pkt.seq
+        self._seq_high = self._seq_first = seq
+        self._seq_ring = [None] * self._seq_w  # the old session's numbers mean nothing now
+        self._seq_ring[seq % self._seq_w] = seq
+        self._epoch += 1
+        entry = (pkt.sample_time_ns, pkt.sample_index, pkt.x, pkt.flags, self._epoch)
+        if self._playout:
+            self._pending.clear()  # the old session's pending samples are superseded
+            self._late_floor_t = None
+            self._pending.append(entry)
+        else:
+            self._cur = entry
+
+    def _track_seq(self, seq: int) -> str | None:
+        """Sequence bookkeeping (u32 wrap-aware); a drop reason for duplicates."""
+        high = self._seq_high
+        ext = high + ((seq - high + _HALF) % _U32) - _HALF  # nearest to high modulo 2^32
+        ring = self._seq_ring
+        w = self._seq_w
+        if ext > high:
+            self.lost += ext - high - 1
+            self._seq_high = ext
+            ring[ext % w] = ext
+            return None
+        if ext <= high - w:
+            return "stale"  # too old to tell a duplicate from a reorder
+        if ring[ext % w] == ext:
+            return "duplicate"
+        ring[ext % w] = ext
+        self.reordered += 1
+        if ext > self._seq_first:
+            self.lost -= 1  # counted as a gap when the higher one came
+        return None  # below the session's first: never counted as lost
+
+    def _fresh(self, now_ns: int) -> None:
+        if not self._stale and now_ns - self._last_fresh_ns > self._timeout_ns:
+            self.safe_state_entries += 1  # expired between two reference() calls
+        self._stale = False
+        self._last_fresh_ns = now_ns
+
+    # ---------------------------------------------------------------- reference
+    def _watchdog(self, now_ns: int) -> bool:
+        if not self._stale and now_ns - self._last_fresh_ns > self._timeout_ns:
+            self._stale = True
+            self.safe_state_entries += 1
+        return self._stale
+
+    def reference(self, now_ns: int) -> Reference:
+        """X_d(j), X_d(j+1) and link health at ``now_ns``."""
+        stale = self._watchdog(now_ns)
+        nxt = None
+        if self._playout:
+            pending = self._pending
+            release_t = now_ns - self._d_ns
+            cur = self._cur
+            while pending and pending[0][_T] <= release_t:
+                cur = pending.popleft()
+            if cur is not self._cur:
+                self._cur = cur
+                self._late_floor_t = cur[_T]
+            if pending:
+                nxt = pending[0]
+        cur = self._cur
+        if cur is None:
+            self.next_sources["none"] += 1
+            return Reference(_ZEROS, _ZEROS, "none", 0, 0, 0, False, stale, False, self.peer_restarts)
+        if cur is not self._cache_cur or nxt is not self._cache_next:
+            self._cache = self._arrays(cur, nxt)
+            self._cache_cur = cur
+            self._cache_next = nxt
+        x_d, x_next, source = self._cache
+        self.next_sources[source] += 1
+        t = cur[_T]
+        return Reference(x_d, x_next, source, cur[_J], t, now_ns - t, True, stale,
+                         bool(cur[_F] & FLAG_SAFE_STATE), self.peer_restarts)
+
+    def _arrays(self, cur: tuple, nxt: tuple | None) -> tuple[np.ndarray, np.ndarray, str]:
+        x = cur[_X]
+        if nxt is not None and nxt[_S] == cur[_S] and nxt[_J] > cur[_J]:
+            gap = nxt[_J] - cur[_J]
+            if gap == 1:
+                return _frozen(x), _frozen(nxt[_X]), "buffer"
+            xn = nxt[_X]
+            return _frozen(x), _frozen([a + (b - a) / gap for a, b in zip(x, xn)]), "interpolated"
+        h = self.h_s
+        nx = (x[0] + h * x[3], x[1] + h * x[4], x[2] + h * x[5], x[3], x[4], x[5])
+        if (nx[0] * 0.0 + nx[1] * 0.0 + nx[2] * 0.0) != 0.0:  # overflow (absurd h_s): hold
+            nx = x
+        return _frozen(x), _frozen(nx), "extrapolated"
+
+    # -------------------------------------------------------------------- stats
+    def delay_quantile_ns(self, q: float) -> int | None:
+        """Quantile q in [0, 1] of the measured one-way delay over the window (None if empty)."""
+        n = self._delay_n
+        if n == 0:
+            return None
+        return int(np.quantile(np.asarray(self._delays[:n] if n < len(self._delays) else self._delays), q))
+
+    def stats(self) -> dict:
+        """Plain-data counters and health for telemetry."""
+        p50 = self.delay_quantile_ns(0.5)
+        p99 = self.delay_quantile_ns(0.99)
+        return {
+            "received": self.received,
+            "accepted": self.accepted,
+            "dropped": dict(self.dropped),
+            "dropped_total": sum(self.dropped.values()),
+            "lost": self.lost,
+            "reordered": self.reordered,
+            "duplicates": self.duplicates,
+            "peer_restarts": self.peer_restarts,
+            "safe_state_entries": self.safe_state_entries,
+            "stale": self._stale,
+            "delay_p50_ms": None if p50 is None else p50 / 1e6,
+            "delay_p99_ms": None if p99 is None else p99 / 1e6,
+            "delay_samples": self._delay_n,
+            "buffered": len(self._pending),
+            "next_sources": dict(self.next_sources),
+            "mode": self.config.mode,
+        }

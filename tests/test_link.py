@@ -1,0 +1,443 @@
+"""Receiving link layer: ordering, loss, duplicates, watchdog, restarts, playout."""
+from __future__ import annotations
+
+import math
+import random
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.dataclass_io import from_dict
+from common.errors import ConfigError
+from common.link import Link, LinkConfig
+from common.packet import FLAG_SAFE_STATE, REASONS, Side, StatePacket, encode
+
+H_S = 0.001
+H_NS = 1_000_000
+MS = 1_000_000
+KEY = b"0123456789abcdef0123456789abcdef"
+
+
+def x_of(j: int) -> tuple[float, ...]:
+    """A distinct, smooth state per sample index."""
+    return (0.001 * j, 1.0, -0.5 * j * 1e-3, 1.0, 0.0, -0.5)
+
+
+def raw(j: int, seq: int | None = None, t_ns: int | None = None, x=None, side=Side.MASTER,
+        session: int = 0, flags: int = 0, key=None) -> bytes:
+    return encode(StatePacket(side, j if seq is None else seq, j, j * H_NS if t_ns is None else t_ns,
+                              x_of(j) if x is None else x, flags, session), key)
+
+
+def link(mode="latest", key=None, **kw) -> Link:
+    return Link(LinkConfig(mode=mode, **kw), H_S, Side.MASTER, key=key)
+
+
+def total_dropped(lk: Link) -> int:
+    return sum(lk.dropped.values())
+
+
+def check_counts(lk: Link) -> None:
+    assert lk.received == lk.accepted + total_dropped(lk)
+    assert lk.dropped["internal_error"] == 0
+    assert lk.lost >= 0
+
+
+DELAY = 20 * MS  # constant network delay in the simple tests
+
+
+def feed(lk: Link, js, delay_ns: int = DELAY, **kw) -> list[bool]:
+    return [lk.receive(raw(j, **kw), j * H_NS + delay_ns) for j in js]
+
+
+# ------------------------------------------------------------------ latest mode
+def test_newest_wins_and_older_dropped_as_reordered():
+    lk = link()
+    assert feed(lk, [1, 2, 5]) == [True, True, True]
+    now = 5 * H_NS + DELAY
+    assert lk.receive(raw(3), now) is False  # older than the newest
+    ref = lk.reference(now)
+    assert ref.sample_index == 5 and np.array_equal(ref.x_d, x_of(5))
+    assert ref.age_ns == DELAY and ref.valid and not ref.stale
+    assert lk.dropped["stale"] == 1 and lk.reordered == 1
+    assert lk.lost == 1  # 3 and 4 were gaps, 3 came late: 4 is still missing
+    check_counts(lk)
+
+
+def test_duplicates_counted_and_dropped():
+    lk = link()
+    data = raw(10)
+    assert lk.receive(data, 10 * H_NS + DELAY)
+    assert not lk.receive(data, 10 * H_NS + DELAY + 1)
+    assert not lk.receive(data, 10 * H_NS + DELAY + 2)
+    assert lk.duplicates == 2 == lk.dropped["duplicate"] and lk.accepted == 1
+    assert lk.reordered == 0 and lk.lost == 0
+    check_counts(lk)
+
+
+def test_loss_counted_and_last_value_held():
+    lk = link()
+    feed(lk, [0, 1, 2])
+    for k in range(3, 8):  # 3..7 lost: the reference holds sample 2
+        ref = lk.reference(k * H_NS + DELAY)
+        assert ref.sample_index == 2 and np.array_equal(ref.x_d, x_of(2))
+        assert ref.age_ns == (k - 2) * H_NS + DELAY
+    feed(lk, [8])
+    assert lk.lost == 5
+    feed(lk, [4])  # a late one reduces the net loss, is counted as reordered, is dropped
+    assert lk.lost == 4 and lk.reordered == 1 and lk.reference(9 * H_NS + DELAY).sample_index == 8
+    check_counts(lk)
+
+
+def test_extrapolated_next_in_latest_mode():
+    lk = link()
+    feed(lk, [3])
+    ref = lk.reference(3 * H_NS + DELAY)
+    x = np.array(x_of(3))
+    assert ref.next_source == "extrapolated"
+    np.testing.assert_allclose(ref.x_d_next, np.r_[x[:3] + H_S * x[3:], x[3:]], rtol=0, atol=1e-15)
+    with pytest.raises(ValueError):
+        ref.x_d[0] = 1.0  # read-only: callers cannot corrupt a shared array
+
+
+@pytest.mark.parametrize("start", [2**32 - 3, 2**32 - 1])
+def test_sequence_wrap_is_not_loss_or_reorder(start):
+    lk = link()
+    for i in range(8):
+        j = 100 + i
+        assert lk.receive(raw(j, seq=(start + i) % 2**32), j * H_NS + DELAY)
+    assert lk.lost == 0 and lk.reordered == 0 and lk.accepted == 8
+    check_counts(lk)
+
+
+def test_sequence_wrap_with_loss_and_reorder():
+    lk = link(mode="playout")  # playout keeps reordered packets: both counters are visible
+    seqs = [2**32 - 2, 2**32 - 1, 1, 0, 3]  # 0 arrives after 1; 2 is lost
+    for i, s in enumerate(seqs):
+        j = 10 + [0, 1, 3, 2, 5][i]
+        assert lk.receive(raw(j, seq=s), j * H_NS + DELAY)
+    assert lk.reordered == 1 and lk.lost == 1
+    check_counts(lk)
+
+
+def test_reorder_below_first_across_wrap_is_not_a_duplicate():
+    # regression: unwrapped numbers below the first one are negative; no sentinel may match them
+    lk = link(mode="playout")
+    for j, s in [(12, 0), (10, 2**32 - 2), (11, 2**32 - 1)]:
+        assert lk.receive(raw(j, seq=s), j * H_NS + DELAY)
+    assert lk.reordered == 2 and lk.lost == 0 and lk.duplicates == 0
+
+
+def test_reorder_after_restart_is_not_a_duplicate_of_the_old_session():
+    lk = link(mode="playout")
+    feed(lk, range(10))
+    t1 = 100 * MS  # restart; 0 and 1 of the new run arrive swapped
+    assert lk.receive(raw(1, t_ns=t1 + H_NS), t1 + DELAY)
+    assert lk.receive(raw(0, t_ns=t1), t1 + DELAY)
+    assert lk.peer_restarts == 1 and lk.duplicates == 0 and lk.reordered == 1
+
+
+def test_from_the_future_rejected_within_skew_accepted():
+    lk = link(max_clock_skew_ms=50.0)
+    now = 1_000 * MS
+    assert not lk.receive(raw(1, t_ns=now + 51 * MS), now)
+    assert lk.dropped["from_future"] == 1
+    assert lk.receive(raw(2, t_ns=now + 49 * MS), now)
+    check_counts(lk)
+
+
+def test_far_past_rejected():
+    lk = link(max_age_ms=2000.0)
+    now = 10_000 * MS
+    assert not lk.receive(raw(1, t_ns=now - 2001 * MS), now)
+    assert lk.dropped["too_old"] == 1
+    assert lk.receive(raw(2, t_ns=now - 1999 * MS), now)
+    check_counts(lk)
+
+
+def test_replay_of_old_packets_rejected():
+    lk = link(seq_window=64)
+    history = [raw(j) for j in range(200)]
+    for j, data in enumerate(history):
+        assert lk.receive(data, j * H_NS + DELAY)
+    now = 200 * H_NS + DELAY
+    before = lk.reference(now)
+    for data in history:  # replay everything, recent (duplicate) and old (beyond the window)
+        assert not lk.receive(data, now)
+    assert lk.dropped["duplicate"] == 64 and lk.dropped["stale"] == 136
+    ref = lk.reference(now)
+    assert ref.sample_index == before.sample_index == 199 and lk.accepted == 200
+    assert lk.lost == 0 and lk.peer_restarts == 0
+    # much later, the same bytes are too old whatever the window
+    assert not lk.receive(history[-1], now + 3000 * MS)
+    assert lk.dropped["too_old"] == 1
+    check_counts(lk)
+
+
+def test_wrong_side_non_finite_out_of_range_and_key():
+    lk = link(key=KEY)
+    now = DELAY
+    assert not lk.receive(raw(0, side=Side.SLAVE, key=KEY), now)
+    assert not lk.receive(raw(0), now)  # no tag
+    assert not lk.receive(raw(0, x=(math.nan, 0, 0, 0, 0, 0), key=KEY), now)
+    assert not lk.receive(raw(0, x=(0, 0, 0, 1e300, 0, 0), key=KEY), now)
+    assert not lk.receive(b"garbage", now)
+    assert {r: n for r, n in lk.dropped.items() if n} == {
+        "wrong_side": 1, "missing_tag": 1, "non_finite": 1, "out_of_range": 1, "short": 1}
+    ref = lk.reference(now)
+    assert not ref.valid and ref.next_source == "none" and np.all(np.isfinite(ref.x_d))
+    assert lk.receive(raw(0, key=KEY), now)
+    check_counts(lk)
+
+
+def test_peer_safe_state_flag_reported():
+    lk = link()
+    lk.receive(raw(1, flags=FLAG_SAFE_STATE), H_NS + DELAY)
+    assert lk.reference(H_NS + DELAY).peer_safe_state
+    lk.receive(raw(2), 2 * H_NS + DELAY)
+    assert not lk.reference(2 * H_NS + DELAY).peer_safe_state
+
+
+# ------------------------------------------------------------------ watchdog
+def test_watchdog_stale_after_timeout_and_fresh_again():
+    lk = link(watchdog_timeout_ms=500.0)
+    ref = lk.reference(0)
+    assert ref.stale and not ref.valid and lk.safe_state_entries == 0  # nothing yet
+    t0 = 1000 * MS
+    lk.receive(raw(1, t_ns=t0 - DELAY), t0)
+    assert not lk.reference(t0).stale
+    assert not lk.reference(t0 + 500 * MS).stale  # exactly the timeout: still fresh
+    ref = lk.reference(t0 + 500 * MS + 1)
+    assert ref.stale and ref.valid and ref.sample_index == 1 and lk.safe_state_entries == 1
+    assert lk.reference(t0 + 700 * MS).stale and lk.safe_state_entries == 1  # one entry per episode
+    t1 = t0 + 800 * MS
+    assert lk.receive(raw(2, t_ns=t1 - DELAY), t1)
+    assert not lk.reference(t1).stale and lk.safe_state_entries == 1
+    assert lk.reference(t1 + 501 * MS).stale and lk.safe_state_entries == 2
+    assert lk.stats()["safe_state_entries"] == 2
+
+
+def test_watchdog_episode_counted_without_reference_calls():
+    lk = link(watchdog_timeout_ms=100.0)
+    lk.receive(raw(1, t_ns=0), DELAY)
+    lk.receive(raw(2, t_ns=200 * MS), 200 * MS + DELAY)  # 200 ms silence, nobody asked
+    assert lk.safe_state_entries == 1 and not lk.reference(200 * MS + DELAY).stale
+
+
+def test_rejected_packets_do_not_feed_the_watchdog():
+    lk = link(watchdog_timeout_ms=100.0)
+    lk.receive(raw(5), 5 * H_NS + DELAY)
+    for k in range(1, 300):  # duplicates only
+        lk.receive(raw(5), 5 * H_NS + DELAY + k * MS)
+    assert lk.reference(5 * H_NS + DELAY + 300 * MS).stale
+
+
+# ------------------------------------------------------------------ restarts
+def test_restarted_peer_is_picked_up_without_nonce():
+    lk = link()
+    feed(lk, range(1000))
+    t_restart = 1500 * MS  # the peer came back, counting from 0 again
+    for k in range(5):
+        assert lk.receive(raw(k, t_ns=t_restart + k * H_NS), t_restart + k * H_NS + DELAY)
+    ref = lk.reference(t_restart + 4 * H_NS + DELAY)
+    assert ref.sample_index == 4 and lk.peer_restarts == 1 == ref.peer_restarts
+    assert lk.lost == 0 and lk.reordered == 0
+    # a leftover of the old run (higher index, older time) is not taken
+    assert not lk.receive(raw(999), t_restart + 5 * H_NS + DELAY)
+    assert lk.reference(t_restart + 5 * H_NS + DELAY).sample_index == 4
+    check_counts(lk)
+
+
+def test_restart_with_session_nonce_and_replay_of_old_session():
+    lk = link()
+    old = [raw(j, session=111) for j in range(50)]
+    for j, data in enumerate(old):
+        lk.receive(data, j * H_NS + DELAY)
+    t1 = 60 * MS
+    # new session, index and seq jump forward: a restart, not 9950 lost packets
+    assert lk.receive(raw(10_000, seq=0, t_ns=t1, session=222), t1 + DELAY)
+    assert lk.peer_restarts == 1 and lk.lost == 0
+    assert lk.receive(raw(10_001, seq=1, t_ns=t1 + H_NS, session=222), t1 + H_NS + DELAY)
+    for data in old:  # replayed old-session packets: older, other nonce
+        assert not lk.receive(data, t1 + 2 * H_NS + DELAY)
+    assert lk.peer_restarts == 1 and lk.reference(t1 + 2 * H_NS + DELAY).sample_index == 10_001
+    check_counts(lk)
+
+
+def test_new_session_with_older_clock_taken_only_after_watchdog():
+    lk = link(watchdog_timeout_ms=100.0)
+    t0 = 5000 * MS
+    lk.receive(raw(10, t_ns=t0, session=1), t0 + DELAY)
+    behind = t0 - 50 * MS  # the new process's clock is behind the newest sample seen
+    assert not lk.receive(raw(0, t_ns=behind, session=2), t0 + DELAY + 50 * MS)
+    assert lk.dropped["stale"] == 1
+    now = t0 + DELAY + 150 * MS  # watchdog expired: take the new session
+    assert lk.receive(raw(1, t_ns=t0 - 10 * MS, session=2), now)  # still older than t0
+    assert lk.peer_restarts == 1 and lk.reference(now).sample_index == 1
+    assert lk.receive(raw(2, t_ns=t0 - 9 * MS, session=2), now + H_NS)  # and its successors
+    assert lk.peer_restarts == 1 and lk.reference(now + H_NS).sample_index == 2
+
+
+@pytest.mark.parametrize("mode", ["latest", "playout"])
+def test_restart_in_both_modes_releases_new_samples(mode):
+    lk = link(mode=mode, playout_delay_ms=30.0)  # D = DELAY + 10 ms
+    for j in range(100):
+        lk.receive(raw(j), j * H_NS + DELAY)
+        lk.reference(j * H_NS + DELAY)
+    t1 = 200 * MS
+    for k in range(50):
+        now = t1 + k * H_NS + DELAY
+        lk.receive(raw(k, t_ns=t1 + k * H_NS), now)
+        ref = lk.reference(now)
+    assert lk.peer_restarts == 1 and ref.valid and not ref.stale
+    assert ref.sample_index == (49 if mode == "latest" else 49 - 10)
+    check_counts(lk)
+
+
+# ------------------------------------------------------------------ playout
+def test_playout_gives_constant_delay_under_jitter_with_next_from_buffer():
+    d_ms = 300
+    lk = link(mode="playout", playout_delay_ms=d_ms)
+    rng = random.Random(1)
+    n = 3000
+    arrivals = sorted((j * H_NS + rng.randrange(0, 150 * MS), j) for j in range(n))  # reorders too
+    assert any(b[1] < a[1] for a, b in zip(arrivals, arrivals[1:]))
+    i = 0
+    for k in range(n):
+        now = k * H_NS
+        while i < len(arrivals) and arrivals[i][0] <= now:
+            assert lk.receive(raw(arrivals[i][1]), now)
+            i += 1
+        ref = lk.reference(now)
+        if k < d_ms:
+            assert not ref.valid
+            continue
+        assert ref.valid and ref.age_ns == d_ms * MS
+        assert ref.sample_index == k - d_ms and np.array_equal(ref.x_d, x_of(k - d_ms))
+        assert ref.next_source == "buffer" and np.array_equal(ref.x_d_next, x_of(k - d_ms + 1))
+    assert lk.lost > 0  # still in flight: gaps below the highest sequence number
+    for t_arrival, j in arrivals[i:]:
+        assert lk.receive(raw(j), t_arrival)
+    assert lk.reordered > 0 and lk.lost == 0 and total_dropped(lk) == 0
+    st_ = lk.stats()
+    assert 0 < st_["delay_p50_ms"] < st_["delay_p99_ms"] < 150
+    check_counts(lk)
+
+
+def test_playout_late_packet_dropped_and_gap_interpolated():
+    lk = link(mode="playout", playout_delay_ms=10.0)
+    for j in (0, 1, 2, 5):  # 3 and 4 delayed past their release
+        lk.receive(raw(j), j * H_NS + 1 * MS)
+    ref = lk.reference(12 * MS)
+    assert ref.sample_index == 2 and ref.next_source == "interpolated"
+    np.testing.assert_allclose(ref.x_d_next, np.array(x_of(2)) + (np.array(x_of(5)) - x_of(2)) / 3)
+    ref = lk.reference(15 * MS)
+    assert ref.sample_index == 5 and ref.next_source == "extrapolated"  # buffer empty
+    assert not lk.receive(raw(3), 16 * MS)
+    assert lk.dropped["late"] == 1 and lk.reordered == 1
+    check_counts(lk)
+
+
+def test_playout_packet_later_than_d_used_when_nothing_newer():
+    lk = link(mode="playout", playout_delay_ms=10.0)
+    assert lk.receive(raw(0), 25 * MS)
+    ref = lk.reference(25 * MS)
+    assert ref.valid and ref.sample_index == 0 and ref.age_ns == 25 * MS
+
+
+def test_playout_buffer_bounded():
+    lk = link(mode="playout", playout_delay_ms=1000.0, playout_buffer_size=10)
+    res = feed(lk, range(20), delay_ns=MS)
+    assert res == [True] * 10 + [False] * 10 and lk.dropped["buffer_full"] == 10
+    assert lk.stats()["buffered"] == 10
+
+
+# ------------------------------------------------------------------ config
+def test_config_validation_and_toml_loading():
+    cfg = from_dict(LinkConfig, {"mode": "playout", "playout_delay_ms": 100})
+    assert cfg.mode == "playout" and cfg.playout_delay_ms == 100.0
+    for kw, field in [({"mode": "newest"}, "mode"), ({"watchdog_timeout_ms": 0.0}, "watchdog_timeout_ms"),
+                      ({"playout_delay_ms": -1.0}, "playout_delay_ms"),
+                      ({"max_clock_skew_ms": math.inf}, "max_clock_skew_ms"),
+                      ({"playout_buffer_size": 0}, "playout_buffer_size"), ({"seq_window": 1}, "seq_window")]:
+        with pytest.raises(ConfigError) as info:
+            LinkConfig(**kw)
+        assert info.value.field == field
+    with pytest.raises(ConfigError):
+        Link(LinkConfig(), 0.0, Side.MASTER)
+
+
+# ------------------------------------------------------------------ property
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+anyfloat = st.one_of(finite, st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -1e308]))
+good_x = st.tuples(*[st.floats(-10, 10)] * 6)
+bad_x = st.tuples(*[st.one_of(st.floats(-10, 10), anyfloat)] * 6)
+op_packet = st.tuples(
+    st.just("pkt"),
+    st.sampled_from([Side.MASTER] * 7 + [Side.SLAVE]),
+    st.one_of(st.integers(0, 3), st.integers(-5, 40)),   # index this many steps behind (<0: ahead)
+    st.one_of(st.none(), st.none(), st.integers(0, 2**32 - 1)),  # seq (None: = index)
+    st.sampled_from([0, 0, 0, 1, 2]),                     # session nonce
+    st.one_of(good_x, good_x, good_x, bad_x),
+    st.one_of(st.integers(0, 60), st.integers(-100, 2500)),  # extra delay of the stamp (ms)
+    st.booleans(),                                        # send twice (duplicate)
+)
+op_bytes = st.tuples(st.just("bytes"), st.binary(max_size=120))
+op_wait = st.tuples(st.just("wait"), st.integers(0, 800))
+ops = st.lists(st.one_of(op_packet, op_packet, op_packet, op_bytes, op_wait), max_size=80)
+
+
+@given(st.sampled_from(["latest", "playout"]), ops)
+@settings(max_examples=300, deadline=None)
+def test_property_receive_never_raises_counts_add_up_references_finite(mode, program):
+    lk = link(mode=mode, playout_delay_ms=30.0, watchdog_timeout_ms=200.0, seq_window=16,
+              playout_buffer_size=8)
+    now = 10_000 * MS
+    step = 0
+    for op in program:
+        if op[0] == "wait":
+            now += op[1] * MS
+        elif op[0] == "bytes":
+            assert lk.receive(op[1], now) in (True, False)
+        else:
+            _, side, back, seq, session, x, extra_ms, twice = op
+            j = max(0, step - back)
+            data = encode(StatePacket(side, j if seq is None else seq, j,
+                                      now - back * H_NS - extra_ms * MS, x, 0, session))
+            for _ in range(1 + twice):
+                assert lk.receive(data, now) in (True, False)
+            step += 1
+        now += H_NS
+        ref = lk.reference(now)
+        assert ref.x_d.shape == ref.x_d_next.shape == (6,)
+        assert np.all(np.isfinite(ref.x_d)) and np.all(np.isfinite(ref.x_d_next))
+        assert ref.valid or ref.next_source == "none"
+        check_counts(lk)
+    stats = lk.stats()
+    assert stats["received"] == stats["accepted"] + stats["dropped_total"]
+    assert set(stats["dropped"]) == set(REASONS)
+
+
+@given(st.integers(0, 2**32 - 1), st.lists(st.booleans(), min_size=1, max_size=200), st.randoms(use_true_random=False),
+       st.sampled_from(["latest", "playout"]))
+@settings(max_examples=200, deadline=None)
+def test_property_loss_is_gaps_net_of_late_arrivals_across_wrap(start, keep, rnd, mode):
+    """Deliver a subset of packets, locally shuffled: lost == missing sequence numbers between
+    the first delivered and the highest; every out-of-order arrival counts as reordered."""
+    js = [j for j, k in enumerate(keep) if k] or [0]
+    order = sorted(js, key=lambda j: j + rnd.uniform(0, 10))  # displacement < 10 < seq_window
+    lk = link(mode=mode, playout_delay_ms=1000.0)
+    now = 2000 * MS
+    for j in order:
+        lk.receive(raw(j, seq=(start + j) % 2**32, t_ns=now - 500 * MS + j * H_NS), now)
+    first, high = order[0], max(order)
+    assert lk.lost == sum(1 for j in range(first + 1, high) if j not in set(js))
+    highest = -1
+    expect_reordered = 0
+    for j in order:
+        expect_reordered += j < highest
+        highest = max(highest, j)
+    assert lk.reordered == expect_reordered
+    check_counts(lk)
