@@ -1,0 +1,256 @@
+"""Real-time pacing with an injected clock (LeRobot's CycleTimer idea).
+
+``RateLoop.wait()`` returns once per period on a fixed grid of deadlines t0 + n*P.
+With ``MonotonicClock`` it sleeps until ``spin_ns`` before the deadline, then spins:
+on these VMs plain sleeps wake late by tens to hundreds of us, the spin makes the
+p50 period exact (FACTS.md). With ``FakeClock`` time moves only when the loop sleeps
+or the test says so, so the same loop runs in lockstep, exactly and as fast as the CPU
+allows -- lockstep and real time differ only in the clock.
+
+Deadline rules, per call of ``wait()`` with D the next deadline:
+- early (now < D): sleep/spin until D;
+- late by less than a period (D <= now < D + P): return at once, keep the grid
+  (a ``late_step``; the next period is short, which catches the grid up);
+- late by a period or more: the k = (now - D) // P deadlines that passed with no
+  step are ``missed_deadlines``; return at once and continue on the grid after now.
+  Never run the missed steps back to back (no burst catch-up).
+"""
+from __future__ import annotations
+
+import errno
+import os
+import time
+from array import array
+from typing import Protocol
+
+
+class Clock(Protocol):
+    def now_ns(self) -> int: ...
+
+    def sleep_ns(self, ns: int) -> None: ...
+
+    def spin_until_ns(self, deadline_ns: int) -> None: ...
+
+
+class MonotonicClock:
+    """The process's monotonic clock (time.monotonic_ns)."""
+
+    __slots__ = ()
+
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    def sleep_ns(self, ns: int) -> None:
+        if ns > 0:
+            time.sleep(ns * 1e-9)
+
+    def spin_until_ns(self, deadline_ns: int) -> None:
+        now = time.monotonic_ns
+        while now() < deadline_ns:
+            pass
+
+
+class FakeClock:
+    """Virtual time: advances only by ``sleep_ns``, ``spin_until_ns`` and ``advance``.
+
+    ``inject_stall(ns)`` makes the next sleep (or spin) wake ``ns`` late, like a
+    preempted process; ``advance(ns)`` models the cost of the work between waits.
+    """
+
+    __slots__ = ("_now_ns", "_stall_ns", "sleeps", "slept_ns")
+
+    def __init__(self, start_ns: int = 0):
+        self._now_ns = int(start_ns)
+        self._stall_ns = 0
+        self.sleeps = 0  # number of sleep/spin calls (tests check "no sleep happened")
+        self.slept_ns = 0
+
+    def now_ns(self) -> int:
+        return self._now_ns
+
+    def _wake(self, target_ns: int) -> None:
+        target_ns = max(target_ns, self._now_ns) + self._stall_ns
+        self._stall_ns = 0
+        self.sleeps += 1
+        self.slept_ns += target_ns - self._now_ns
+        self._now_ns = target_ns
+
+    def sleep_ns(self, ns: int) -> None:
+        self._wake(self._now_ns + max(0, int(ns)))
+
+    def spin_until_ns(self, deadline_ns: int) -> None:
+        self._wake(int(deadline_ns))
+
+    def advance(self, ns: int) -> None:
+        if ns < 0:
+            raise ValueError("time does not go backwards")
+        self._now_ns += int(ns)
+
+    def inject_stall(self, ns: int) -> None:
+        if ns < 0:
+            raise ValueError("a stall is >= 0 ns")
+        self._stall_ns += int(ns)
+
+
+class StepTiming:
+    """Timing of the step ``wait()`` just released. One instance per loop, overwritten by
+    every ``wait()`` (no allocation per step): copy the fields you want to keep."""
+
+    __slots__ = ("step", "deadline_ns", "wake_ns", "lateness_ns", "period_ns", "missed")
+
+    def __init__(self) -> None:
+        self.step = -1  # index of this step, from 0
+        self.deadline_ns = 0  # the grid deadline this step belongs to
+        self.wake_ns = 0  # clock time when wait() returned
+        self.lateness_ns = 0  # wake_ns - deadline_ns (>= 0)
+        self.period_ns = 0  # wake_ns - previous wake_ns (0 for step 0)
+        self.missed = 0  # deadlines skipped just before this step
+
+    def __repr__(self) -> str:
+        return (f"StepTiming(step={self.step}, lateness_us={self.lateness_ns / 1e3:.1f}, "
+                f"period_us={self.period_ns / 1e3:.1f}, missed={self.missed})")
+
+
+class RateLoop:
+    """Pace a loop at ``period_ns`` on ``clock``; keep statistics of its timing.
+
+    ``window`` bounds how many recent period errors the percentiles use.
+    ``realtime=True`` asks for SCHED_FIFO (see ``set_realtime_priority``); the outcome
+    is in ``realtime_ok`` / ``realtime_message`` and never raises.
+    """
+
+    def __init__(
+        self,
+        period_ns: int,
+        clock: Clock | None = None,
+        spin_ns: int = 200_000,
+        realtime: bool = False,
+        *,
+        window: int = 10_000,
+        realtime_priority: int = 50,
+    ):
+        if int(period_ns) <= 0:
+            raise ValueError(f"period_ns must be > 0, got {period_ns}")
+        if spin_ns < 0:
+            raise ValueError(f"spin_ns must be >= 0, got {spin_ns}")
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        self.period_ns = int(period_ns)
+        self.clock: Clock = clock if clock is not None else MonotonicClock()
+        self.spin_ns = int(spin_ns)
+        self.timing = StepTiming()
+        self._errors_ns = array("q", bytes(8 * window))  # ring buffer of period errors
+        self._window = window
+        self.realtime_ok, self.realtime_message = (
+            set_realtime_priority(realtime_priority) if realtime else (False, "not requested")
+        )
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the grid and the statistics; the next ``wait()`` starts a new grid."""
+        self._next_deadline_ns: int | None = None
+        self._last_wake_ns = 0
+        self._n_errors = 0
+        self._max_error_ns = 0
+        self.steps = 0
+        self.missed_deadlines = 0
+        self.late_steps = 0
+        self.timing.step = -1
+
+    def start(self, t0_ns: int | None = None) -> None:
+        """Start the grid at ``t0_ns`` (default: now); the first ``wait()`` returns then."""
+        self._next_deadline_ns = self.clock.now_ns() if t0_ns is None else int(t0_ns)
+
+    def wait(self) -> StepTiming:
+        """Block until the next deadline (see the module docstring); return its timing."""
+        clock = self.clock
+        period = self.period_ns
+        if self._next_deadline_ns is None:
+            self.start()
+        deadline = self._next_deadline_ns
+        now = clock.now_ns()
+        if now < deadline:
+            coarse_ns = deadline - self.spin_ns - now
+            if coarse_ns > 0:
+                clock.sleep_ns(coarse_ns)
+            clock.spin_until_ns(deadline)
+            now = clock.now_ns()
+        elif 0 < now - deadline < period:
+            self.late_steps += 1
+        # Late by a period or more (an overrun, or a stall inside the sleep): skip ahead.
+        missed = 0
+        if now - deadline >= period:
+            missed = (now - deadline) // period
+            deadline += missed * period
+            self.missed_deadlines += missed
+        t = self.timing
+        t.step = self.steps
+        t.deadline_ns = deadline
+        t.wake_ns = now
+        t.lateness_ns = now - deadline
+        t.missed = missed
+        if self.steps > 0:
+            t.period_ns = now - self._last_wake_ns
+            err = t.period_ns - period
+            self._errors_ns[self._n_errors % self._window] = err
+            self._n_errors += 1
+            if self._n_errors == 1 or err > self._max_error_ns:
+                self._max_error_ns = err
+        else:
+            t.period_ns = 0
+        self._last_wake_ns = now
+        self._next_deadline_ns = deadline + period
+        self.steps += 1
+        return t
+
+    def stats(self) -> dict:
+        """Period error (actual - nominal period) p50/p99 over the window, max over the run."""
+        n = min(self._n_errors, self._window)
+        if n:
+            errs = sorted(self._errors_ns[:n])
+            p50 = _quantile(errs, 0.50) / 1e3
+            p99 = _quantile(errs, 0.99) / 1e3
+            mx = self._max_error_ns / 1e3
+        else:
+            p50 = p99 = mx = 0.0
+        return {
+            "period_error_p50_us": p50,
+            "period_error_p99_us": p99,
+            "period_error_max_us": mx,
+            "missed_deadlines": self.missed_deadlines,
+            "late_steps": self.late_steps,
+            "steps": self.steps,
+            "period_us": self.period_ns / 1e3,
+            "realtime": self.realtime_ok,
+        }
+
+
+def _quantile(sorted_values, q: float) -> float:
+    """Linear-interpolated quantile (numpy's default) of an already sorted sequence."""
+    n = len(sorted_values)
+    pos = q * (n - 1)
+    lo = int(pos)
+    hi = min(lo + 1, n - 1)
+    return sorted_values[lo] + (sorted_values[hi] - sorted_values[lo]) * (pos - lo)
+
+
+def set_realtime_priority(priority: int = 50) -> tuple[bool, str]:
+    """Ask for SCHED_FIFO at ``priority`` for this thread; (ok, message), never raises.
+
+    As root it removed the missed deadlines of two 1 kHz loops on a 2-core VM (FACTS.md).
+    Linux's RT throttling (95% by default) keeps a spinning FIFO loop from freezing it.
+    """
+    if not hasattr(os, "sched_setscheduler") or not hasattr(os, "SCHED_FIFO"):
+        return False, "SCHED_FIFO is not available on this platform; normal scheduling"
+    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if not lo <= priority <= hi:
+        return False, f"SCHED_FIFO priority must be in [{lo}, {hi}], got {priority}; normal scheduling"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError:
+        return False, ("SCHED_FIFO not permitted (EPERM): run as root, or grant CAP_SYS_NICE or an "
+                       "rtprio limit (ulimit -r); continuing with normal scheduling")
+    except OSError as exc:
+        name = errno.errorcode.get(exc.errno or 0, str(exc.errno))
+        return False, f"SCHED_FIFO failed ({name}: {exc.strerror}); continuing with normal scheduling"
+    return True, f"SCHED_FIFO priority {priority}"

@@ -1,0 +1,214 @@
+"""RateLoop pacing on a fake clock (exact) and, briefly, on the real one (loose)."""
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from common.loop import FakeClock, MonotonicClock, RateLoop, StepTiming, set_realtime_priority
+
+P = 1_000_000  # 1 kHz period in ns
+
+
+def make(period_ns=P, spin_ns=200_000, **kw):
+    clock = FakeClock(start_ns=5_000_000_000)
+    return clock, RateLoop(period_ns, clock, spin_ns=spin_ns, **kw)
+
+
+def test_exact_period_on_fake_clock():
+    clock, loop = make()
+    t0 = clock.now_ns()
+    wakes = []
+    for _ in range(100):
+        t = loop.wait()
+        wakes.append(t.wake_ns)
+        clock.advance(300_000)  # the step's work
+    assert wakes == [t0 + i * P for i in range(100)]
+    s = loop.stats()
+    assert s["steps"] == 100
+    assert s["missed_deadlines"] == 0 and s["late_steps"] == 0
+    assert s["period_error_p50_us"] == 0.0
+    assert s["period_error_p99_us"] == 0.0
+    assert s["period_error_max_us"] == 0.0
+
+
+def test_sleeps_then_spins_to_the_deadline():
+    class Recording(FakeClock):
+        def __init__(self):
+            super().__init__()
+            self.calls = []
+
+        def sleep_ns(self, ns):
+            self.calls.append(("sleep", ns))
+            super().sleep_ns(ns)
+
+        def spin_until_ns(self, deadline_ns):
+            self.calls.append(("spin", deadline_ns))
+            super().spin_until_ns(deadline_ns)
+
+    clock = Recording()
+    loop = RateLoop(P, clock, spin_ns=200_000)
+    loop.wait()  # step 0 at t0 = 0, no sleep
+    clock.advance(100_000)
+    clock.calls.clear()
+    loop.wait()
+    # coarse sleep ends spin_ns before the deadline, then spin to the deadline
+    assert clock.calls == [("sleep", P - 200_000 - 100_000), ("spin", P)]
+
+
+def test_step_timing_fields_and_reuse():
+    clock, loop = make()
+    first = loop.wait()
+    assert isinstance(first, StepTiming)
+    assert (first.step, first.period_ns, first.lateness_ns, first.missed) == (0, 0, 0, 0)
+    clock.advance(1_200_000)  # overrun by 0.2 ms: late, but less than a period
+    second = loop.wait()
+    assert second is first  # one object, overwritten (no allocation per step)
+    assert second.step == 1
+    assert second.lateness_ns == 200_000
+    assert second.period_ns == 1_200_000
+
+
+def test_late_step_keeps_grid_without_skipping():
+    clock, loop = make()
+    t0 = clock.now_ns()
+    loop.wait()
+    clock.advance(1_500_000)  # late by 0.5 P: run at once, then back on the grid
+    t = loop.wait()
+    assert t.wake_ns == t0 + 1_500_000 and t.deadline_ns == t0 + P and t.missed == 0
+    t = loop.wait()
+    assert t.wake_ns == t0 + 2 * P  # caught up: short period of 0.5 ms
+    s = loop.stats()
+    assert s["late_steps"] == 1 and s["missed_deadlines"] == 0
+    assert s["period_error_max_us"] == pytest.approx(500.0)
+
+
+def test_missed_deadlines_counted_and_skipped_without_burst():
+    clock, loop = make()
+    t0 = clock.now_ns()
+    loop.wait()
+    clock.advance(int(4.3 * P))  # a 4.3 ms overrun: deadlines 1, 2, 3 get no step
+    t = loop.wait()
+    assert t.missed == 3
+    assert t.deadline_ns == t0 + 4 * P and t.wake_ns == t0 + int(4.3 * P)
+    # No burst: the following steps are a full grid step apart again.
+    wakes = [loop.wait().wake_ns for _ in range(3)]
+    assert wakes == [t0 + 5 * P, t0 + 6 * P, t0 + 7 * P]
+    s = loop.stats()
+    assert s["missed_deadlines"] == 3
+    assert s["steps"] == 5
+    assert s["late_steps"] == 0
+
+
+def test_stall_inside_sleep_is_detected():
+    clock, loop = make(spin_ns=0)
+    t0 = clock.now_ns()
+    loop.wait()
+    clock.inject_stall(2_500_000)  # the OS wakes us 2.5 ms late
+    t = loop.wait()
+    assert t.wake_ns == t0 + P + 2_500_000
+    assert t.missed == 2 and t.deadline_ns == t0 + 3 * P
+    assert loop.wait().wake_ns == t0 + 4 * P
+    s = loop.stats()
+    assert s["missed_deadlines"] == 2
+    assert s["period_error_max_us"] == pytest.approx(2500.0)
+
+
+def test_spin_margin_absorbs_a_late_wakeup():
+    clock, loop = make(spin_ns=200_000)
+    t0 = clock.now_ns()
+    loop.wait()
+    clock.inject_stall(150_000)  # coarse sleep wakes 150 us late, still before the deadline
+    assert loop.wait().wake_ns == t0 + P
+    clock.inject_stall(250_000)  # 50 us past the deadline
+    assert loop.wait().wake_ns == t0 + 2 * P + 50_000
+    assert loop.stats()["period_error_max_us"] == pytest.approx(50.0)
+
+
+def test_small_stall_shows_in_period_error_not_misses():
+    clock, loop = make(spin_ns=0)
+    for i in range(1000):
+        if i == 500:
+            clock.inject_stall(300_000)
+        loop.wait()
+        clock.advance(50_000)
+    s = loop.stats()
+    assert s["missed_deadlines"] == 0
+    assert s["period_error_max_us"] == pytest.approx(300.0)
+    assert s["period_error_p50_us"] == 0.0
+    # one +300 us and one -300 us (the catch-up) among 999 periods: p99 stays 0
+    assert s["period_error_p99_us"] == 0.0
+
+
+def test_percentiles_over_bounded_window():
+    clock, loop = make(spin_ns=0, window=100)
+    loop.wait()
+    for i in range(300):
+        # first 200 periods alternate +100/-100 us, then 100 exact ones (all the window keeps)
+        if i < 200 and i % 2 == 0:
+            clock.inject_stall(100_000)
+        loop.wait()
+    s = loop.stats()
+    assert s["steps"] == 301
+    assert s["period_error_p50_us"] == 0.0 and s["period_error_p99_us"] == 0.0
+    assert s["period_error_max_us"] == pytest.approx(100.0)  # max is over the whole run
+
+
+def test_p99_reflects_tail():
+    clock, loop = make(spin_ns=0)
+    loop.wait()
+    for i in range(1000):
+        if i % 50 == 0:  # 2% of periods 200 us long
+            clock.inject_stall(200_000)
+        loop.wait()
+    s = loop.stats()
+    assert s["period_error_p50_us"] == 0.0
+    assert s["period_error_p99_us"] == pytest.approx(200.0)
+
+
+def test_explicit_start_and_reset():
+    clock, loop = make()
+    t0 = clock.now_ns() + 3 * P
+    loop.start(t0)
+    assert loop.wait().wake_ns == t0
+    assert loop.wait().wake_ns == t0 + P
+    loop.reset()
+    assert loop.stats()["steps"] == 0
+    clock.advance(123)
+    assert loop.wait().wake_ns == t0 + P + 123  # new grid starts now
+
+
+def test_invalid_arguments():
+    with pytest.raises(ValueError):
+        RateLoop(0, FakeClock())
+    with pytest.raises(ValueError):
+        RateLoop(P, FakeClock(), spin_ns=-1)
+    with pytest.raises(ValueError):
+        FakeClock().advance(-1)
+
+
+def test_realtime_priority_reports_outcome():
+    ok, msg = set_realtime_priority(50)
+    assert isinstance(ok, bool) and msg
+    if not ok:
+        assert "SCHED_FIFO" in msg
+    ok_bad, msg_bad = set_realtime_priority(10_000)
+    assert not ok_bad and "priority must be in" in msg_bad
+    if ok:  # we changed this test process's policy: put it back
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    loop = RateLoop(P, FakeClock(), realtime=False)
+    assert loop.realtime_ok is False and loop.realtime_message == "not requested"
+
+
+def test_real_clock_runs_about_300_steps_at_1khz():
+    clock = MonotonicClock()
+    loop = RateLoop(P, clock)
+    t_start = clock.now_ns()
+    while clock.now_ns() - t_start < 300_000_000:
+        loop.wait()
+    s = loop.stats()
+    # A noisy machine may miss deadlines; steps + misses still cover the 0.3 s grid.
+    assert 200 <= s["steps"] <= 302
+    assert 295 <= s["steps"] + s["missed_deadlines"] <= 302
+    assert -1000.0 <= s["period_error_p50_us"] <= 1000.0
+    assert s["period_error_p99_us"] <= s["period_error_max_us"]
