@@ -49,9 +49,15 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
     if dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value
+        parse_text = getattr(tp, "from_text", None) or getattr(tp, "from_netem", None)
+        if isinstance(value, str) and parse_text is not None:
+            try:
+                return parse_text(value)
+            except ConfigError as exc:
+                raise ConfigError(path, exc.reason if exc.field in ("netem", path) else str(exc)) from None
         if not isinstance(value, dict):
             raise ConfigError(path, f"must be a table, got {type(value).__name__}")
-        return from_dict(tp, value, path)
+        return from_dict(tp, value, f"{path}.")
     if origin in (tuple,):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(path, f"must be a list, got {type(value).__name__}")
@@ -104,6 +110,12 @@ def from_dict(cls: type[T], data: dict, prefix: str = "") -> T:
             raise ConfigError(f"{prefix}{key}", f"unknown key (known: {known})")
     kwargs = {}
     for name, value in data.items():
+        f = fields[name]
+        if isinstance(value, dict) and f.default_factory is not dataclasses.MISSING:
+            # a partial table overrides its field's own default, key by key
+            default = f.default_factory()
+            if dataclasses.is_dataclass(default):
+                value = merge(to_dict(default), value)
         kwargs[name] = _convert(hints[name], value, f"{prefix}{name}")
     try:
         return cls(**kwargs)
@@ -143,7 +155,8 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
         for part in parts[:-1]:
             child = node.get(part, {})
             if not isinstance(child, dict):
-                raise ConfigError(key, f"'{part}' is not a table")
+                raise ConfigError(key, f"'{part}' is given as a value, not a table; "
+                                  f"override it whole ({'.'.join(parts[:parts.index(part) + 1])}=...)")
             child = dict(child)
             node[part] = child
             node = child

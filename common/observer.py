@@ -1,0 +1,146 @@
+"""Adaptive extended state observer, AESO (13)-(17), and its variants.
+
+Extended state Z = [chi; chi_dot; Theta]. Every block of (13) is I_3-structured
+and theta is per state type, so the 9-state filter is three identical 3-state
+filters, one per task axis: we keep Z as a 3 x 3 array (rows: position,
+velocity, disturbance; columns: axes) and one 3-vector gain L_j.
+
+The gain recursion (15)-(16) does not depend on data: the gains are computed
+at construction until they converge, then held.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from common.config import ObserverConfig
+from common.errors import ConfigError
+
+
+def extended_matrices(h_s: float):
+    """A~, B~, C of (13) for one axis (exact: expm of the continuous triple integrator)."""
+    A = np.array([[1.0, h_s, h_s**2 / 2], [0.0, 1.0, h_s], [0.0, 0.0, 1.0]])
+    B = np.array([h_s**2 / 2, h_s, 0.0])
+    C = np.array([1.0, 0.0, 0.0])
+    return A, B, C
+
+
+def process_noise(cfg: ObserverConfig, h_s: float) -> np.ndarray:
+    """Q = diag(h^4 Q-bar, h^2 Q-bar, Q-bar) (17), per axis."""
+    q2 = cfg.process_std**2
+    return np.diag([h_s**4 * q2, h_s**2 * q2, q2])
+
+
+def adaptive_theta(cfg: ObserverConfig, h_s: float) -> np.ndarray:
+    """theta_k = sqrt(Q_kk / P0_kk) (36), per state type."""
+    if cfg.form == "constant":
+        return np.full(3, cfg.constant_theta)
+    if cfg.form == "kalman":
+        return np.zeros(3)
+    return np.sqrt(np.diag(process_noise(cfg, h_s)) / np.asarray(cfg.p0_std) ** 2)
+
+
+def _inflate(form: str, P: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """T_j in (15)-(16) for each form."""
+    if form == "printed":            # (I + theta) P, as printed
+        return (1.0 + theta)[:, None] * P
+    if form == "right":              # P (I + theta)
+        return P * (1.0 + theta)[None, :]
+    if form == "symmetric":          # (I + theta)^1/2 P (I + theta)^1/2
+        s = np.sqrt(1.0 + theta)
+        return s[:, None] * P * s[None, :]
+    return (1.0 + theta[0]) * P      # constant, kalman: scalar theta
+
+
+def gain_schedule(cfg: ObserverConfig, h_s: float, max_steps: int = 20000, tol: float = 1e-12):
+    """Run (15)-(16) from P0. Returns (gains (N, 3), P_final, converged)."""
+    A, _, C = extended_matrices(h_s)
+    Q = process_noise(cfg, h_s)
+    theta = adaptive_theta(cfg, h_s)
+    with np.errstate(divide="ignore"):
+        q_gain = np.where(theta > 0, 1.0 + 1.0 / np.where(theta > 0, theta, 1.0), 1.0)
+    Qj = np.diag(q_gain) @ Q                     # (I + theta^-1) Q; plain Q for theta = 0
+    R = cfg.measurement_std_m**2
+    P = np.diag(np.asarray(cfg.p0_std) ** 2)
+    gains = []
+    converged = False
+    for _ in range(max_steps):
+        T = _inflate(cfg.form, P, theta)
+        L = A @ T @ C / (C @ T @ C + R)          # (15)
+        F = A - np.outer(L, C)
+        P = F @ T @ F.T + R * np.outer(L, L) + Qj  # (16)
+        if gains and np.max(np.abs(L - gains[-1])) <= tol * max(1.0, np.max(np.abs(L))):
+            converged = True
+            gains.append(L)
+            break
+        gains.append(L)
+        if not np.all(np.isfinite(P)) or np.max(np.abs(P)) > 1e12:
+            break
+    return np.array(gains), P, converged
+
+
+def error_dynamics(L: np.ndarray, h_s: float) -> np.ndarray:
+    """A~ - L C^T: the observer error e(j+1) = (A~ - L C^T) e(j) for constant Theta."""
+    A, _, C = extended_matrices(h_s)
+    return A - np.outer(L, C)
+
+
+def spectral_radius(M: np.ndarray) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(M))))
+
+
+class AESO:
+    """step(y, v) with y the measured task position and v = H u + f (+ H F_h when
+    measured): Z^(j+1) = A~ Z^ + B~ v + L_j (Y - Z^_1) (13)."""
+
+    def __init__(self, cfg: ObserverConfig, h_s: float):
+        self.cfg = cfg
+        self.h_s = h_s
+        self.gains, self.P_final, self.converged = gain_schedule(cfg, h_s)
+        self.L_inf = self.gains[-1]
+        self.spectral_radius = (spectral_radius(error_dynamics(self.L_inf, h_s))
+                                if np.all(np.isfinite(self.L_inf)) else float("inf"))
+        if not self.spectral_radius < 1.0 and not cfg.allow_unstable:
+            raise ConfigError(
+                "observer.form",
+                f"'{cfg.form}' gives observer error dynamics with spectral radius "
+                f"{self.spectral_radius:.3f} >= 1 (unstable); set observer.allow_unstable=true to run it anyway")
+        A, B, _ = extended_matrices(h_s)
+        self._a01, self._a02, self._b0, self._b1 = A[0, 1], A[0, 2], B[0], B[1]
+        self.z = np.zeros((3, 3))
+        self.j = 0
+        self._started = False
+
+    def reset(self) -> None:
+        self.z[:] = 0.0
+        self.j = 0
+        self._started = False
+
+    @property
+    def chi_hat(self) -> np.ndarray:
+        return self.z[0]
+
+    @property
+    def chi_dot_hat(self) -> np.ndarray:
+        return self.z[1]
+
+    @property
+    def theta_hat(self) -> np.ndarray:
+        return self.z[2]
+
+    def initialise(self, y: np.ndarray) -> None:
+        """(14): Z^_1(0) = Y(0), the rest 0."""
+        self.z[:] = 0.0
+        self.z[0] = y
+        self._started = True
+
+    def step(self, y: np.ndarray, v: np.ndarray) -> None:
+        if not self._started:
+            self.initialise(y)
+        L = self.gains[self.j] if self.j < len(self.gains) else self.L_inf
+        z0, z1, z2 = self.z
+        innov = y - z0
+        new0 = z0 + self._a01 * z1 + self._a02 * z2 + self._b0 * v + L[0] * innov
+        new1 = z1 + self._a01 * z2 + self._b1 * v + L[1] * innov
+        new2 = z2 + L[2] * innov
+        self.z[0], self.z[1], self.z[2] = new0, new1, new2
+        self.j += 1

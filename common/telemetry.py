@@ -1,0 +1,98 @@
+"""Telemetry for viewers: one JSON object per message, decimated (~50 Hz).
+
+Published by each side on ``bilateral/<session>/<side>/telemetry``; read by the
+dashboard, recorded to MCAP, and turned back into traces for the metrics.
+Self-describing on purpose (viewers and other languages need no layout).
+
+Fields (SI units; vectors are lists of 3 floats, task order x, y, phi):
+  v                  schema version (1)
+  side               "master" | "slave"
+  j, t_s             sample index and sample time (j h) of the step
+  wall_ns            sender's monotonic clock at publication
+  q                  joint angles (rad)
+  link_lengths_m     for drawing the arm
+  chi, chi_dot       true task position / velocity (simulation ground truth)
+  chi_hat, chi_dot_hat  observer estimates
+  x_d                reference tracked at j (6: position then velocity)
+  theta_hat, theta_true  lumped disturbance estimate and ground truth (m/s^2)
+  s                  sliding variable (54) (PD: position error)
+  band               Theorem 3 switching band per axis
+  u, tau, force_ext  task force (N, N, N m), joint torque, external force
+  safe               side is in its safe state (watchdog)
+  controller, observer  kinds
+  link               link counters and delay stats (common.link.Link.stats())
+  loop               loop timing (common.loop.RateLoop.stats())
+"""
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+
+# JSON schema for MCAP (loose: viewers need the names, not the constraints)
+JSON_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "v": {"type": "integer"}, "side": {"type": "string"}, "j": {"type": "integer"},
+        "t_s": {"type": "number"}, "wall_ns": {"type": "integer"},
+        **{k: {"type": "array", "items": {"type": "number"}} for k in (
+            "q", "link_lengths_m", "chi", "chi_dot", "chi_hat", "chi_dot_hat", "x_d", "theta_hat",
+            "theta_true", "s", "band", "u", "tau", "force_ext")},
+        "safe": {"type": "boolean"}, "controller": {"type": "string"}, "observer": {"type": "string"},
+        "link": {"type": "object"}, "loop": {"type": "object"},
+    },
+}
+
+VECTOR_FIELDS = ("q", "chi", "chi_dot", "chi_hat", "chi_dot_hat", "x_d", "theta_hat", "theta_true",
+                 "s", "band", "u", "tau", "force_ext")
+
+
+def _clean(v: Any) -> Any:
+    """JSON-safe: arrays to lists, non-finite floats to None."""
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        return v if math.isfinite(v) else None
+    if isinstance(v, np.integer):
+        return int(v)
+    return v
+
+
+def build(side: str, j: int, t_s: float, wall_ns: int, record, q, link_lengths_m, band,
+          safe: bool, controller: str, observer: str, link: dict | None = None,
+          loop: dict | None = None) -> dict:
+    """A telemetry message from a ``common.side.StepRecord``."""
+    return {
+        "v": SCHEMA_VERSION, "side": side, "j": int(j), "t_s": float(t_s), "wall_ns": int(wall_ns),
+        "q": q, "link_lengths_m": list(link_lengths_m),
+        "chi": record.chi, "chi_dot": record.chi_dot,
+        "chi_hat": record.x_hat[:3], "chi_dot_hat": record.x_hat[3:], "x_d": record.x_d,
+        "theta_hat": record.theta_hat, "theta_true": record.theta_true,
+        "s": record.s, "band": band, "u": record.u, "tau": record.tau, "force_ext": record.force_ext,
+        "safe": bool(safe), "controller": controller, "observer": observer,
+        "link": link or {}, "loop": loop or {},
+    }
+
+
+def encode(msg: dict) -> bytes:
+    return json.dumps(_clean(msg), separators=(",", ":")).encode()
+
+
+def decode(data: bytes) -> dict | None:
+    """A telemetry dict, or None when the bytes are not one (never raises)."""
+    try:
+        msg = json.loads(bytes(data))
+    except (ValueError, TypeError, UnicodeDecodeError):
+        return None
+    if not isinstance(msg, dict) or msg.get("v") != SCHEMA_VERSION or msg.get("side") not in ("master", "slave"):
+        return None
+    return msg
