@@ -1,0 +1,229 @@
+"""`bilateral sim`: the closed loop in lockstep on a virtual clock."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from common.config import Scenario, builtin_scenarios, load_scenario
+from common.dataclass_io import to_dict
+
+# --compare: (label, overrides on top of the chosen scenario). "as printed" swaps the
+# whole scenario for printed.toml; the rest ablate one choice of the default each.
+_OFF = "[0.0, 0.0, 0.0]"
+COMPARE_VARIANTS: list[tuple[str, str | None, list[str]]] = [
+    ("as printed (observer, gains, lumped F_h)", "printed", []),
+    ("default (sound)", None, []),
+    ("observer form (I+theta)P, printed", None, ["observer.form=printed", "observer.allow_unstable=true"]),
+    ("observer form symmetric", None, ["observer.form=symmetric", "observer.allow_unstable=true"]),
+    ("observer constant theta = 2.5", None, ["observer.form=constant"]),
+    ("observer plain Kalman ESO (theta = 0)", None, ["observer.form=kalman"]),
+    ("sign() reaching law", None, ["controller.master.reaching=sign", "controller.slave.reaching=sign"]),
+    ("paper gains p=350, lambda=0.15", None, [
+        "controller.master.p=350", "controller.master.reaching_gain=0.15",
+        "controller.slave.p=350", "controller.slave.reaching_gain=0.15"]),
+    ("no damping injection", None, [f"controller.master.damping={_OFF}"]),
+    ("no reference low-pass", None, ["controller.master.reference_cutoff_hz=0"]),
+    ("no disturbance low-pass", None, [
+        "controller.master.disturbance_cutoff_hz=0", "controller.slave.disturbance_cutoff_hz=0"]),
+    ("buffered X_d(j+1) (playout)", None, ["link.mode=playout"]),
+    ("F_h lumped into Theta (paper-literal)", None, ["operator.force_input=lumped"]),
+    ("PD baseline", None, ["controller.kind=pd"]),
+]
+
+SUMMARY_KEYS = [
+    ("status", "status", "{}"),
+    ("diverged_at_s", "diverged at (s)", "{:.3f}"),
+    ("sync_error_rms_m", "sync RMS (mm)", "mm"),
+    ("sync_error_after_release_max_m", "sync after release max (mm)", "mm"),
+    ("delayed_tracking_rms_m", "delayed tracking RMS (mm)", "mm"),
+    ("operator_displacement_max_m", "operator displacement (mm)", "mm"),
+    ("chattering_index", "chattering (N/step)", "{:.3g}"),
+    ("peak_force_n", "peak force (N)", "{:.4g}"),
+    ("position_estimation_error_max_m", "position estimation max (mm)", "mm"),
+    ("disturbance_estimation_error_rms", "disturbance estimation RMS", "{:.3g}"),
+    ("growth_ratio", "growth ratio", "{:.3g}"),
+]
+
+
+def _fmt(value, fmt: str) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    if fmt == "mm":
+        return f"{value * 1e3:.3g}"
+    return fmt.format(value)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="paper",
+                   help=f"built-in ({', '.join(builtin_scenarios())}) or a TOML file (default: paper)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override any config value (repeatable), e.g. --set observer.form=kalman")
+    p.add_argument("--delay-ms", type=float, help="constant one-way delay both ways (ms)")
+    p.add_argument("--duration-s", type=float, help="simulated time (s)")
+    p.add_argument("--controller", choices=("dsmc", "pd"))
+    p.add_argument("--observer", choices=("printed", "symmetric", "right", "constant", "kalman"),
+                   help="form of T_j in (15)-(16); printed and symmetric need --set observer.allow_unstable=true")
+    p.add_argument("--noise-std-m", type=float, help="position measurement noise std (m)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--out", type=Path, help="write metrics.json, trace.npz and plots here")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--compare", action="store_true",
+                   help="run the ablation table at 300 and 500 ms and write DIR/compare.md")
+    p.add_argument("--compare-delays-ms", default="300,500")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+
+
+def _flag_overrides(args) -> list[str]:
+    o = []
+    if args.delay_ms is not None:
+        o += [f"network.m2s.delay_ms={args.delay_ms}", f"network.s2m.delay_ms={args.delay_ms}"]
+    if args.duration_s is not None:
+        o.append(f"sim.duration_s={args.duration_s}")
+    if args.controller:
+        o.append(f"controller.kind={args.controller}")
+    if args.observer:
+        o.append(f"observer.form={args.observer}")
+    if args.noise_std_m is not None:
+        o.append(f"sim.noise_std_m={args.noise_std_m}")
+    if args.seed is not None:
+        o.append(f"sim.seed={args.seed}")
+    return o
+
+
+def _resolve(scenario: str, overrides: list[str]) -> Scenario:
+    # network.m2s may be netem text in the file; a delay flag then replaces it whole
+    extra = {}
+    rest = []
+    for o in overrides:
+        key, _, value = o.partition("=")
+        if key in ("network.m2s.delay_ms", "network.s2m.delay_ms"):
+            extra.setdefault("network", {})[key.split(".")[1]] = {"delay_ms": float(value)}
+        else:
+            rest.append(o)
+    return load_scenario(scenario, rest, extra)
+
+
+def print_summary(m: dict, sc: Scenario, file=sys.stdout) -> None:
+    print(f"scenario {sc.name}: {sc.controller.kind} + AESO[{sc.observer.form}], "
+          f"delay {sc.network.m2s.delay_ms:g}/{sc.network.s2m.delay_ms:g} ms, noise "
+          f"{sc.sim.noise_std_m * 1e3:g} mm, {sc.sim.duration_s:g} s, seed {sc.sim.seed}", file=file)
+    for key, label, fmt in SUMMARY_KEYS:
+        print(f"  {label:34s} {_fmt(m.get(key), fmt)}", file=file)
+    print(f"  {'simulated / wall':34s} {m['sim_time_s']:.1f} s / {m['wall_time_s']:.1f} s "
+          f"({m['realtime_factor']:.1f}x real time)", file=file)
+
+
+def _progress(j: int, n: int) -> None:
+    if sys.stderr.isatty():
+        print(f"\r  {100 * j / n:5.1f} %", end="", file=sys.stderr, flush=True)
+
+
+def write_outputs(result, out: Path, plots: bool = True) -> None:
+    from common.plots import write_all
+
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = dict(result.metrics)
+    config = to_dict(result.scenario)
+    config.get("zenoh", {}).pop("password", None)
+    metrics["config"] = config
+    metrics["link"] = result.link_stats
+    metrics["emulator"] = result.emulator_stats
+    (out / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2))
+    np.savez_compressed(out / "trace.npz", **result.trace)
+    if plots:
+        write_all(result.trace, out, result.scenario.name)
+
+
+def json_safe(v):
+    """Plain JSON: numpy to Python, non-finite floats to null."""
+    if isinstance(v, dict):
+        return {str(k): json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return [json_safe(x) for x in (v.tolist() if isinstance(v, np.ndarray) else v)]
+    if isinstance(v, (np.floating, float)):
+        return float(v) if math.isfinite(v) else None
+    if isinstance(v, np.integer):
+        return int(v)
+    return v
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)
+
+
+def _run_variant(job):
+    from common.sim import simulate
+
+    label, scenario, overrides = job
+    sc = _resolve(scenario, overrides)
+    m = simulate(sc).metrics
+    return label, sc.network.m2s.delay_ms, m
+
+
+def compare(args) -> int:
+    base_overrides = _flag_overrides(args) + list(args.overrides)
+    delays = [float(d) for d in args.compare_delays_ms.split(",") if d.strip()]
+    jobs = []
+    for delay in delays:
+        for label, scen, extra in COMPARE_VARIANTS:
+            ov = [o for o in base_overrides if not o.startswith("network.")]
+            ov += [f"network.m2s.delay_ms={delay}", f"network.s2m.delay_ms={delay}"] + extra
+            jobs.append((label, scen or args.scenario, ov))
+    _resolve(jobs[0][1], jobs[0][2])  # fail fast on a bad config
+    print(f"running {len(jobs)} lockstep runs on {args.jobs} processes ...", file=sys.stderr)
+    t0 = time.perf_counter()
+    results = []
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        for i, r in enumerate(pool.map(_run_variant, jobs), 1):
+            results.append(r)
+            print(f"  [{i}/{len(jobs)}] {r[0]} @ {r[1]:g} ms: {r[2]['status']}", file=sys.stderr)
+    md = compare_markdown(results)
+    print(md)
+    print(f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "compare.md").write_text(md)
+        (args.out / "compare.json").write_text(json.dumps(json_safe(
+            [{"variant": l, "delay_ms": d, "metrics": m} for l, d, m in results]), indent=2))
+    return 0
+
+
+def compare_markdown(results) -> str:
+    cols = [k for k in SUMMARY_KEYS if k[0] not in ("peak_force_n",)]
+    head = "| variant | delay (ms) | " + " | ".join(c[1] for c in cols) + " |"
+    sep = "|" + "---|" * (len(cols) + 2)
+    rows = [head, sep]
+    for label, delay, m in results:
+        rows.append(f"| {label} | {delay:g} | " + " | ".join(_fmt(m.get(k), f) for k, _, f in cols) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def run(args) -> int:
+    if args.compare:
+        return compare(args)
+    from common.sim import simulate
+
+    sc = _resolve(args.scenario, _flag_overrides(args) + list(args.overrides))
+    if sc.observer.form in ("printed", "symmetric") and sc.observer.allow_unstable:
+        print(f"warning: observer form '{sc.observer.form}' is unstable (ALGORITHM.md); "
+              "expect divergence", file=sys.stderr)
+    result = simulate(sc, _progress)
+    if sys.stderr.isatty():
+        print("\r", end="", file=sys.stderr)
+    print_summary(result.metrics, sc)
+    if args.out:
+        write_outputs(result, args.out, plots=not args.no_plots)
+        print(f"wrote {args.out}/metrics.json, trace.npz" + ("" if args.no_plots else " and plots"))
+    return 0
