@@ -7,6 +7,7 @@ from the closed form in ``common.dynamics`` (checked against DART in tests).
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from math import cos, sin
 
 import dartpy as dart
 import numpy as np
@@ -45,18 +46,38 @@ def build_skeleton(cfg: ArmConfig, name: str = "arm") -> dart.dynamics.Skeleton:
     return skel
 
 
-def planar3_kinematics(l: np.ndarray, q: np.ndarray, dq: np.ndarray):
-    """chi (101), J = d chi / dq and J-dot for the planar 3R arm, in closed form."""
-    a = np.cumsum(q)
-    da = np.cumsum(dq)
-    c, s = np.cos(a), np.sin(a)
-    lc, ls = l * c, l * s
-    rc, rs = np.cumsum(lc[::-1])[::-1], np.cumsum(ls[::-1])[::-1]   # sum_{i>=k}
-    rcd, rsd = np.cumsum((lc * da)[::-1])[::-1], np.cumsum((ls * da)[::-1])[::-1]
-    chi = np.array([rc[0], rs[0], a[2]])
-    J = np.array([-rs, rc, (1.0, 1.0, 1.0)])
-    J_dot = np.array([-rcd, -rsd, (0.0, 0.0, 0.0)])
+def planar3_kinematics(l, q, dq):
+    """chi (101), J = d chi / dq and J-dot for the planar 3R arm, in closed form
+    (scalar math: this runs several times per control step)."""
+    l1, l2, l3 = l
+    a1 = q[0]
+    a2 = a1 + q[1]
+    a3 = a2 + q[2]
+    w1 = dq[0]
+    w2 = w1 + dq[1]
+    w3 = w2 + dq[2]
+    c1, s1, c2, s2, c3, s3 = cos(a1), sin(a1), cos(a2), sin(a2), cos(a3), sin(a3)
+    x3, y3 = l3 * c3, l3 * s3
+    x2, y2 = l2 * c2 + x3, l2 * s2 + y3
+    x1, y1 = l1 * c1 + x2, l1 * s1 + y2
+    u3, v3 = x3 * w3, y3 * w3
+    u2, v2 = l2 * c2 * w2 + u3, l2 * s2 * w2 + v3
+    u1, v1 = l1 * c1 * w1 + u2, l1 * s1 * w1 + v2
+    chi = np.array((x1, y1, a3))
+    J = np.array(((-y1, -y2, -y3), (x1, x2, x3), (1.0, 1.0, 1.0)))
+    J_dot = np.array(((-u1, -u2, -u3), (-v1, -v2, -v3), (0.0, 0.0, 0.0)))
     return chi, J, J_dot
+
+
+def inv3(m: np.ndarray) -> np.ndarray:
+    """Inverse of a 3x3 matrix by its adjugate (no LAPACK call overhead)."""
+    (a, b, c), (d, e, f), (g, h, i) = m.tolist()
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * C
+    r = 1.0 / det
+    return np.array(((A * r, (c * h - b * i) * r, (b * f - c * e) * r),
+                     (B * r, (a * i - c * g) * r, (c * d - a * f) * r),
+                     (C * r, (b * g - a * h) * r, (a * e - b * d) * r)))
 
 
 class Arm:
@@ -76,7 +97,11 @@ class Arm:
                                                         for m in cfg.link_masses_kg))
         self.nominal_skel = build_skeleton(nominal_cfg, name + "_nominal")
         self.nominal_skel.setGravity(np.array([0.0, -cfg.gravity_mps2, 0.0]))
-        self._l = np.asarray(cfg.link_lengths_m, dtype=float)
+        self._l = tuple(float(x) for x in cfg.link_lengths_m)
+        self._dist_a = np.asarray(cfg.disturbance_amplitude_nm, dtype=float)
+        self._dist_w = np.asarray(cfg.disturbance_freq_radps, dtype=float)
+        self._dist_p = np.asarray(cfg.disturbance_phase_rad, dtype=float)
+        self._state: ArmState | None = None
         self.reset()
 
     def reset(self, q0=None) -> None:
@@ -86,18 +111,20 @@ class Arm:
         self.skel.setVelocities(np.zeros(3))
         self.ddq = np.zeros(3)
         self.t_s = 0.0
+        self._state = None
 
     def joint_disturbance(self, t_s: float) -> np.ndarray:
         """B_q(t): the bounded external joint disturbance of section 4."""
-        c = self.cfg
-        return np.asarray(c.disturbance_amplitude_nm) * np.sin(
-            np.asarray(c.disturbance_freq_radps) * t_s + np.asarray(c.disturbance_phase_rad))
+        return self._dist_a * np.sin(self._dist_w * t_s + self._dist_p)
 
     def state(self) -> ArmState:
-        q = self.skel.getPositions()
-        dq = self.skel.getVelocities()
-        chi, J, J_dot = planar3_kinematics(self._l, q, dq)
-        return ArmState(q, dq, chi, J @ dq, J, J_dot)
+        """State at the current step (computed once per step, then cached)."""
+        if self._state is None:
+            q = self.skel.getPositions()
+            dq = self.skel.getVelocities()
+            chi, J, J_dot = planar3_kinematics(self._l, q, dq)
+            self._state = ArmState(q, dq, chi, J @ dq, J, J_dot)
+        return self._state
 
     def nominal_dynamics(self, q: np.ndarray, dq: np.ndarray):
         """Nominal joint-space M, C dq and g at (q, dq)."""
@@ -109,11 +136,11 @@ class Arm:
     def step(self, tau: np.ndarray, task_force: np.ndarray | None = None) -> None:
         """Apply joint torque tau plus J^T F for an external task force F (operator or
         environment) and the joint disturbance, held over one step."""
-        q = self.skel.getPositions()
         total = tau - self.joint_disturbance(self.t_s)
-        if task_force is not None:
-            total = total + planar3_kinematics(self._l, q, q)[1].T @ task_force
+        if task_force is not None and task_force.any():
+            total = total + self.state().J.T @ task_force
         self.skel.setForces(total)
         self.world.step()
         self.ddq = self.skel.getAccelerations()
         self.t_s += self.h_s
+        self._state = None

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.arm import Arm
+from common.arm import Arm, inv3
 from common.config import Scenario
 from common.errors import ConfigError
 from common.observer import AESO
@@ -88,8 +88,8 @@ class SideCore:
         # nominal model (5)-(7) from the encoders: M_o = J^-T M J^-1, H = M_o^-1,
         # f = J' q' - J M^-1 C q' (gravity and the rest are in Theta)
         Mq, Cdq, g = arm.nominal_dynamics(st.q, st.dq)
-        Mq_inv = np.linalg.inv(Mq)
-        J_inv = np.linalg.inv(st.J)
+        Mq_inv = inv3(Mq)
+        J_inv = inv3(st.J)
         M_o = J_inv.T @ Mq @ J_inv
         H = st.J @ Mq_inv @ st.J.T
         f = st.J_dot @ st.dq - st.J @ (Mq_inv @ Cdq)
