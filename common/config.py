@@ -99,6 +99,8 @@ class DSMCConfig:
     compensate_disturbance: bool = True
     # first-order low-pass on Theta-hat before it is compensated; 0 = off (as printed)
     disturbance_cutoff_hz: float = 0.0
+    # first-order low-pass on the own velocity estimate used in s and the damping; 0 = off
+    velocity_cutoff_hz: float = 0.0
 
     def __post_init__(self):
         _positive_all("lambda1", self.lambda1)
@@ -113,6 +115,7 @@ class DSMCConfig:
         _positive_all("damping", self.damping, allow_zero=True)
         _positive("reference_cutoff_hz", self.reference_cutoff_hz, allow_zero=True)
         _positive("disturbance_cutoff_hz", self.disturbance_cutoff_hz, allow_zero=True)
+        _positive("velocity_cutoff_hz", self.velocity_cutoff_hz, allow_zero=True)
 
 
 @dataclass
@@ -133,14 +136,15 @@ def sound_master_dsmc() -> DSMCConfig:
     """The default master DSMC: the paper's surface and reaching law with
     noise-aware gains, damping injection and a low-passed reference (README,
     'Making it sound', has the ablation behind each value)."""
-    return DSMCConfig(p=11.25, reaching_gain=0.00375, damping=(40.0, 40.0, 2.0),
-                      reference_cutoff_hz=1.0, disturbance_cutoff_hz=10.0)
+    return DSMCConfig(p=18.75, reaching_gain=0.00625, damping=(40.0, 40.0, 2.0),
+                      reference_cutoff_hz=1.0, disturbance_cutoff_hz=10.0, velocity_cutoff_hz=20.0)
 
 
 def sound_slave_dsmc() -> DSMCConfig:
     """The default slave DSMC: no damping and no reference filter, so it tracks
     the master without added lag; the master's damping breaks the delayed loop."""
-    return DSMCConfig(p=11.25, reaching_gain=0.00375, disturbance_cutoff_hz=10.0)
+    return DSMCConfig(p=30.0, reaching_gain=0.01, reference_cutoff_hz=3.0,
+                      disturbance_cutoff_hz=10.0, velocity_cutoff_hz=20.0)
 
 
 @dataclass
@@ -231,6 +235,35 @@ class NetworkConfig:
     s2m: Impairment = field(default_factory=lambda: Impairment(delay_ms=300.0))
     # seed of the emulator's randomness (each direction derives its own stream)
     seed: int = 1
+    # optional scripted timeline per direction (netem/timeline.py): a timeline TOML
+    # path, inline TOML text, or a table; without its own `base` it starts from m2s/s2m
+    m2s_timeline: str | dict = ""
+    s2m_timeline: str | dict = ""
+
+    def __post_init__(self):
+        for d in ("m2s", "s2m"):  # a bad timeline fails at load, naming the field
+            try:
+                self.timeline(d)
+            except ConfigError as exc:
+                raise ConfigError(f"{d}_timeline.{exc.field}", exc.reason) from None
+
+    def timeline(self, direction: str):
+        """The direction's ``netem.timeline.Timeline``, or None when none is set."""
+        import tomllib
+        from pathlib import Path
+
+        from common.dataclass_io import load_toml
+        from netem.timeline import Timeline
+
+        spec = getattr(self, f"{direction}_timeline")
+        if not spec:
+            return None
+        if isinstance(spec, str):
+            try:
+                spec = tomllib.loads(spec) if "\n" in spec or "=" in spec else load_toml(Path(spec))
+            except tomllib.TOMLDecodeError as exc:
+                raise ConfigError("toml", f"not valid TOML: {exc}") from None
+        return Timeline.from_dict(spec, None if "base" in spec else getattr(self, direction))
 
 
 @dataclass

@@ -53,6 +53,9 @@ class DSMC:
         self.damping = np.asarray(cfg.damping, dtype=float)
         fc = cfg.reference_cutoff_hz
         self.ref_alpha = 1.0 - np.exp(-2 * np.pi * fc * h_s) if fc > 0 else None
+        fv = cfg.velocity_cutoff_hz
+        self.vel_alpha = 1.0 - np.exp(-2 * np.pi * fv * h_s) if fv > 0 else None
+        self.v_f = None
         fd = cfg.disturbance_cutoff_hz
         self.dist_alpha = 1.0 - np.exp(-2 * np.pi * fd * h_s) if fd > 0 else None
         self.x_ref = None
@@ -61,6 +64,7 @@ class DSMC:
         self.s_target = np.zeros(3)
 
     def reset(self) -> None:
+        self.v_f = None
         self.x_ref = None
         self.theta_comp = None
         self.s = np.zeros(3)
@@ -83,6 +87,12 @@ class DSMC:
     def step(self, x: np.ndarray, x_d: np.ndarray, x_d_next: np.ndarray, M_o: np.ndarray,
              f: np.ndarray, theta_hat: np.ndarray) -> np.ndarray:
         ref, ref_next = self.reference(x_d, x_d_next)
+        if self.vel_alpha is not None:
+            # low-passed own velocity: the observer's velocity is the noisiest input
+            if self.v_f is None:
+                self.v_f = x[3:].copy()
+            self.v_f += self.vel_alpha * (x[3:] - self.v_f)
+            x = np.concatenate([x[:3], self.v_f])
         self.s = s = self.sliding_variable(x, ref)
         self.s_target = self.reaching_law.step(s)
         lambda_x_next = self.lambda1 * ref_next[:3] + self.lambda2 * ref_next[3:]
