@@ -74,8 +74,13 @@ class LinkConfig:
     """How a side turns received state packets into its reference X_d."""
     # latest: lowest delay, varying; playout: constant delay D (the paper's assumption)
     mode: Literal["latest", "playout"] = "latest"
-    # D: the constant delay the controller sees in playout mode
+    # D: the constant delay the controller sees in playout mode (the start value when auto)
     playout_delay_ms: float = 300.0
+    # playout: D follows the measured delay: p99 over the delay window + margin, raised at
+    # once, lowered by at most playout_slew_ms_per_s (a falling D replays the reference faster)
+    playout_auto: bool = True
+    playout_margin_ms: float = 2.0
+    playout_slew_ms_per_s: float = 20.0
     # no accepted packet for this long -> stale (the side enters its safe state)
     watchdog_timeout_ms: float = 500.0
     # sample time > now + this -> "from_future" (clock offset between the hosts)
@@ -95,6 +100,8 @@ class LinkConfig:
         if self.mode not in ("latest", "playout"):
             raise ConfigError("mode", f"must be 'latest' or 'playout', got {self.mode!r}")
         _check_ms("playout_delay_ms", self.playout_delay_ms, allow_zero=True)
+        _check_ms("playout_margin_ms", self.playout_margin_ms, allow_zero=True)
+        _check_ms("playout_slew_ms_per_s", self.playout_slew_ms_per_s, allow_zero=True)
         _check_ms("watchdog_timeout_ms", self.watchdog_timeout_ms, allow_zero=False)
         _check_ms("max_clock_skew_ms", self.max_clock_skew_ms, allow_zero=True)
         _check_ms("max_age_ms", self.max_age_ms, allow_zero=False)
@@ -157,6 +164,12 @@ class Link:
         self._codec = Codec(key)
         self._playout = config.mode == "playout"
         self._d_ns = round(config.playout_delay_ms * 1e6)
+        self._d_auto = config.playout_auto
+        self._d_set = False  # auto: D not yet taken from a measurement
+        self._d_margin_ns = round(config.playout_margin_ms * 1e6)
+        self._d_slew_ns = round(config.playout_slew_ms_per_s * 1e6)
+        self._d_every = max(1, round(1.0 / h_s))  # adapt once per second of reference() calls
+        self._d_calls = 0
         self._timeout_ns = round(config.watchdog_timeout_ms * 1e6)
         self._skew_ns = round(config.max_clock_skew_ms * 1e6)
         self._max_age_ns = round(config.max_age_ms * 1e6)
@@ -353,6 +366,8 @@ class Link:
         stale = self._watchdog(now_ns)
         nxt = None
         if self._playout:
+            if self._d_auto:
+                self._adapt_playout_delay()
             pending = self._pending
             release_t = now_ns - self._d_ns
             cur = self._cur
@@ -391,6 +406,28 @@ class Link:
             nx = x
         return _frozen(x), _frozen(nx), "extrapolated"
 
+    def _adapt_playout_delay(self) -> None:
+        if self._delay_n == 0:
+            return
+        if not self._d_set:  # first measurement: start from it
+            self._d_ns = max(0, self._delays[(self._delay_i - 1) % len(self._delays)]) + self._d_margin_ns
+            self._d_set = True
+            return
+        self._d_calls += 1
+        if self._d_calls < self._d_every:
+            return
+        self._d_calls = 0
+        target = max(0, self.delay_quantile_ns(0.99)) + self._d_margin_ns
+        if target > self._d_ns:
+            self._d_ns = target
+        else:
+            self._d_ns = max(target, self._d_ns - self._d_slew_ns)
+
+    @property
+    def playout_delay_ns(self) -> int:
+        """D in force now (playout mode)."""
+        return self._d_ns
+
     # -------------------------------------------------------------------- stats
     def delay_quantile_ns(self, q: float) -> int | None:
         """Quantile q in [0, 1] of the measured one-way delay over the window (None if empty)."""
@@ -420,4 +457,5 @@ class Link:
             "buffered": len(self._pending),
             "next_sources": dict(self.next_sources),
             "mode": self.config.mode,
+            "playout_delay_ms": self._d_ns / 1e6 if self._playout else None,
         }

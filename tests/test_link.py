@@ -32,7 +32,7 @@ def raw(j: int, seq: int | None = None, t_ns: int | None = None, x=None, side=Si
 
 
 def link(mode="latest", key=None, **kw) -> Link:
-    return Link(LinkConfig(mode=mode, **kw), H_S, Side.MASTER, key=key)
+    return Link(LinkConfig(mode=mode, **{"playout_auto": False, **kw}), H_S, Side.MASTER, key=key)
 
 
 def total_dropped(lk: Link) -> int:
@@ -441,3 +441,44 @@ def test_property_loss_is_gaps_net_of_late_arrivals_across_wrap(start, keep, rnd
         highest = max(highest, j)
     assert lk.reordered == expect_reordered
     check_counts(lk)
+
+
+def _stream(lk: Link, n: int, delay_of, h_ns: int = H_NS):
+    """Deliver samples 0..n-1 with per-sample delays, calling reference() every step."""
+    arrivals = sorted((j * h_ns + delay_of(j), j) for j in range(n))
+    out, k = [], 0
+    for step in range(n + 2000):
+        now = step * h_ns
+        while k < len(arrivals) and arrivals[k][0] <= now:
+            lk.receive(raw(arrivals[k][1]), arrivals[k][0])
+            k += 1
+        out.append(lk.reference(now))
+    return out
+
+
+def test_auto_playout_delay_tracks_measured_delay():
+    """Auto D starts at the first measured delay + margin and settles at p99 + margin."""
+    lk = Link(LinkConfig(mode="playout", playout_delay_ms=300.0, playout_margin_ms=2.0), H_S, Side.MASTER)
+    _stream(lk, 3000, lambda j: 80_000_000)
+    assert lk.playout_delay_ns == 82_000_000
+    refs = _stream(Link(LinkConfig(mode="playout"), H_S, Side.MASTER), 3000, lambda j: 80_000_000)
+    assert refs[2500].age_ns == 82_000_000
+
+
+def test_auto_playout_delay_absorbs_jitter_and_reordering():
+    """Jitter up to 20 ms and netem-style immediate (reordered) packets: the controller
+    still sees one constant delay, nothing is dropped as late once D has settled."""
+    rng = random.Random(3)
+    delays = [0 if j % 5 == 0 else 300_000_000 + rng.randrange(0, 20_000_000) for j in range(6000)]
+    lk = Link(LinkConfig(mode="playout"), H_S, Side.MASTER)
+    refs = _stream(lk, 6000, lambda j: delays[j])
+    ages = {r.age_ns for r in refs[2500:5500]}
+    assert len(ages) == 1 and 300_000_000 < ages.pop() <= 322_000_000
+    assert lk.dropped["stale"] == 0
+
+
+def test_auto_playout_delay_falls_slowly():
+    lk = Link(LinkConfig(mode="playout", playout_slew_ms_per_s=20.0), H_S, Side.MASTER)
+    _stream(lk, 1500, lambda j: 400_000_000 if j < 500 else 100_000_000)
+    d_before = lk.playout_delay_ns
+    assert d_before > 300_000_000  # p99 still remembers the 400 ms samples
