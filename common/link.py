@@ -72,8 +72,10 @@ def _check_count(name: str, value: int, minimum: int) -> None:
 @dataclass
 class LinkConfig:
     """How a side turns received state packets into its reference X_d."""
-    # latest: lowest delay, varying; playout: constant delay D (the paper's assumption)
-    mode: Literal["latest", "playout"] = "latest"
+    # playout: constant delay D (the paper's assumption); latest: lowest delay, varying.
+    # Playout is the default: with netem reordering, latest-mode references jump between
+    # the short and the long delay (stress grid: 13.5 mm vs 3.4 mm tracking RMS).
+    mode: Literal["latest", "playout"] = "playout"
     # D: the constant delay the controller sees in playout mode (the start value when auto)
     playout_delay_ms: float = 300.0
     # playout: D follows the measured delay: p99 over the delay window + margin, raised at

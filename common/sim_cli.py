@@ -33,7 +33,7 @@ COMPARE_VARIANTS: list[tuple[str, str | None, list[str]]] = [
     ("no reference low-pass", None, ["controller.master.reference_cutoff_hz=0"]),
     ("no disturbance low-pass", None, [
         "controller.master.disturbance_cutoff_hz=0", "controller.slave.disturbance_cutoff_hz=0"]),
-    ("buffered X_d(j+1) (playout)", None, ["link.mode=playout"]),
+    ("link mode latest (newest wins)", None, ["link.mode=latest"]),
     ("F_h lumped into Theta (paper-literal)", None, ["operator.force_input=lumped"]),
     ("PD baseline", None, ["controller.kind=pd"]),
 ]
