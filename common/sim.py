@@ -16,10 +16,12 @@ import numpy as np
 from common.config import Scenario
 from common.link import Link
 from common.metrics import compute
-from common.packet import FLAG_SAFE_STATE, Codec, Side, StatePacket, key_from_env_or_config
+from common.node import StateSender, derive_seeds as _seeds, hold_reference
+from common.packet import Codec, Side, key_from_env_or_config
 from common.side import SideCore
 from common.sliding_mode import switching_band
 from netem.core import Emulator
+from netem.timeline import ScheduledEmulator
 
 TRACE_VECTORS = ("chi", "chi_dot", "chi_hat", "chi_dot_hat", "theta_hat", "theta_true", "s", "u", "tau",
                  "force_ext", "x_d")
@@ -34,10 +36,6 @@ class SimResult:
     emulator_stats: dict
 
 
-def _seeds(seed: int, n: int) -> list[int]:
-    return [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(n)]
-
-
 class Lockstep:
     def __init__(self, scenario: Scenario):
         self.scenario = sc = scenario
@@ -48,28 +46,23 @@ class Lockstep:
         self.slave = SideCore(sc, "slave", np.random.default_rng(noise_s))
         key = key_from_env_or_config(sc.realtime.key or None)
         self.codec = Codec(key)
-        self.m2s = Emulator(sc.network.m2s, em_m2s)
-        self.s2m = Emulator(sc.network.s2m, em_s2m)
+        tl_m2s, tl_s2m = sc.network.timeline("m2s"), sc.network.timeline("s2m")
+        self.m2s = ScheduledEmulator(tl_m2s, em_m2s) if tl_m2s else Emulator(sc.network.m2s, em_m2s)
+        self.s2m = ScheduledEmulator(tl_s2m, em_s2m) if tl_s2m else Emulator(sc.network.s2m, em_s2m)
         self.link_m = Link(sc.link, sc.h_s, Side.SLAVE, key)   # the master receives the slave
         self.link_s = Link(sc.link, sc.h_s, Side.MASTER, key)
-        self._nonce = {Side.MASTER: nonce_m & 0xFFFFFFFF, Side.SLAVE: nonce_s & 0xFFFFFFFF}
-        self._seq = {Side.MASTER: 0, Side.SLAVE: 0}
+        # the real-time processes use the same helpers (common.node)
+        self._senders = {Side.MASTER: StateSender(Side.MASTER, self.codec, nonce_m),
+                         Side.SLAVE: StateSender(Side.SLAVE, self.codec, nonce_s)}
         self.initial = {side: core.own_state_estimate() for side, core in
                         ((Side.MASTER, self.master), (Side.SLAVE, self.slave))}
         self.j = 0
 
     def _reference(self, link: Link, own: Side, now_ns: int):
-        ref = link.reference(now_ns)
-        if not ref.valid:  # nothing received yet: hold the start pose
-            x0 = self.initial[own]
-            return x0, x0, False
-        return ref.x_d, ref.x_d_next, ref.stale
+        return hold_reference(link, self.initial[own], now_ns)  # start pose until the first packet
 
     def _send(self, side: Side, em: Emulator, x_hat: np.ndarray, safe: bool, now_ns: int) -> None:
-        pkt = StatePacket(side, self._seq[side], self.j, now_ns, tuple(x_hat),
-                          FLAG_SAFE_STATE if safe else 0, self._nonce[side])
-        self._seq[side] = (self._seq[side] + 1) & 0xFFFFFFFF
-        em.send(self.codec.encode(pkt), now_ns)
+        em.send(self._senders[side].encode(self.j, now_ns, x_hat, safe), now_ns)
 
     def step(self):
         sc = self.scenario

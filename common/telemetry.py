@@ -22,6 +22,13 @@ Fields (SI units; vectors are lists of 3 floats, task order x, y, phi):
   controller, observer  kinds
   link               link counters and delay stats (common.link.Link.stats())
   loop               loop timing (common.loop.RateLoop.stats())
+Added by the real-time sides (common.node.SideLoop), beyond ``build``:
+  sample_time_ns     monotonic sample time of step j (what the state packet carries)
+  peer_alive         the peer's liveliness token is visible
+  resets, divergences, invalid_control   run-level counters
+  operator           master: {mode, script_time_s, target, stiffness_npm, damping_nspm,
+                     accepted, invalid, last_error}
+  environment        slave: the environment kind
 """
 from __future__ import annotations
 

@@ -283,7 +283,7 @@ class Keys:
 
     __slots__ = ("session", "prefix", "master_state", "slave_state", "net_master_state",
                  "net_slave_state", "master_telemetry", "slave_telemetry", "netem_stats",
-                 "netem_config", "master_operator", "alive_prefix")
+                 "netem_config", "master_operator", "control", "alive_prefix")
 
     def __init__(self, session: str = "default"):
         _check_chunk("session", session)
@@ -298,6 +298,8 @@ class Keys:
         self.netem_stats = f"{p}/netem/stats"
         self.netem_config = f"{p}/netem/config"
         self.master_operator = f"{p}/master/operator"
+        # run-level control, e.g. {"command": "reset"} (both sides)
+        self.control = f"{p}/control"
         self.alive_prefix = f"{p}/alive"
 
     @classmethod

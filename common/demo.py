@@ -1,0 +1,264 @@
+"""`bilateral demo`: master, slave, netem and (if installed) the dashboard as subprocesses.
+
+One consistent configuration: the resolved scenario (``--scenario``, ``--set``,
+``--delay-ms``) is written to ``<out or temp dir>/scenario.toml`` and every child gets
+that file, so they cannot disagree. Children run ``sys.executable -m <module>`` on the
+default loopback ports (``--base-port``, see ``common.node``), die with the demo (Linux
+PR_SET_PDEATHSIG), and are stopped on Ctrl-C/SIGTERM or after ``--duration-s``:
+SIGINT, wait, SIGTERM, wait, SIGKILL. The Zenoh password is passed to the children
+through the environment (``BILATERAL_ZENOH_PASSWORD``), never written to the file.
+
+``--out DIR``: each child writes its part (``master.json/.npz``, ``slave.json/.npz``,
+``netem.json``) and the demo writes ``summary.json``: per side the loop stats and link
+counters, the relay's stats, and the run's metrics (``common.metrics.compute``) on the
+two sides' per-step traces put on one time grid by sample time (``common.node.combined_trace``;
+the full-rate traces, not the 50 Hz telemetry, so chattering and tracking errors mean what
+they mean in the lockstep).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from common import node
+from common.errors import ConfigError, UserError
+
+
+# ---------------------------------------------------------------------------- TOML out
+
+_BARE = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # JSON strings are TOML basic strings
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _key(k: str) -> str:
+    return k if _BARE.match(k) else json.dumps(k)
+
+
+def to_toml(data: dict, prefix: str = "") -> str:
+    """A TOML document for a plain dict tree (None values are left out: their default)."""
+    lines, tables = [], []
+    for k, v in data.items():
+        if v is None:
+            continue
+        if isinstance(v, dict):
+            tables.append((k, v))
+        else:
+            lines.append(f"{_key(k)} = {_toml_value(v)}")
+    out = "\n".join(lines)
+    for k, v in tables:
+        name = f"{prefix}{_key(k)}"
+        out += f"\n\n[{name}]\n" + to_toml(v, name + ".")
+    return out.strip("\n") + "\n"
+
+
+def write_scenario(sc, path: Path) -> None:
+    from common.dataclass_io import to_dict
+
+    data = to_dict(sc)
+    data["zenoh"].pop("password", None)  # through the environment only
+    path.write_text("# resolved by `bilateral demo`; every child process reads this file\n" + to_toml(data))
+
+
+# ---------------------------------------------------------------------------- summary
+
+
+def summarize(out_dir: Path, sc) -> dict:
+    """summary.json's content from the children's parts in ``out_dir``."""
+    from common.metrics import compute
+
+    summary: dict = {"scenario": sc.name, "h_s": sc.h_s,
+                     "m2s": sc.network.m2s.to_netem(), "s2m": sc.network.s2m.to_netem()}
+    for side in ("master", "slave"):
+        p = out_dir / f"{side}.json"
+        summary[side] = json.loads(p.read_text()) if p.exists() else None
+    p = out_dir / "netem.json"
+    summary["netem"] = json.loads(p.read_text()) if p.exists() else None
+    pm, ps = out_dir / "master.npz", out_dir / "slave.npz"
+    if pm.exists() and ps.exists():
+        trace = node.combined_trace(node.load_side_trace(pm), node.load_side_trace(ps), sc.h_s)
+        if len(trace["t_s"]) > 10:
+            release = sc.operator.release_s if sc.operator.profile != "none" else 0.0
+            delay = sc.network.m2s.delay_ms / 1e3 if sc.realtime.use_netem else 0.0
+            summary["metrics"] = compute(trace, sc.h_s, delay, release, sc.sim.divergence_force_n)
+            summary["metrics"]["trace_grid"] = "master sample time - master start, h steps"
+        else:
+            summary["metrics"] = None
+    return node._json_safe(summary)
+
+
+# ---------------------------------------------------------------------------- children
+
+
+def _pdeathsig():
+    """preexec_fn: the child gets SIGTERM if the demo dies (Linux)."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except Exception:
+        pass
+
+
+def stop_children(procs: dict, timeout_s: float = 5.0) -> None:
+    """SIGINT all, wait; SIGTERM the rest, wait; SIGKILL what is left."""
+    for sig, wait_s in ((signal.SIGINT, timeout_s), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+        alive = [p for p in procs.values() if p.poll() is None]
+        if not alive:
+            return
+        for p in alive:
+            try:
+                p.send_signal(sig)
+            except ProcessLookupError:
+                pass
+        t_end = time.monotonic() + wait_s
+        for p in alive:
+            try:
+                p.wait(max(0.0, t_end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="paper", metavar="NAME|FILE")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    parser.add_argument("--delay-ms", type=float, default=None, help="constant one-way delay, both directions")
+    parser.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: Ctrl-C)")
+    parser.add_argument("--out", default=None, metavar="DIR", help="each process's part and summary.json")
+    parser.add_argument("--no-dashboard", action="store_true", help="do not start the dashboard")
+    parser.add_argument("--dashboard-port", type=int, default=8080, help="the dashboard's HTTP port (8080)")
+    parser.add_argument("--realtime-priority", action=argparse.BooleanOptionalAction, default=None,
+                        help="SCHED_FIFO for the arms and the relay (needs root or CAP_SYS_NICE)")
+    parser.add_argument("--record", default=None, metavar="DIR", help="each process records DIR/<process>.mcap")
+    node.add_endpoint_defaults_argument(parser)
+    parser.add_argument("--session", default=None, help="zenoh key prefix bilateral/NAME/ (default: default)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from common.config import load_scenario
+
+    sc = load_scenario(args.scenario, args.overrides)
+    if args.delay_ms is not None:
+        if not (math.isfinite(args.delay_ms) and args.delay_ms >= 0):
+            raise ConfigError("--delay-ms", f"must be >= 0, got {args.delay_ms}")
+        net = sc.network
+        sc = dataclasses.replace(sc, network=dataclasses.replace(
+            net, m2s=dataclasses.replace(net.m2s, delay_ms=args.delay_ms),
+            s2m=dataclasses.replace(net.s2m, delay_ms=args.delay_ms)))
+    if args.realtime_priority is not None:
+        sc = dataclasses.replace(sc, realtime=dataclasses.replace(sc.realtime,
+                                                                  realtime_priority=args.realtime_priority))
+    if args.session is not None:
+        sc = dataclasses.replace(sc, zenoh=dataclasses.replace(sc.zenoh, session=args.session))
+    if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
+        raise ConfigError("--duration-s", f"must be > 0, got {args.duration_s}")
+    if sc.zenoh.mode != "peer":
+        raise UserError("bilateral demo runs everything in peer mode on loopback; for a router setup start "
+                        "the processes yourself (bilateral router/master/slave/netem)")
+    out = Path(args.out) if args.out else None
+    tmp = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        cfg_dir = out
+    else:
+        tmp = tempfile.TemporaryDirectory(prefix="bilateral-demo-")
+        cfg_dir = Path(tmp.name)
+    scenario_file = cfg_dir / "scenario.toml"
+    write_scenario(sc, scenario_file)
+
+    children = {"slave": [sys.executable, "-m", "slave"], "netem": [sys.executable, "-m", "netem"],
+                "master": [sys.executable, "-m", "master"]}
+    want_dashboard = not args.no_dashboard and importlib.util.find_spec("common.dashboard.app") is not None \
+        if importlib.util.find_spec("common.dashboard") is not None else False
+    if want_dashboard:
+        children["dashboard"] = [sys.executable, "-m", "common.cli", "dashboard"]
+    env = dict(os.environ)
+    if sc.zenoh.password:
+        env["BILATERAL_ZENOH_PASSWORD"] = sc.zenoh.password
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    procs: dict[str, subprocess.Popen] = {}
+    stop = node.StopFlag().install()
+    try:
+        for name, cmd in children.items():
+            listen, connect = node.default_endpoints(name, args.base_port)
+            cmd = cmd + ["--listen", listen[0], "--session", sc.zenoh.session]
+            for ep in connect:
+                cmd += ["--connect", ep]
+            if name == "dashboard":  # a viewer: takes no scenario
+                cmd += ["--port", str(args.dashboard_port)]
+            else:
+                cmd += ["--scenario", str(scenario_file)]
+                if out is not None:
+                    cmd += ["--out", str(out)]
+                if args.record:
+                    Path(args.record).mkdir(parents=True, exist_ok=True)
+                    cmd += ["--record", str(Path(args.record) / f"{name}.mcap")]
+            procs[name] = subprocess.Popen(cmd, env=env, cwd=root, preexec_fn=_pdeathsig)
+            print(f"bilateral demo: {name:9s} pid {procs[name].pid:7d}  listens {listen[0]}", flush=True)
+        print(f"bilateral demo: scenario {sc.name} ({scenario_file}); m2s [{sc.network.m2s.to_netem()}], "
+              f"s2m [{sc.network.s2m.to_netem()}]; session {sc.zenoh.session!r}", flush=True)
+        if want_dashboard:
+            print(f"bilateral demo: dashboard at http://127.0.0.1:{args.dashboard_port}", flush=True)
+        else:
+            print("bilateral demo: no dashboard (" + ("--no-dashboard" if args.no_dashboard else
+                  "common.dashboard.app is not installed") + ")", flush=True)
+        print("bilateral demo: Ctrl-C stops everything", flush=True)
+        t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
+        while not stop.is_set():
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+            dead = [n for n, p in procs.items() if p.poll() is not None]
+            if dead:
+                for n in dead:
+                    print(f"bilateral demo: {n} exited with code {procs[n].returncode}; stopping the rest",
+                          file=sys.stderr, flush=True)
+                break
+            stop.event.wait(0.1)
+    finally:
+        stop_children(procs)
+        stop.restore()
+        codes = {n: p.returncode for n, p in procs.items()}
+        if out is not None:
+            summary = summarize(out, sc)
+            summary["exit_codes"] = codes
+            (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+            print(f"bilateral demo: wrote {out / 'summary.json'}", flush=True)
+            for side in ("master", "slave"):
+                s = summary.get(side)
+                if s:
+                    lp, lk = s["loop"], s["link"]
+                    print(f"bilateral demo: {side}: period error p50 {lp['period_error_p50_us']:.1f} us, p99 "
+                          f"{lp['period_error_p99_us']:.1f} us, {lp['missed_deadlines']} missed; received "
+                          f"{lk['received']}, lost {lk['lost']}, delay p50 {lk['delay_p50_ms']} ms, p99 "
+                          f"{lk['delay_p99_ms']} ms", flush=True)
+        if tmp is not None:
+            tmp.cleanup()
+    bad = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT, 130)}
+    return 1 if bad else 0

@@ -1,0 +1,339 @@
+"""`bilateral netem`: the Zenoh relay that puts an emulated network between the sides.
+
+``master/state`` -> Emulator(m2s) -> ``net/master/state`` and ``slave/state`` ->
+Emulator(s2m) -> ``net/slave/state``. Each direction has its own ``netem.core.Emulator``
+seeded from ``scenario.network.seed`` (the same seeds as the lockstep simulator).
+
+Threads: zenoh's callback threads only ``send`` arrivals into the emulators (under one
+lock, stamped with the monotonic clock read inside the lock so the emulators' time never
+goes backwards) and wake the release thread when the new packet is due sooner than what
+it waits for. The release thread sleeps until ``spin_us`` before the earliest due time,
+spins, polls both emulators and publishes what is due; the release error (actual publish
+time - due time) is kept for p50/p99/max. A stats thread publishes ``netem/stats`` at 10 Hz.
+
+Live reconfiguration on ``netem/config``: JSON ``{"m2s": "delay 100ms 10ms" | {"delay_ms":
+120, ...}, "s2m": ...}``; text replaces a direction's impairment, a table is merged onto the
+current one. An invalid message changes nothing, is counted (``config_errors``) and reported
+(``last_config_error``) in the stats; it never stops the relay.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import threading
+import time
+from array import array
+
+from common import node
+from common.dataclass_io import from_dict, merge, to_dict
+from common.errors import ConfigError, UserError
+from netem.core import Emulator, Impairment
+
+DIRECTIONS = ("m2s", "s2m")
+STATS_RATE_HZ = 10.0
+
+
+def apply_config(current: Impairment, value) -> Impairment:
+    """The impairment ``value`` (tc-netem text, or a table merged onto ``current``) asks for.
+    Raises ConfigError naming the field."""
+    if isinstance(value, str):
+        return Impairment.from_netem(value)
+    if isinstance(value, dict):
+        return from_dict(Impairment, merge({k: v for k, v in to_dict(current).items() if v is not None}, value))
+    raise ConfigError("netem", f"must be tc-netem text or a table of Impairment fields, got {type(value).__name__}")
+
+
+def parse_config_message(data: bytes, current: dict[str, Impairment]) -> dict[str, Impairment]:
+    """New impairments per direction from one ``netem/config`` message (all or nothing)."""
+    try:
+        msg = json.loads(bytes(data))
+    except (ValueError, TypeError, UnicodeDecodeError) as exc:
+        raise ConfigError("netem/config", f"not JSON: {exc}") from None
+    if not isinstance(msg, dict) or not msg:
+        raise ConfigError("netem/config", 'must be a JSON object like {"m2s": "delay 100ms"}')
+    unknown = set(msg) - set(DIRECTIONS)
+    if unknown:
+        raise ConfigError("netem/config", f"unknown keys {sorted(unknown)} (known: m2s, s2m)")
+    out = {}
+    for d, value in msg.items():
+        try:
+            out[d] = apply_config(current[d], value)
+        except ConfigError as exc:
+            raise ConfigError(f"{d}.{exc.field}", exc.reason) from None
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(d, str(exc)) from None
+    return out
+
+
+class ReleaseErrors:
+    """Release error samples (ns) in a ring; p50/p99 over the ring, max over the run."""
+
+    def __init__(self, window: int = 20000):
+        self._a = array("q", bytes(8 * window))
+        self._n = 0
+        self._w = window
+        self.max_ns = 0
+
+    def add(self, err_ns: int) -> None:
+        self._a[self._n % self._w] = err_ns
+        self._n += 1
+        if err_ns > self.max_ns:
+            self.max_ns = err_ns
+
+    def stats(self) -> dict:
+        import numpy as np
+        n = min(self._n, self._w)
+        if not n:
+            return {"p50": None, "p99": None, "max": None, "n": 0}
+        a = np.frombuffer(self._a, dtype=np.int64)[:n]
+        p50, p99 = np.percentile(a, [50, 99]) / 1e3
+        return {"p50": float(p50), "p99": float(p99), "max": self.max_ns / 1e3, "n": self._n}
+
+
+class Relay:
+    """The two emulated directions and their release thread; transport injected
+    (``publish(direction, bytes)``), so it runs without Zenoh in tests."""
+
+    def __init__(self, network, publish, spin_us: float = 200.0, clock_ns=time.monotonic_ns,
+                 on_release=None, realtime: bool = False):
+        seed_m2s, seed_s2m = node.derive_seeds(network.seed, 2)   # as the lockstep
+        self.emulators = {"m2s": Emulator(network.m2s, seed_m2s), "s2m": Emulator(network.s2m, seed_s2m)}
+        self.publish = publish
+        self.on_release = on_release
+        self.spin_ns = int(spin_us * 1e3)
+        self.clock_ns = clock_ns
+        self.cond = threading.Condition()
+        self._waiting_until: int | None = None
+        self.errors = ReleaseErrors()
+        self.config_errors = 0
+        self.last_config_error: str | None = None
+        self.received = {d: 0 for d in DIRECTIONS}
+        self.published = {d: 0 for d in DIRECTIONS}
+        self.publish_errors = 0
+        self._stop = False
+        self._thread: threading.Thread | None = None
+        self.realtime = realtime
+        self.realtime_message = "not requested"
+
+    # -- arrivals (zenoh threads) ----------------------------------------------------
+    def arrive(self, direction: str, payload: bytes) -> None:
+        with self.cond:
+            em = self.emulators[direction]
+            em.send(payload, self.clock_ns())
+            self.received[direction] += 1
+            due = em.next_due_ns()
+            w = self._waiting_until
+            if due is not None and (w is None or due < w):
+                self.cond.notify()
+
+    def configure(self, data: bytes) -> bool:
+        with self.cond:
+            current = {d: em.impairment for d, em in self.emulators.items()}
+        try:
+            new = parse_config_message(data, current)
+        except ConfigError as exc:
+            with self.cond:
+                self.config_errors += 1
+                self.last_config_error = str(exc)[:300]
+            return False
+        with self.cond:
+            for d, imp in new.items():
+                self.emulators[d].reconfigure(imp)
+            self.cond.notify()
+        return True
+
+    # -- release thread -----------------------------------------------------------------
+    def _next_due(self) -> int | None:
+        dues = [d for d in (em.next_due_ns() for em in self.emulators.values()) if d is not None]
+        return min(dues) if dues else None
+
+    def run_release(self) -> None:
+        if self.realtime:
+            from common.loop import set_realtime_priority
+            _, self.realtime_message = set_realtime_priority()
+        clock = self.clock_ns
+        while not self._stop:
+            with self.cond:
+                due = self._next_due()
+                now = clock()
+                if due is None or due - now > self.spin_ns:
+                    self._waiting_until = due
+                    timeout = 0.05 if due is None else min(0.05, (due - self.spin_ns - now) / 1e9)
+                    self.cond.wait(timeout)
+                    self._waiting_until = None
+                    continue
+            while clock() < due:   # spin the last stretch, outside the lock
+                pass
+            with self.cond:
+                now = clock()
+                out = [(d, em.poll_timed(now)) for d, em in self.emulators.items()]
+            for d, items in out:
+                for due_ns, payload in items:
+                    t = clock()
+                    try:
+                        self.publish(d, payload)
+                        self.published[d] += 1
+                    except Exception:
+                        self.publish_errors += 1
+                    self.errors.add(t - due_ns)
+                    if self.on_release is not None:
+                        self.on_release(d, payload)
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self.run_release, name="netem-release", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop = True
+        with self.cond:
+            self.cond.notify()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+    def stats(self) -> dict:
+        with self.cond:
+            out = {}
+            for d, em in self.emulators.items():
+                imp = em.impairment
+                out[d] = {**em.stats(), "netem": imp.to_netem(), "impairment": to_dict(imp),
+                          "received": self.received[d], "published": self.published[d]}
+            out["release_error_us"] = self.errors.stats()
+            out["config_errors"] = self.config_errors
+            out["last_config_error"] = self.last_config_error
+            out["publish_errors"] = self.publish_errors
+            return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    node.add_common_arguments(parser)
+    parser.add_argument("--m2s", default=None, metavar="TEXT", help='master->slave impairment, tc-netem '
+                        'text, e.g. "delay 100ms 10ms loss 1%%" (default: the scenario\'s network.m2s)')
+    parser.add_argument("--s2m", default=None, metavar="TEXT", help="slave->master impairment (as --m2s)")
+    parser.add_argument("--delay-ms", type=float, default=None,
+                        help="constant delay of both directions (replaces their delay_ms)")
+    parser.add_argument("--realtime-priority", action=argparse.BooleanOptionalAction, default=None,
+                        help="SCHED_FIFO for the release thread (default: realtime.realtime_priority)")
+    parser.add_argument("--spin-us", type=float, default=100.0,
+                        help="spin this long before each release instead of sleeping (default 100; each direction "
+                        "releases 1000 packets/s, so this is up to 20%% of a core)")
+
+
+def network_from_args(args: argparse.Namespace, network):
+    changes = {}
+    for d in DIRECTIONS:
+        text = getattr(args, d, None)
+        if text is not None:
+            try:
+                changes[d] = Impairment.from_netem(text)
+            except ConfigError as exc:
+                raise ConfigError(f"--{d} {exc.field}", exc.reason) from None
+    network = dataclasses.replace(network, **changes)
+    if args.delay_ms is not None:
+        if not args.delay_ms >= 0:
+            raise ConfigError("--delay-ms", f"must be >= 0, got {args.delay_ms}")
+        network = dataclasses.replace(network, **{d: dataclasses.replace(getattr(network, d),
+                                                                         delay_ms=float(args.delay_ms))
+                                                  for d in DIRECTIONS})
+    return network
+
+
+def run(args: argparse.Namespace) -> int:
+    from common.node import STATE_JSON_SCHEMA, StopFlag, log, packet_json  # noqa: F401
+    from common.packet import Codec, PacketError, key_from_env_or_config
+    from common.transport import Keys, declare_alive, open_session
+
+    sc = node.load_from_args(args)
+    network = network_from_args(args, sc.network)
+    if not args.spin_us >= 0:
+        raise UserError("--spin-us must be >= 0")
+    zcfg = node.zenoh_config_for("netem", args, sc.zenoh)
+    keys = Keys.for_config(zcfg)
+    out_keys = {"m2s": keys.net_master_state, "s2m": keys.net_slave_state}
+    recorder = None
+    if args.record:
+        from common.recording import Recorder
+        recorder = Recorder(args.record)
+    stop = StopFlag().install()
+    session = relay = None
+    rt_message = None
+    if sc.realtime.realtime_priority:
+        # before zenoh starts its threads, so they inherit SCHED_FIFO (see common.node)
+        import sys
+
+        from common.loop import set_realtime_priority
+        ok, rt_message = set_realtime_priority()
+        if ok:
+            sys.setswitchinterval(2e-4)  # arrivals and releases wait < 0.2 ms for the GIL
+    try:
+        session = open_session(zcfg)
+        token = declare_alive(session, keys, "netem")  # noqa: F841
+        pubs = {d: session.declare_publisher(k) for d, k in out_keys.items()}
+        pub_stats = session.declare_publisher(keys.netem_stats)
+        on_release = None
+        ch_stats = None
+        if recorder is not None:
+            codec = Codec(key_from_env_or_config(sc.realtime.key or None))
+            chans = {d: recorder.channel(k, "bilateral.StatePacket", STATE_JSON_SCHEMA) for d, k in out_keys.items()}
+            ch_stats = recorder.channel(keys.netem_stats, "bilateral.NetemStats", {"type": "object"})
+
+            def on_release(d, payload):
+                try:
+                    recorder.write(chans[d], codec.decode(payload), kind="packet")
+                except PacketError as exc:  # corrupted on purpose by the emulator
+                    recorder.write(chans[d], {"error": exc.reason})
+
+        relay = Relay(network, lambda d, b: pubs[d].put(b), spin_us=args.spin_us, on_release=on_release)
+        subs = [session.declare_subscriber(keys.master_state, lambda s: relay.arrive("m2s", s.payload.to_bytes())),
+                session.declare_subscriber(keys.slave_state, lambda s: relay.arrive("s2m", s.payload.to_bytes())),
+                session.declare_subscriber(keys.netem_config, lambda s: relay.configure(s.payload.to_bytes()))]
+        relay.start()
+        log("netem", f"zenoh {zcfg.describe()}")
+        log("netem", f"{keys.master_state} -> [{network.m2s.to_netem() or 'no impairment'}] -> "
+                     f"{keys.net_master_state}")
+        log("netem", f"{keys.slave_state} -> [{network.s2m.to_netem() or 'no impairment'}] -> "
+                     f"{keys.net_slave_state}")
+        if rt_message is not None:
+            log("netem", f"scheduling: {rt_message}")
+        log("netem", f"stats on {keys.netem_stats} at {STATS_RATE_HZ:g} Hz; live config on {keys.netem_config}")
+        duration = sc.realtime.duration_s
+        t_end = time.monotonic() + duration if duration else None
+        period = 1.0 / STATS_RATE_HZ
+        next_t = time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            if t_end is not None and now >= t_end:
+                break
+            if now >= next_t:
+                next_t += period
+                data = json.dumps(node._json_safe(relay.stats()), separators=(",", ":")).encode()
+                try:
+                    pub_stats.put(data)
+                except Exception:
+                    pass
+                if recorder is not None:
+                    recorder.write(ch_stats, data)
+            stop.event.wait(min(0.02, max(0.0, next_t - time.monotonic())))
+        st = relay.stats()
+        re = st["release_error_us"]
+        fmt = lambda v: "n/a" if v is None else f"{v:.1f}"  # noqa: E731
+        log("netem", f"stopped: m2s {st['m2s']['delivered']}/{st['m2s']['received']} delivered, s2m "
+                     f"{st['s2m']['delivered']}/{st['s2m']['received']}; release error p50 {fmt(re['p50'])} us, "
+                     f"p99 {fmt(re['p99'])} us, max {fmt(re['max'])} us; config errors {st['config_errors']}")
+        return 0
+    finally:
+        stop.restore()
+        if relay is not None:
+            relay.stop()
+            if args.out:
+                from pathlib import Path
+                out = Path(args.out)
+                out.mkdir(parents=True, exist_ok=True)
+                (out / "netem.json").write_text(json.dumps(node._json_safe(relay.stats()), indent=2) + "\n")
+        if session is not None:
+            try:
+                session.close()
+            except Exception:
+                pass
+        if recorder is not None:
+            recorder.close()

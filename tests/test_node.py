@@ -1,0 +1,171 @@
+"""Unit tests of the real-time side loop, the operator sources and the relay's config
+handling, with FakeClock and no Zenoh."""
+import json
+
+import numpy as np
+import pytest
+
+from common.config import load_scenario
+from common.loop import FakeClock
+from common.node import SideLoop, StateSender, combined_trace, hold_reference
+from common.packet import Codec, Side, decode
+from master.operator import OperatorSource
+from netem.core import Impairment
+from netem.relay import Relay, parse_config_message
+from common.errors import ConfigError
+
+
+def _loop(side="master", overrides=(), **kw):
+    sc = load_scenario("paper", list(overrides))
+    states, tels = [], []
+    node = SideLoop(sc, side, clock=FakeClock(), publish_state=states.append, publish_telemetry=tels.append, **kw)
+    return sc, node, states, tels
+
+
+def test_state_every_step_telemetry_decimated_to_rate():
+    sc, node, states, tels = _loop(overrides=["realtime.telemetry_rate_hz=50"])
+    for _ in range(200):
+        node.step()
+    assert len(states) == 200
+    assert node.telemetry_every == 20 and len(tels) == 10
+    msg = json.loads(tels[1])
+    assert msg["side"] == "master" and msg["j"] == 20 and msg["t_s"] == pytest.approx(0.02)
+    assert {"chi_hat", "s", "u", "theta_true", "loop", "link", "safe", "operator"} <= set(msg)
+    # FakeClock: exact 1 ms periods, no misses
+    assert node.loop.stats()["missed_deadlines"] == 0
+    pkts = [decode(b) for b in states]
+    assert [p.sample_index for p in pkts] == list(range(200))
+    assert [p.seq for p in pkts] == list(range(200))
+    assert np.diff([p.sample_time_ns for p in pkts]).tolist() == [1_000_000] * 199
+
+
+def test_packet_published_before_the_step_is_the_steps_estimate():
+    sc, node, states, _ = _loop()
+    recs = [node.step() for _ in range(50)]
+    for b, rec in zip(states, recs):
+        assert np.array_equal(np.array(decode(b).x), rec.x_hat)
+
+
+def test_slow_step_counts_missed_deadlines_and_physics_steps_h():
+    sc, node, states, _ = _loop()
+    node.step()
+    node.clock.inject_stall(5_500_000)
+    node.step()
+    node.step()
+    assert node.loop.stats()["missed_deadlines"] == 5
+    assert node.core.j == 3  # the physics advanced 3 h, not by the stall
+
+
+def test_hold_start_pose_then_follow_then_safe_when_stale():
+    sc, node, states, _ = _loop(side="slave", overrides=["link.mode=latest"])
+    peer = StateSender(Side.MASTER, Codec(None), 7)
+    node.step()
+    assert not node.safe
+    x = (3.0, 3.2, 1.0, 0.0, 0.0, 0.0)
+    t = node.clock.now_ns()
+    node.inbox.append((t, peer.encode(0, t, x, False)))
+    node.step()
+    # (SideCore may filter the reference it records, so check what the link handed over)
+    assert node.link.accepted == 1 and not node.safe
+    assert np.allclose(hold_reference(node.link, node.x0, node.clock.now_ns())[0], x)
+    node.clock.advance(600_000_000)  # > watchdog 500 ms
+    node.step()
+    assert node.safe and node.link.safe_state_entries == 1
+
+
+def test_control_reset_and_bad_control_counted():
+    sc, node, states, _ = _loop()
+    for _ in range(30):
+        node.step()
+    node.commands.append(("control", b"{not json"))
+    node.commands.append(("control", json.dumps({"command": "explode"}).encode()))
+    node.step()
+    assert node.invalid_control == 2 and node.core.j == 31
+    node.commands.append(("control", json.dumps({"command": "reset"}).encode()))
+    node.step()
+    assert node.resets == 1 and node.core.j == 1 and node.force_source.script_steps == 1
+
+
+def test_operator_script_pause_drag():
+    sc = load_scenario("paper")
+    op = OperatorSource(sc.operator, sc.h_s)
+
+    class Arm:
+        def state(self):
+            class S:
+                chi = np.array([1.0, 2.0, 0.5])
+                chi_dot = np.array([0.1, 0.0, 0.2])
+            return S()
+
+    arm = Arm()
+    f = [op.force(arm) for _ in range(3)]
+    assert np.allclose(f[2], sc.operator.force(2 * sc.h_s))
+    assert op.handle(b'{"mode": "pause"}')
+    assert np.all(op.force(arm) == 0) and op.script_steps == 3   # script clock frozen
+    assert op.handle(json.dumps({"mode": "drag", "target": [1.5, 2.0, 0.5], "stiffness_npm": 100,
+                                 "damping_nspm": 10}).encode())
+    assert np.allclose(op.force(arm), [100 * 0.5 - 10 * 0.1, 0.0, -0.01 * 10 * 0.2])
+    assert op.handle(b'{"mode": "script"}')
+    assert np.allclose(op.force(arm), sc.operator.force(3 * sc.h_s))
+    for bad in (b"", b"[]", b'{"mode": "fly"}', b'{"mode": "drag"}', b'{"mode": "drag", "target": [1, 2]}',
+                b'{"mode": "drag", "target": [1, 2, NaN]}', b'{"mode": "pause", "stiffness_npm": -1}',
+                b'{"mode": "pause", "extra": 1}', b"\xff\xfe"):
+        assert not op.handle(bad)
+    assert op.invalid == 9 and op.mode == "script"
+
+
+def test_relay_config_messages():
+    cur = {"m2s": Impairment(delay_ms=100.0), "s2m": Impairment(delay_ms=100.0)}
+    new = parse_config_message(b'{"m2s": "delay 50ms 5ms", "s2m": {"loss_pct": 10}}', cur)
+    assert new["m2s"].delay_ms == 50 and new["m2s"].jitter_ms == 5
+    assert new["s2m"].delay_ms == 100 and new["s2m"].loss_pct == 10
+    for bad in (b"nope", b"{}", b'{"x2y": "delay 1ms"}', b'{"m2s": "delay banana"}',
+                b'{"m2s": {"delay_ms": -5}}', b'{"m2s": 5}'):
+        with pytest.raises(ConfigError):
+            parse_config_message(bad, cur)
+
+
+def test_relay_releases_at_due_time_and_counts_bad_config():
+    sc = load_scenario("paper", ['network.m2s="delay 5ms"', 'network.s2m="delay 5ms"'])
+    out = []
+    relay = Relay(sc.network, lambda d, b: out.append(d))
+    relay.start()
+    try:
+        for _ in range(20):
+            relay.arrive("m2s", b"x" * 84)
+        assert not relay.configure(b'{"m2s": "delay -1ms"}')
+        assert relay.configure(b'{"s2m": {"delay_ms": 1}}')
+        import time
+        time.sleep(0.1)
+    finally:
+        relay.stop()
+    st = relay.stats()
+    assert out.count("m2s") == 20 and st["config_errors"] == 1 and st["last_config_error"]
+    assert st["s2m"]["impairment"]["delay_ms"] == 1
+    assert st["release_error_us"]["p50"] < 5000
+
+
+def test_combined_trace_aligns_by_sample_time():
+    h = 0.001
+    n = 100
+
+    def side(t0_ns):
+        tr = {k: np.zeros((n, w)) for k, w in (("chi", 3), ("chi_dot", 3), ("chi_hat", 3), ("chi_dot_hat", 3),
+                                               ("theta_hat", 3), ("theta_true", 3), ("s", 3), ("u", 3),
+                                               ("tau", 3), ("force_ext", 3), ("x_d", 6))}
+        tr["sample_ns"] = t0_ns + np.arange(n) * 1_000_000
+        tr["chi"][:, 0] = tr["sample_ns"] / 1e9
+        tr["safe"] = np.zeros(n, bool)
+        return tr
+
+    c = combined_trace(side(1_000_000_000), side(1_010_000_000), h)
+    assert c["t_s"][0] == pytest.approx(0.010) and len(c["t_s"]) == 90
+    assert np.allclose(c["chi_m"][:, 0], c["chi_s"][:, 0])
+
+
+def test_hold_reference_before_first_packet():
+    from common.link import Link, LinkConfig
+    link = Link(LinkConfig(), 0.001, Side.SLAVE)
+    x0 = np.arange(6.0)
+    xd, xdn, safe = hold_reference(link, x0, 0)
+    assert xd is x0 and xdn is x0 and safe is False
