@@ -1,0 +1,495 @@
+"""`bilateral dashboard`: a Viser web dashboard of both sides, the link and the relay.
+
+A viewer only: it subscribes to ``master/telemetry``, ``slave/telemetry`` and
+``netem/stats`` and posts settings on ``netem/config``, ``master/operator`` and
+``control``; it never runs inside a control loop.
+
+Threads (the shape viser's and zenoh's docs suggest):
+- Zenoh callbacks only store (payload, arrival time) in an ``Inbox``;
+- one render thread at ``--rate-hz`` (30) drains the inbox into the pure
+  ``DashboardModel`` and sends the frame's scene and GUI updates in one
+  ``server.atomic()`` batch;
+- GUI callbacks (viser's thread pool) only post messages or set flags the render
+  thread reads; callbacks from server-side assignments (``event.client is None``)
+  are ignored, so syncing a slider to the relay never echoes a config back.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from common.dashboard import model as dm
+from common.errors import UserError
+from common.transport import Keys, add_zenoh_arguments, declare_alive, open_session
+
+# Scene: the arm plane is x-y (gravity -y); +y is up in the viewer.
+BASE_OFFSET = {"master": (-3.5, 0.0, 0.0), "slave": (3.5, 0.0, 0.0)}
+COLORS = {"master": (31, 119, 180), "slave": (230, 110, 20)}
+CSS = {"master": "#1f77b4", "slave": "#e66e14", "master_alt": "#17becf", "slave_alt": "#d62728",
+       "sync": "#2ca02c", "track": "#9467bd", None: "#555555"}
+TRAIL_POINTS = 120          # fixed segment count: line-segment props keep their shape
+STATUS_EVERY_S = 0.2        # markdown (DOM) updates at 5 Hz; scene and plots every tick
+SLIDER_SYNC_HOLD_S = 2.0    # a slider the user touched is not overwritten from stats for this long
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from common.node import add_endpoint_defaults_argument
+
+    add_zenoh_arguments(parser)
+    add_endpoint_defaults_argument(parser)
+    g = parser.add_argument_group("dashboard")
+    g.add_argument("--port", type=int, default=8080, help="HTTP/websocket port (default 8080)")
+    g.add_argument("--host", default="127.0.0.1",
+                   help="address to serve on (default 127.0.0.1; 0.0.0.0 for other machines)")
+    g.add_argument("--rate-hz", type=float, default=30.0, help="render rate (default 30)")
+    g.add_argument("--plot-hz", type=float, default=15.0,
+                   help="plot refresh rate (default 15; the scene moves at --rate-hz)")
+    g.add_argument("--window-s", type=float, default=10.0, help="plot window (default 10 s)")
+    g.add_argument("--duration-s", type=float, default=None,
+                   help="exit after this long (default: until Ctrl-C)")
+
+
+class Dashboard:
+    """The Viser server, its scene and GUI, the Zenoh subscriptions and the render thread."""
+
+    def __init__(self, session, keys: Keys, *, host: str = "127.0.0.1", port: int = 8080,
+                 rate_hz: float = 30.0, plot_hz: float = 15.0, window_s: float = 10.0,
+                 verbose: bool = False):
+        import viser
+
+        if rate_hz <= 0 or window_s <= 0 or plot_hz <= 0:
+            raise UserError("--rate-hz, --plot-hz and --window-s must be positive")
+        self.session = session
+        # Plots redraw at plot_hz (a divisor of the tick): six uPlot charts redrawn at 30 Hz
+        # saturate a software-rendered browser tab; samples are still taken every tick.
+        self.plot_every = max(1, round(rate_hz / plot_hz))
+        self.keys = keys
+        self.period_s = 1.0 / rate_hz
+        self.model = dm.DashboardModel(window_s=window_s, sample_hz=rate_hz)
+        self.inbox = dm.Inbox()
+        self.ticks = 0
+        self.posted = {"netem_config": 0, "operator": 0, "control": 0}
+        self.post_errors = 0
+        self._tick_ms = dm.TimeRing(256, 1)
+        self._t0 = time.monotonic()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._last_status = -1.0
+        self._lock = threading.Lock()          # guards the flags below (GUI thread pool vs render)
+        self.paused = False
+        self._reset_pending = False
+        self._gizmo_to_master = False
+        self._gizmo_target: list[float] | None = None
+        self._touched: dict[tuple[str, str], float] = {}
+        self._pause_label: str | None = None
+
+        try:
+            self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
+        except OSError as exc:
+            raise UserError(f"cannot serve the dashboard on {host}:{port}: {exc}") from None
+        self.server.gui.configure_theme(control_width="large", show_share_button=False,
+                                        titlebar_content=None)
+        self._build_scene()
+        self._build_gui()
+        self._subs = []
+        for topic, key in (("master", keys.master_telemetry), ("slave", keys.slave_telemetry),
+                           ("netem", keys.netem_stats)):
+            self._subs.append(session.declare_subscriber(key, self._store(topic)))
+        self._alive = declare_alive(session, keys, "dashboard")
+
+    @property
+    def url(self) -> str:
+        host = self.server.get_host()
+        host = "127.0.0.1" if host in ("0.0.0.0", "") else host
+        return f"http://{host}:{self.server.get_port()}"
+
+    # ------------------------------------------------------------------ zenoh side
+
+    def _store(self, topic: str):
+        inbox = self.inbox
+
+        def on_sample(sample) -> None:  # zenoh thread: store only
+            inbox.put(topic, sample.payload.to_bytes(), time.monotonic())
+
+        return on_sample
+
+    def _post(self, what: str, key: str, payload: bytes) -> None:
+        try:
+            self.session.put(key, payload)
+            self.posted[what] += 1
+        except Exception:  # a closed session while shutting down: count, never raise into viser
+            self.post_errors += 1
+
+    def post_netem(self, direction: str, settings: dict[str, float]) -> None:
+        self._post("netem_config", self.keys.netem_config, dm.netem_config_message(direction, settings))
+
+    def post_operator(self, mode: str, target=None) -> None:
+        self._post("operator", self.keys.master_operator, dm.operator_message(
+            mode, target, self.gui_stiffness.value, self.gui_damping.value))
+
+    def post_reset(self) -> None:
+        key = getattr(self.keys, "control", f"bilateral/{self.keys.session}/control")
+        self._post("control", key, dm.reset_message())
+
+    # ------------------------------------------------------------------ scene
+
+    def _build_scene(self) -> None:
+        sc = self.server.scene
+        sc.set_up_direction("+y")
+        # look a little right of the middle: the GUI panel covers the right of the canvas
+        self.server.initial_camera.position = (2.6, -0.6, 12.5)
+        self.server.initial_camera.look_at = (2.6, -0.6, 0.0)
+        sc.add_grid("/grid", width=18.0, height=11.0, plane="xy", position=(0.0, -0.5, -0.3),
+                    cell_size=0.5, section_size=1.0, shadow_opacity=0.0)
+        self.arm_nodes: dict[str, dict[str, Any]] = {}
+        for side in dm.SIDES:
+            off = np.asarray(BASE_OFFSET[side])
+            color = COLORS[side]
+            light = tuple(int(c + (255 - c) * 0.55) for c in color)
+            n: dict[str, Any] = {}
+            sc.add_box(f"/{side}/base", dimensions=(0.5, 0.3, 0.3), color=(90, 90, 90), position=tuple(off))
+            sc.add_label(f"/{side}/label", side, position=tuple(off + (-0.3, 0.55, 0.0)))
+            n["links"] = sc.add_line_segments(
+                f"/{side}/links", points=self._link_points(dm.joint_positions((0.0, 0.0, 0.0)), off),
+                colors=color, thickness=0.14)
+            n["joints"] = [sc.add_icosphere(f"/{side}/joint{i}", radius=0.13 if i < 3 else 0.09,
+                                            color=color, cast_shadow=False, position=tuple(off))
+                          for i in range(4)]
+            n["ee"] = sc.add_frame(f"/{side}/ee", axes_length=0.7, axes_radius=0.04, position=tuple(off))
+            n["ref"] = sc.add_frame(f"/{side}/ref", axes_length=0.45, axes_radius=0.02,
+                                    origin_color=light, position=tuple(off), visible=False)
+            n["ref_ball"] = sc.add_icosphere(f"/{side}/ref_ball", radius=0.22, color=light, opacity=0.35,
+                                             cast_shadow=False, position=tuple(off), visible=False)
+            n["trail"] = sc.add_line_segments(
+                f"/{side}/trail", points=np.zeros((TRAIL_POINTS - 1, 2, 3), dtype=np.float32),
+                colors=light, thickness=0.04, visible=False)
+            n["seen"] = False
+            self.arm_nodes[side] = n
+        self.gizmo = sc.add_transform_controls(
+            "/operator_target", scale=1.2, active_axes=(True, True, False), depth_test=False,
+            position=tuple(BASE_OFFSET["master"]), visible=False)
+        self.gizmo.on_update(self._on_gizmo)
+
+    @staticmethod
+    def _link_points(pts2: np.ndarray, off: np.ndarray) -> np.ndarray:
+        p = np.column_stack([pts2, np.zeros(len(pts2))]) + off
+        return np.stack([p[:-1], p[1:]], axis=1).astype(np.float32)
+
+    @staticmethod
+    def _trail_points(xy: np.ndarray, off: np.ndarray) -> np.ndarray:
+        if len(xy) >= TRAIL_POINTS:
+            xy = xy[-TRAIL_POINTS:]
+        else:
+            xy = np.vstack([np.repeat(xy[:1], TRAIL_POINTS - len(xy), axis=0), xy])
+        p = np.column_stack([xy, np.zeros(len(xy))]) + off
+        return np.stack([p[:-1], p[1:]], axis=1).astype(np.float32)
+
+    # ------------------------------------------------------------------ GUI
+
+    def _build_gui(self) -> None:
+        import viser.uplot as up
+
+        gui = self.server.gui
+        gui.add_markdown("**bilateral** — master and slave over the emulated network")
+        self.gui_status = gui.add_markdown("waiting for telemetry…")
+        self.gui_pause = gui.add_button("Pause plots", icon=None)
+        self.gui_pause.on_click(self._on_pause)
+        self.gui_reset = gui.add_button("Reset run", color="red")
+        self.gui_reset.on_click(self._on_reset)
+        self.gui_paused = gui.add_markdown("plots: live")
+        tabs = gui.add_tab_group()
+
+        with tabs.add_tab("Plots"):
+            self.gui_axis = gui.add_dropdown("task axis", options=dm.AXES, initial_value="x",
+                                             hint="axis of the s, disturbance and force plots")
+            self.plots = {}
+            for spec in dm.PLOTS:
+                series = [up.Series(label="t (s)")]
+                for s in spec.series:
+                    cfg = up.Series(label=s.label, stroke=CSS.get(s.side, CSS[None]), width=1.5)
+                    if s.dash:
+                        cfg["dash"] = (6.0, 4.0)
+                    series.append(cfg)
+                empty = tuple(np.zeros(2) for _ in range(len(spec.series) + 1))
+                self.plots[spec.name] = gui.add_uplot(
+                    data=empty, series=tuple(series), title=spec.title.format(a="x"), height=190,
+                    scales={"x": up.Scale(time=False, auto=True), "y": up.Scale(auto=True)},
+                    legend=up.Legend(show=True, live=False), cursor=up.Cursor(show=False))
+
+        with tabs.add_tab("Link health"):
+            self.gui_link = gui.add_markdown("waiting for telemetry…")
+
+        with tabs.add_tab("Network"):
+            gui.add_markdown("Emulator settings per direction, applied live through `netem/config` "
+                             "(a field changed here is merged onto the relay's current impairment).")
+            self.gui_netem: dict[tuple[str, str], Any] = {}
+            for d in dm.DIRECTIONS:
+                title = "master → slave (m2s)" if d == "m2s" else "slave → master (s2m)"
+                with gui.add_folder(title):
+                    for f, (lo, hi, step) in dm.IMPAIRMENT_FIELDS.items():
+                        h = gui.add_slider(f"{d} {f.replace('_', ' ')}", min=lo, max=hi, step=step,
+                                           initial_value=lo)
+                        h.on_update(self._on_netem_slider(d, f))
+                        self.gui_netem[(d, f)] = h
+                    txt = gui.add_text(f"{d} netem text", initial_value="",
+                                       hint="tc-netem syntax, e.g. 'delay 100ms 10ms loss 1%'")
+                    btn = gui.add_button(f"apply {d} netem text")
+                    btn.on_click(self._on_netem_text(d, txt))
+            self.gui_relay = gui.add_markdown("relay: waiting for stats…")
+
+        with tabs.add_tab("Operator"):
+            gui.add_markdown("**script**: the master's scripted force profile; **pause**: no operator "
+                             "force; **drag**: a virtual spring pulls the master's end effector toward "
+                             "the gizmo (move it in the 3D view) or the target below.")
+            self.gui_mode = gui.add_dropdown("operator mode", options=dm.OPERATOR_MODES, initial_value="script")
+            self.gui_mode.on_update(self._on_mode)
+            self.gui_stiffness = gui.add_number("stiffness N/m", initial_value=200.0, min=0.0, max=5000.0, step=10.0)
+            self.gui_damping = gui.add_number("damping N s/m", initial_value=20.0, min=0.0, max=500.0, step=1.0)
+            self.gui_target = [gui.add_number(f"target {a}", initial_value=0.0, step=0.01) for a in dm.AXES]
+            send = gui.add_button("send target (drag)")
+            send.on_click(self._on_send_target)
+            self.gui_operator = gui.add_markdown("operator: nothing sent yet")
+
+    # ------------------------------------------------------------------ GUI callbacks (post only)
+
+    def _on_pause(self, event) -> None:
+        if event.client is None:
+            return
+        with self._lock:
+            self.paused = not self.paused
+            self._pause_label = "Resume plots" if self.paused else "Pause plots"
+
+    def _on_reset(self, event) -> None:
+        if event.client is None:
+            return
+        with self._lock:
+            self._reset_pending = True
+        self.post_reset()
+
+    def _on_netem_slider(self, direction: str, field: str):
+        def cb(event) -> None:
+            if event.client is None:  # our own sync from the relay's stats
+                return
+            with self._lock:
+                self._touched[(direction, field)] = time.monotonic()
+            self.post_netem(direction, {field: float(event.target.value)})
+        return cb
+
+    def _on_netem_text(self, direction: str, text_handle):
+        def cb(event) -> None:
+            if event.client is None:
+                return
+            text = text_handle.value.strip()
+            if text:
+                self._post("netem_config", self.keys.netem_config, json.dumps({direction: text}).encode())
+        return cb
+
+    def _on_mode(self, event) -> None:
+        if event.client is None:
+            return
+        mode = self.gui_mode.value
+        if mode == "drag":
+            with self._lock:
+                self._gizmo_to_master = True  # the render thread puts the gizmo on the tip first
+            m = self.model.arm("master")
+            target = [float(v) for v in m[1]] if m is not None else self._target_from_inputs()
+            self.post_operator("drag", target)
+        else:
+            self.post_operator(mode)
+
+    def _target_from_inputs(self) -> list[float]:
+        return [float(h.value) for h in self.gui_target]
+
+    def _on_send_target(self, event) -> None:
+        if event.client is None:
+            return
+        target = self._target_from_inputs()
+        with self._lock:
+            self._gizmo_target = target  # the render thread shows "drag" and moves the gizmo there
+        self.post_operator("drag", target)
+
+    def _on_gizmo(self, event) -> None:
+        if event.client is None:
+            return
+        target = dm.target_from_gizmo(self.gizmo.position, self.gizmo.wxyz, BASE_OFFSET["master"])
+        self.post_operator("drag", target)
+
+    # ------------------------------------------------------------------ render thread
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="dashboard-render", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self.tick()
+            except Exception as exc:  # keep serving; a viewer must not die of one bad frame
+                print(f"bilateral dashboard: render error: {exc!r}", flush=True)
+            next_t += self.period_s
+            delay = next_t - time.monotonic()
+            if delay < -self.period_s:  # fell behind: skip, do not burst
+                next_t = time.monotonic()
+                delay = 0.0
+            self._stop.wait(max(0.0, delay))
+
+    def tick_stats(self) -> dict:
+        _, v = self._tick_ms.arrays()
+        if not len(v):
+            return {"ticks": self.ticks}
+        v = v[:, 0]
+        return {"ticks": self.ticks, "p50_ms": float(np.percentile(v, 50)),
+                "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max())}
+
+    def tick(self, now: float | None = None) -> None:
+        """One frame: drain, sample, and send all updates in one atomic batch."""
+        t_start = time.perf_counter()
+        now = time.monotonic() if now is None else now
+        self.model.ingest_all(self.inbox.drain())
+        with self._lock:
+            reset, self._reset_pending = self._reset_pending, False
+            paused = self.paused
+            to_master, self._gizmo_to_master = self._gizmo_to_master, False
+            gizmo_target, self._gizmo_target = self._gizmo_target, None
+            pause_label, self._pause_label = self._pause_label, None
+        if gizmo_target is not None and self.gui_mode.value != "drag":
+            self.gui_mode.value = "drag"  # server-side: its callback sees client None and posts nothing
+        if reset:
+            self.model.clear()
+        self.model.sample(now)
+        with self.server.atomic():
+            if pause_label is not None:
+                self.gui_pause.label = pause_label
+            self._update_scene(now, to_master, gizmo_target)
+            if not paused and self.ticks % self.plot_every == 0:
+                self._update_plots(now)
+            if now - self._last_status >= STATUS_EVERY_S:
+                self._last_status = now
+                self._update_text(now, paused)
+        self.ticks += 1
+        self._tick_ms.append(now, [(time.perf_counter() - t_start) * 1e3])
+
+    def _update_scene(self, now: float, gizmo_to_master: bool, gizmo_target) -> None:
+        for side in dm.SIDES:
+            arm = self.model.arm(side)
+            if arm is None:
+                continue
+            pts, pose, x_d = arm
+            n = self.arm_nodes[side]
+            off = np.asarray(BASE_OFFSET[side])
+            n["links"].points = self._link_points(pts, off)
+            for i, j in enumerate(n["joints"]):
+                j.position = (float(pts[i, 0] + off[0]), float(pts[i, 1] + off[1]), float(off[2]))
+            n["ee"].position = (float(pose[0] + off[0]), float(pose[1] + off[1]), float(off[2]))
+            n["ee"].wxyz = dm.yaw_quaternion(float(pose[2]))
+            if x_d is not None:
+                p = (float(x_d[0] + off[0]), float(x_d[1] + off[1]), float(off[2]))
+                n["ref"].position = p
+                n["ref"].wxyz = dm.yaw_quaternion(float(x_d[2]))
+                n["ref_ball"].position = p
+                if not n["ref"].visible:
+                    n["ref"].visible = n["ref_ball"].visible = True
+            trail = self.model.trail(side, now)
+            if len(trail) >= 2:
+                n["trail"].points = self._trail_points(trail, off)
+                if not n["trail"].visible:
+                    n["trail"].visible = True
+        drag = self.gui_mode.value == "drag"
+        if drag and (gizmo_to_master or gizmo_target is not None):
+            m = self.model.arm("master")
+            target = gizmo_target if gizmo_target is not None else (m[1] if m is not None else None)
+            if target is not None:
+                pos, wxyz = dm.gizmo_from_target(target, BASE_OFFSET["master"])
+                self.gizmo.position = pos
+                self.gizmo.wxyz = wxyz
+        if self.gizmo.visible != drag:
+            self.gizmo.visible = drag
+
+    def _update_plots(self, now: float) -> None:
+        axis = self.gui_axis.value
+        for spec in dm.PLOTS:
+            data = self.model.plot(spec, now, axis)
+            if len(data[0]) < 2:
+                continue
+            h = self.plots[spec.name]
+            h.data = data
+            title = spec.title.format(a=axis)
+            if h.title != title:
+                h.title = title
+
+    def _update_text(self, now: float, paused: bool) -> None:
+        st = self.tick_stats()
+        self.gui_status.content = dm.status_markdown(self.model, now, st.get("p50_ms"))
+        self.gui_link.content = dm.link_health_markdown(self.model)
+        self.gui_paused.content = "plots: **paused**" if paused else "plots: live"
+        self.gui_operator.content = (f"operator: mode **{self.gui_mode.value}**, "
+                                     f"{self.posted['operator']} messages sent")
+        net = self.model.netem
+        if net is not None:
+            parts = []
+            for d in dm.DIRECTIONS:
+                parts.append(f"{d}: `{(net.get(d) or {}).get('netem') or '–'}`")
+                current = dm.impairment_of(net, d)
+                for f, v in current.items():
+                    h = self.gui_netem[(d, f)]
+                    held = now - self._touched.get((d, f), -1e9) < SLIDER_SYNC_HOLD_S
+                    lo, hi, _ = dm.IMPAIRMENT_FIELDS[f]
+                    v = min(max(v, lo), hi)
+                    if not held and abs(h.value - v) > 1e-9:
+                        h.value = v  # fires callbacks with client None: ignored
+            self.gui_relay.content = "relay now: " + " · ".join(parts)
+
+    # ------------------------------------------------------------------ shutdown
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+        self._subs = []
+        try:
+            self._alive.undeclare()
+        except Exception:
+            pass
+        self.server.stop()
+
+
+def run(args: argparse.Namespace) -> int:
+    # The processes' default loopback scheme (common.node): the dashboard listens on
+    # base+3 and dials master, slave and netem, so all four find each other with no flags.
+    from common.node import zenoh_config_for
+
+    cfg = zenoh_config_for("dashboard", args, None)
+    keys = Keys.for_config(cfg)
+    session = open_session(cfg)
+    try:
+        dash = Dashboard(session, keys, host=args.host, port=args.port, rate_hz=args.rate_hz,
+                         plot_hz=args.plot_hz, window_s=args.window_s)
+        dash.start()
+        print(f"bilateral dashboard: {dash.url}  (session {keys.session}; {cfg.describe()})", flush=True)
+        stop = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                signal.signal(sig, lambda *_: stop.set())
+            except ValueError:  # not the main thread (tests)
+                pass
+        stop.wait(args.duration_s)
+        st = dash.tick_stats()
+        dash.close()
+        if "p50_ms" in st:
+            print(f"bilateral dashboard: {st['ticks']} ticks, tick p50 {st['p50_ms']:.2f} ms, "
+                  f"p99 {st['p99_ms']:.2f} ms", flush=True)
+    finally:
+        session.close()
+    return 0

@@ -1,0 +1,624 @@
+"""The dashboard's pure parts: kinematics, ring buffers, derived series, messages.
+
+No Viser and no Zenoh here (only numpy, json, threading), so all of it is unit-tested
+without a browser or a network (tests/test_dashboard.py).
+
+Time base. Master and slave stamp telemetry with their own sample time ``t_s`` (each
+starts at 0 when its process starts) and their own monotonic clock; neither is shared
+with the other side or the dashboard in general (multi-host). The dashboard therefore
+puts both sides on ONE axis: the dashboard's monotonic clock at arrival. Telemetry
+crosses loopback or the LAN in well under a plot pixel (~1 ms vs 10 s / 400 px), so
+comparing the two sides at equal arrival time is what the sync error needs. Plots are
+sampled at the render rate (sample-and-hold of the newest message of each side).
+
+Metrics follow ALGORITHM.md 'Metrics' (the same definitions as ``common.metrics``):
+- sync error ``|chi_m(t) - chi_s(t)|`` over (x, y);
+- delayed tracking error ``|chi_s(t) - chi_m(t - T_m)|`` over (x, y), with T_m the
+  master->slave delay the slave's link measures (p50), else the relay's configured
+  delay, else 0;
+- position estimation error ``|chi - chi_hat|`` over (x, y), per side.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import math
+import threading
+from dataclasses import dataclass
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from common import telemetry
+
+SIDES = ("master", "slave")
+SHORT = {"master": "m", "slave": "s"}
+DIRECTIONS = ("m2s", "s2m")
+# Which side receives each direction's packets (its link counts them).
+RECEIVER = {"m2s": "slave", "s2m": "master"}
+AXES = ("x", "y", "phi")
+# The relay's impairment fields a dashboard may set, with slider ranges (min, max, step).
+IMPAIRMENT_FIELDS: dict[str, tuple[float, float, float]] = {
+    "delay_ms": (0.0, 1000.0, 1.0),
+    "jitter_ms": (0.0, 200.0, 0.5),
+    "loss_pct": (0.0, 50.0, 0.1),
+    "reorder_pct": (0.0, 50.0, 0.1),
+    "duplicate_pct": (0.0, 20.0, 0.1),
+    "corrupt_pct": (0.0, 20.0, 0.1),
+}
+OPERATOR_MODES = ("script", "pause", "drag")
+DEFAULT_LINK_LENGTHS_M = (2.05, 2.05, 0.5)
+
+
+# ---------------------------------------------------------------------------- kinematics
+
+
+def joint_positions(q: Sequence[float], link_lengths_m: Sequence[float] = DEFAULT_LINK_LENGTHS_M) -> np.ndarray:
+    """Planar nR arm, base at the origin: (n+1, 2) positions of base, joints 2..n, tip.
+
+    Joint i rotates about z; absolute link angles are cumulative sums of q.
+    """
+    q = np.asarray(q, dtype=float)
+    lengths = np.asarray(link_lengths_m, dtype=float)
+    if q.shape != lengths.shape:
+        raise ValueError(f"q has {q.size} joints but link_lengths_m has {lengths.size}")
+    a = np.cumsum(q)
+    steps = np.stack([lengths * np.cos(a), lengths * np.sin(a)], axis=1)
+    return np.vstack([np.zeros((1, 2)), np.cumsum(steps, axis=0)])
+
+
+def end_effector_pose(q: Sequence[float], link_lengths_m: Sequence[float] = DEFAULT_LINK_LENGTHS_M) -> np.ndarray:
+    """(x, y, phi) of the tip: the task coordinates chi of ``common.arm``."""
+    p = joint_positions(q, link_lengths_m)
+    return np.array([p[-1, 0], p[-1, 1], float(np.sum(q))])
+
+
+def yaw_quaternion(phi: float) -> np.ndarray:
+    """wxyz of a rotation by phi about z."""
+    return np.array([math.cos(phi / 2.0), 0.0, 0.0, math.sin(phi / 2.0)])
+
+
+def yaw_of_quaternion(wxyz: Sequence[float]) -> float:
+    """Rotation about z of a quaternion (its yaw; roll and pitch are ignored)."""
+    w, x, y, z = (float(v) for v in wxyz)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def target_from_gizmo(position: Sequence[float], wxyz: Sequence[float], base_offset: Sequence[float]) -> list[float]:
+    """Operator target [x, y, phi] in the master's frame from a gizmo pose in the scene."""
+    return [float(position[0]) - float(base_offset[0]), float(position[1]) - float(base_offset[1]),
+            yaw_of_quaternion(wxyz)]
+
+
+def gizmo_from_target(target: Sequence[float], base_offset: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """Scene (position, wxyz) of a gizmo at target [x, y, phi] of the master."""
+    pos = np.array([target[0] + base_offset[0], target[1] + base_offset[1], base_offset[2]], dtype=float)
+    return pos, yaw_quaternion(float(target[2]))
+
+
+# ---------------------------------------------------------------------------- buffers
+
+
+class TimeRing:
+    """Fixed-capacity ring of (t, row) samples; the oldest is overwritten when full.
+
+    Not thread-safe: only the render thread touches it.
+    """
+
+    def __init__(self, capacity: int, width: int):
+        if capacity < 1 or width < 1:
+            raise ValueError("capacity and width must be >= 1")
+        self._t = np.zeros(capacity)
+        self._v = np.zeros((capacity, width))
+        self._next = 0
+        self._n = 0
+
+    @property
+    def capacity(self) -> int:
+        return len(self._t)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def clear(self) -> None:
+        self._next = 0
+        self._n = 0
+
+    def append(self, t: float, row: Iterable[float]) -> None:
+        self._t[self._next] = t
+        self._v[self._next] = row
+        self._next = (self._next + 1) % self.capacity
+        self._n = min(self._n + 1, self.capacity)
+
+    def last_time(self) -> float | None:
+        return float(self._t[self._next - 1]) if self._n else None
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """All stored samples, oldest first (copies)."""
+        if self._n < self.capacity:
+            return self._t[:self._n].copy(), self._v[:self._n].copy()
+        order = np.r_[self._next:self.capacity, 0:self._next]
+        return self._t[order], self._v[order]
+
+    def window(self, span_s: float, t_now: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Samples with t_now - span_s <= t <= t_now, oldest first (t_now: the newest)."""
+        t, v = self.arrays()
+        if not len(t):
+            return t, v
+        end = t[-1] if t_now is None else t_now
+        keep = (t >= end - span_s) & (t <= end)
+        return t[keep], v[keep]
+
+    def value_at(self, t_query: float) -> np.ndarray | None:
+        """Row linearly interpolated at t_query (held at the ends); None when empty."""
+        t, v = self.arrays()
+        if not len(t):
+            return None
+        return np.array([np.interp(t_query, t, v[:, k]) for k in range(v.shape[1])])
+
+
+class Inbox:
+    """Thread-safe mailbox from Zenoh callbacks (which only store) to the render thread.
+
+    Bounded: if the render thread stalls, the oldest messages are dropped (and counted),
+    never memory.
+    """
+
+    def __init__(self, maxlen: int = 4096):
+        self._q: collections.deque = collections.deque(maxlen=maxlen)
+        self._lock = threading.Lock()
+        self.overflowed = 0
+
+    def put(self, topic: str, payload: bytes, t_arrival_s: float) -> None:
+        with self._lock:
+            if len(self._q) == self._q.maxlen:
+                self.overflowed += 1
+            self._q.append((topic, payload, t_arrival_s))
+
+    def drain(self) -> list[tuple[str, bytes, float]]:
+        with self._lock:
+            items = list(self._q)
+            self._q.clear()
+        return items
+
+
+# ---------------------------------------------------------------------------- derived rows
+
+
+def _columns() -> list[str]:
+    cols = []
+    for side in SIDES:
+        k = SHORT[side]
+        for name in ("chi", "x_d", "s", "band", "theta_hat", "theta_true", "u"):
+            cols += [f"{name}_{k}_{a}" for a in AXES]
+        cols += [f"pos_est_err_{k}", f"safe_{k}"]
+    cols += ["sync_err", "track_err", "track_delay_s"]
+    return cols
+
+
+COLUMNS: list[str] = _columns()
+COL: dict[str, int] = {c: i for i, c in enumerate(COLUMNS)}
+
+
+def _vec3(msg: Mapping[str, Any] | None, key: str) -> np.ndarray:
+    """A 3-vector field (first 3 entries), NaN where missing or null."""
+    out = np.full(3, np.nan)
+    if msg is None:
+        return out
+    v = msg.get(key)
+    if isinstance(v, (list, tuple)):
+        for i, x in enumerate(v[:3]):
+            if isinstance(x, (int, float)) and not isinstance(x, bool):
+                out[i] = float(x)
+    return out
+
+
+def position_error(a: np.ndarray, b: np.ndarray) -> float:
+    """|a - b| over (x, y): NaN if either is missing."""
+    return float(np.hypot(a[0] - b[0], a[1] - b[1]))
+
+
+def tracking_delay_s(slave: Mapping[str, Any] | None, netem: Mapping[str, Any] | None) -> float:
+    """T_m for the delayed tracking error: the slave link's measured m->s delay p50,
+    else the relay's configured m2s delay, else 0."""
+    if slave is not None:
+        d = (slave.get("link") or {}).get("delay_p50_ms")
+        if isinstance(d, (int, float)) and math.isfinite(d):
+            return max(0.0, float(d) / 1e3)
+    if netem is not None:
+        imp = ((netem.get("m2s") or {}).get("impairment") or {})
+        d = imp.get("delay_ms")
+        if isinstance(d, (int, float)) and math.isfinite(d):
+            return max(0.0, float(d) / 1e3)
+    return 0.0
+
+
+def derive_row(master: Mapping[str, Any] | None, slave: Mapping[str, Any] | None,
+               chi_m_delayed: np.ndarray | None, delay_s: float) -> np.ndarray:
+    """One plot row (COLUMNS) from the newest message of each side.
+
+    ``chi_m_delayed`` is the master's task position T_m ago (from its history).
+    Missing values are NaN.
+    """
+    row = np.full(len(COLUMNS), np.nan)
+    chis = {}
+    for side, msg in (("master", master), ("slave", slave)):
+        k = SHORT[side]
+        for name in ("chi", "x_d", "s", "band", "theta_hat", "theta_true", "u"):
+            i = COL[f"{name}_{k}_x"]
+            row[i:i + 3] = _vec3(msg, name)
+        chi = _vec3(msg, "chi")
+        chis[side] = chi
+        row[COL[f"pos_est_err_{k}"]] = position_error(chi, _vec3(msg, "chi_hat"))
+        if msg is not None:
+            row[COL[f"safe_{k}"]] = 1.0 if msg.get("safe") else 0.0
+    row[COL["sync_err"]] = position_error(chis["master"], chis["slave"])
+    if chi_m_delayed is not None:
+        row[COL["track_err"]] = position_error(chis["slave"], np.asarray(chi_m_delayed, dtype=float))
+    row[COL["track_delay_s"]] = delay_s
+    return row
+
+
+# ---------------------------------------------------------------------------- plots
+
+
+@dataclass(frozen=True)
+class SeriesSpec:
+    label: str
+    column: str          # may contain "{a}": the selected task axis
+    side: str | None     # "master" | "slave" | None: picks the colour
+    dash: bool = False   # ground truth / references / bands are dashed
+    sign: float = 1.0    # -1 draws the negative band
+
+
+@dataclass(frozen=True)
+class PlotSpec:
+    name: str
+    title: str
+    unit: str
+    series: tuple[SeriesSpec, ...]
+
+
+PLOTS: tuple[PlotSpec, ...] = (
+    PlotSpec("task", "task coordinates chi (x, y in m; phi in rad)", "", (
+        SeriesSpec("x_m", "chi_m_x", "master"), SeriesSpec("x_s", "chi_s_x", "slave"),
+        SeriesSpec("y_m", "chi_m_y", "master", dash=True), SeriesSpec("y_s", "chi_s_y", "slave", dash=True),
+        SeriesSpec("phi_m", "chi_m_phi", "master_alt"), SeriesSpec("phi_s", "chi_s_phi", "slave_alt"),
+    )),
+    PlotSpec("sliding", "sliding variable s ({a}) and switching band", "", (
+        SeriesSpec("s_m", "s_m_{a}", "master"), SeriesSpec("s_s", "s_s_{a}", "slave"),
+        SeriesSpec("+band_m", "band_m_{a}", "master", dash=True),
+        SeriesSpec("-band_m", "band_m_{a}", "master", dash=True, sign=-1.0),
+        SeriesSpec("+band_s", "band_s_{a}", "slave", dash=True),
+        SeriesSpec("-band_s", "band_s_{a}", "slave", dash=True, sign=-1.0),
+    )),
+    PlotSpec("disturbance", "lumped disturbance ({a}): estimate vs truth (m/s^2)", "m/s^2", (
+        SeriesSpec("theta_hat_m", "theta_hat_m_{a}", "master"),
+        SeriesSpec("theta_m", "theta_true_m_{a}", "master", dash=True),
+        SeriesSpec("theta_hat_s", "theta_hat_s_{a}", "slave"),
+        SeriesSpec("theta_s", "theta_true_s_{a}", "slave", dash=True),
+    )),
+    PlotSpec("estimation", "position estimation error |chi - chi_hat| (m)", "m", (
+        SeriesSpec("master", "pos_est_err_m", "master"), SeriesSpec("slave", "pos_est_err_s", "slave"),
+    )),
+    PlotSpec("force", "control force u ({a}; N or N m)", "N", (
+        SeriesSpec("u_m", "u_m_{a}", "master"), SeriesSpec("u_s", "u_s_{a}", "slave"),
+    )),
+    PlotSpec("errors", "sync error and delayed tracking error (m)", "m", (
+        SeriesSpec("sync", "sync_err", "sync"), SeriesSpec("track", "track_err", "track"),
+    )),
+)
+
+
+def _fill_gaps(y: np.ndarray) -> np.ndarray:
+    """NaN -> the previous finite value (the first finite one at the start; 0 if none).
+
+    uPlot takes null as a gap but NaN breaks its auto-ranging; float64 arrays cannot
+    carry null, so gaps are held instead.
+    """
+    y = np.asarray(y, dtype=float)
+    ok = np.isfinite(y)
+    if ok.all():
+        return y
+    if not ok.any():
+        return np.zeros_like(y)
+    idx = np.where(ok, np.arange(len(y)), 0)
+    np.maximum.accumulate(idx, out=idx)
+    out = y[idx]
+    first = int(np.argmax(ok))
+    out[:first] = y[first]
+    return out
+
+
+def plot_data(spec: PlotSpec, t: np.ndarray, rows: np.ndarray, t_now: float, axis: str = "x") -> tuple[np.ndarray, ...]:
+    """uPlot data (x, y1, y2, ...) of one plot: x = seconds relative to t_now (<= 0)."""
+    if axis not in AXES:
+        raise ValueError(f"axis must be one of {AXES}, got {axis!r}")
+    x = np.asarray(t, dtype=float) - t_now
+    out = [x]
+    for s in spec.series:
+        col = COL[s.column.format(a=axis)]
+        y = rows[:, col] * s.sign if len(rows) else np.zeros(0)
+        out.append(_fill_gaps(y))
+    return tuple(out)
+
+
+# ---------------------------------------------------------------------------- the model
+
+
+class _Rate:
+    """Messages per second over the last ``span_s`` (arrival times)."""
+
+    def __init__(self, span_s: float = 2.0):
+        self.span_s = span_s
+        self._t: collections.deque = collections.deque()
+
+    def add(self, t: float) -> None:
+        self._t.append(t)
+
+    def rate_hz(self, t_now: float) -> float:
+        while self._t and self._t[0] < t_now - self.span_s:
+            self._t.popleft()
+        return len(self._t) / self.span_s
+
+    def clear(self) -> None:
+        self._t.clear()
+
+
+class DashboardModel:
+    """Everything the dashboard shows, derived from received messages. Render thread only.
+
+    ``ingest`` takes raw payloads (bad ones are counted by topic and ignored);
+    ``sample(t_now)`` appends one plot row; the rest are read-outs.
+    """
+
+    TOPICS = ("master", "slave", "netem")
+
+    def __init__(self, window_s: float = 10.0, sample_hz: float = 30.0, trail_s: float = 3.0,
+                 telemetry_hz: float = 50.0):
+        self.window_s = window_s
+        self.trail_s = trail_s
+        self.latest: dict[str, dict | None] = {"master": None, "slave": None}
+        self.latest_t: dict[str, float | None] = {t: None for t in self.TOPICS}
+        self.netem: dict | None = None
+        self.received = {t: 0 for t in self.TOPICS}
+        self.garbage = {t: 0 for t in self.TOPICS}
+        self.samples = 0
+        self._rates = {t: _Rate() for t in self.TOPICS}
+        margin = 1.5  # headroom for bursts faster than nominal
+        self.history = TimeRing(int(window_s * sample_hz * margin) + 8, len(COLUMNS))
+        # master chi by arrival time, long enough to look back a large delay
+        self.master_chi = TimeRing(int(max(window_s, 5.0) * telemetry_hz * margin) + 8, 3)
+        self.trails = {s: TimeRing(int(trail_s * telemetry_hz * margin) + 8, 2) for s in SIDES}
+
+    # -- input
+
+    def ingest(self, topic: str, payload: bytes, t_arrival_s: float) -> bool:
+        """Store one message; False (and counted) when it is not a valid one."""
+        if topic not in self.TOPICS:
+            raise ValueError(f"unknown topic {topic!r}")
+        if topic == "netem":
+            msg = decode_netem_stats(payload)
+        else:
+            msg = telemetry.decode(payload)
+            if msg is not None and msg.get("side") != topic:
+                msg = None
+        if msg is None:
+            self.garbage[topic] += 1
+            return False
+        self.received[topic] += 1
+        self.latest_t[topic] = t_arrival_s
+        self._rates[topic].add(t_arrival_s)
+        if topic == "netem":
+            self.netem = msg
+            return True
+        self.latest[topic] = msg
+        chi = _vec3(msg, "chi")
+        if np.all(np.isfinite(chi)):
+            self.trails[topic].append(t_arrival_s, chi[:2])
+            if topic == "master":
+                self.master_chi.append(t_arrival_s, chi)
+        return True
+
+    def ingest_all(self, items: Iterable[tuple[str, bytes, float]]) -> int:
+        return sum(self.ingest(*item) for item in items)
+
+    def clear(self) -> None:
+        """Forget histories (after a reset); counters stay."""
+        self.history.clear()
+        self.master_chi.clear()
+        for r in self.trails.values():
+            r.clear()
+
+    # -- derived
+
+    def tracking_delay_s(self) -> float:
+        return tracking_delay_s(self.latest["slave"], self.netem)
+
+    def sample(self, t_now: float) -> np.ndarray | None:
+        """Append one plot row at t_now (None until some side has spoken)."""
+        m, s = self.latest["master"], self.latest["slave"]
+        if m is None and s is None:
+            return None
+        delay = self.tracking_delay_s()
+        chi_m_delayed = self.master_chi.value_at(t_now - delay) if len(self.master_chi) else None
+        row = derive_row(m, s, chi_m_delayed, delay)
+        self.history.append(t_now, row)
+        self.samples += 1
+        return row
+
+    def plot(self, spec: PlotSpec, t_now: float, axis: str = "x") -> tuple[np.ndarray, ...]:
+        t, rows = self.history.window(self.window_s, t_now)
+        return plot_data(spec, t, rows, t_now, axis)
+
+    def trail(self, side: str, t_now: float) -> np.ndarray:
+        """(N, 2) recent end-effector positions of a side, oldest first."""
+        _, v = self.trails[side].window(self.trail_s, t_now)
+        return v
+
+    def rate_hz(self, topic: str, t_now: float) -> float:
+        return self._rates[topic].rate_hz(t_now)
+
+    def age_s(self, topic: str, t_now: float) -> float | None:
+        t = self.latest_t[topic]
+        return None if t is None else t_now - t
+
+    def arm(self, side: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+        """(joint positions (4, 2), tip pose (x, y, phi), reference x_d (x, y, phi) or None)."""
+        msg = self.latest[side]
+        if msg is None:
+            return None
+        q = msg.get("q")
+        lengths = msg.get("link_lengths_m") or DEFAULT_LINK_LENGTHS_M
+        try:
+            q = np.asarray(q, dtype=float)
+            lengths = np.asarray(lengths, dtype=float)
+            pts = joint_positions(q, lengths)
+        except (TypeError, ValueError):
+            return None
+        if not np.all(np.isfinite(pts)):
+            return None
+        pose = np.array([pts[-1, 0], pts[-1, 1], float(np.sum(q))])
+        x_d = _vec3(msg, "x_d")
+        return pts, pose, (x_d if np.all(np.isfinite(x_d)) else None)
+
+
+# ---------------------------------------------------------------------------- netem stats
+
+
+def decode_netem_stats(payload: bytes) -> dict | None:
+    """The relay's stats dict, or None when the bytes are not one (never raises)."""
+    try:
+        msg = json.loads(bytes(payload))
+    except (ValueError, TypeError, UnicodeDecodeError):
+        return None
+    if not isinstance(msg, dict) or not any(isinstance(msg.get(d), dict) for d in DIRECTIONS):
+        return None
+    return msg
+
+
+def impairment_of(netem: Mapping[str, Any] | None, direction: str) -> dict[str, float]:
+    """The relay's current settings of the dashboard's fields for one direction."""
+    imp = (((netem or {}).get(direction) or {}).get("impairment") or {})
+    out = {}
+    for k in IMPAIRMENT_FIELDS:
+        v = imp.get(k)
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+            out[k] = float(v)
+    return out
+
+
+# ---------------------------------------------------------------------------- text
+
+
+def _fmt(v: Any, unit: str = "", digits: int = 1) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}{unit}"
+    return f"{v}{unit}"
+
+
+def _dropped(link: Mapping[str, Any]) -> str:
+    d = link.get("dropped") or {}
+    items = [f"{k} {v}" for k, v in sorted(d.items()) if v]
+    return ", ".join(items) if items else "0"
+
+
+def link_health_markdown(model: DashboardModel) -> str:
+    """Per-direction link health and per-side loop timing, as markdown tables."""
+    net = model.netem or {}
+    rows = {d: {} for d in DIRECTIONS}
+    for d in DIRECTIONS:
+        recv = model.latest[RECEIVER[d]] or {}
+        link = recv.get("link") or {}
+        em = net.get(d) or {}
+        r = rows[d]
+        r["netem"] = f"`{em['netem']}`" if em.get("netem") else "–"
+        r["delay p50 / p99 (link)"] = f"{_fmt(link.get('delay_p50_ms'))} / {_fmt(link.get('delay_p99_ms'), ' ms')}"
+        r["delay p50 / p99 (relay)"] = f"{_fmt(em.get('delay_ms_p50'))} / {_fmt(em.get('delay_ms_p99'), ' ms')}"
+        sent = em.get("sent")
+        r["loss (relay)"] = (f"{_fmt(100.0 * em.get('loss_rate', 0.0), ' %', 2)} "
+                             f"({em.get('dropped_loss', 0)} of {sent})") if sent else "–"
+        r["lost (link)"] = _fmt(link.get("lost"))
+        r["reordered"] = f"{_fmt(link.get('reordered'))} (relay {_fmt(em.get('reordered'))})"
+        r["duplicates"] = f"{_fmt(link.get('duplicates'))} (relay {_fmt(em.get('duplicated'))})"
+        r["bad packets"] = _dropped(link) if link else "–"
+        safe = recv.get("safe") if recv else None
+        r["receiver safe state"] = ("**SAFE**" if safe else "ok") + (
+            f" ({link.get('safe_state_entries', 0)} entries)" if link else "") if recv else "–"
+    lines = ["| link | m → s | s → m |", "|---|---|---|"]
+    for key in rows["m2s"]:
+        lines.append(f"| {key} | {rows['m2s'][key]} | {rows['s2m'][key]} |")
+    lines += ["", "| loop | master | slave |", "|---|---|---|"]
+    loops = {s: ((model.latest[s] or {}).get("loop") or {}) for s in SIDES}
+    for key, label, unit in (("period_error_p50_us", "period error p50", " us"),
+                             ("period_error_p99_us", "period error p99", " us"),
+                             ("missed_deadlines", "missed deadlines", ""), ("steps", "steps", "")):
+        lines.append(f"| {label} | {_fmt(loops['master'].get(key), unit)} | {_fmt(loops['slave'].get(key), unit)} |")
+    rel = net.get("release_error_us") or {}
+    if rel or net:
+        lines += ["", f"relay release error p50/p99/max: {_fmt(rel.get('p50'))} / {_fmt(rel.get('p99'))} / "
+                  f"{_fmt(rel.get('max'), ' us')}; config errors: {net.get('config_errors', 0)}"
+                  + (f" (last: {net['last_config_error']})" if net.get("last_config_error") else "")]
+    return "\n".join(lines)
+
+
+def status_markdown(model: DashboardModel, t_now: float, tick_ms: float | None = None) -> str:
+    """One line per source: messages, rate, age; bad payloads; dashboard tick cost."""
+    parts = []
+    for topic in DashboardModel.TOPICS:
+        age = model.age_s(topic, t_now)
+        if age is None:
+            state = "waiting"
+        elif age > 1.0:
+            state = f"stale {age:.1f} s"
+        else:
+            state = f"{model.rate_hz(topic, t_now):.0f} Hz"
+        bad = f", {model.garbage[topic]} bad" if model.garbage[topic] else ""
+        parts.append(f"**{topic}** {model.received[topic]} msgs ({state}{bad})")
+    m = model.latest["master"] or {}
+    s = model.latest["slave"] or {}
+    extra = []
+    if m or s:
+        extra.append(f"controllers {m.get('controller', '–')}/{s.get('controller', '–')}, "
+                     f"t_m {_fmt(m.get('t_s'), ' s')}, t_s {_fmt(s.get('t_s'), ' s')}")
+    if tick_ms is not None:
+        extra.append(f"tick {tick_ms:.2f} ms")
+    return " · ".join(parts) + ("  \n" + " · ".join(extra) if extra else "")
+
+
+# ---------------------------------------------------------------------------- outgoing
+
+
+def netem_config_message(direction: str, settings: Mapping[str, float]) -> bytes:
+    """Partial impairment for one direction (merged by the relay onto its current one)."""
+    if direction not in DIRECTIONS:
+        raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+    unknown = set(settings) - set(IMPAIRMENT_FIELDS)
+    if unknown:
+        raise ValueError(f"unknown impairment fields {sorted(unknown)}")
+    return json.dumps({direction: {k: float(v) for k, v in settings.items()}}).encode()
+
+
+def operator_message(mode: str, target: Sequence[float] | None = None, stiffness_npm: float | None = None,
+                     damping_nspm: float | None = None) -> bytes:
+    if mode not in OPERATOR_MODES:
+        raise ValueError(f"mode must be one of {OPERATOR_MODES}, got {mode!r}")
+    msg: dict[str, Any] = {"mode": mode}
+    if target is not None:
+        t = [float(v) for v in target]
+        if len(t) != 3 or not all(math.isfinite(v) for v in t):
+            raise ValueError(f"target must be 3 finite numbers [x, y, phi], got {target!r}")
+        msg["target"] = t
+    if stiffness_npm is not None:
+        msg["stiffness_npm"] = float(stiffness_npm)
+    if damping_nspm is not None:
+        msg["damping_nspm"] = float(damping_nspm)
+    return json.dumps(msg).encode()
+
+
+def reset_message() -> bytes:
+    return json.dumps({"command": "reset"}).encode()

@@ -1,0 +1,355 @@
+"""The dashboard's pure parts (kinematics, ring buffers, derived errors, messages) and the
+dashboard against fake telemetry publishers on loopback Zenoh peers."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import telemetry
+from common.dashboard import model as dm
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------------------- kinematics
+
+
+@pytest.mark.parametrize("q", [(0.0, 0.0, 0.0), (0.3, -0.7, 1.1), (math.pi / 2, math.pi / 2, -math.pi), (-2.0, 0.4, 0.25)])
+def test_forward_kinematics_matches_closed_form(q):
+    l1, l2, l3 = 2.05, 2.05, 0.5
+    q1, q2, q3 = q
+    pts = dm.joint_positions(q, (l1, l2, l3))
+    expect = np.array([
+        [0.0, 0.0],
+        [l1 * math.cos(q1), l1 * math.sin(q1)],
+        [l1 * math.cos(q1) + l2 * math.cos(q1 + q2), l1 * math.sin(q1) + l2 * math.sin(q1 + q2)],
+        [l1 * math.cos(q1) + l2 * math.cos(q1 + q2) + l3 * math.cos(q1 + q2 + q3),
+         l1 * math.sin(q1) + l2 * math.sin(q1 + q2) + l3 * math.sin(q1 + q2 + q3)],
+    ])
+    np.testing.assert_allclose(pts, expect, atol=1e-12)
+    np.testing.assert_allclose(dm.end_effector_pose(q, (l1, l2, l3)), [*expect[-1], q1 + q2 + q3], atol=1e-12)
+
+
+def test_forward_kinematics_zero_pose_is_stretched_along_x_and_rejects_bad_shapes():
+    np.testing.assert_allclose(dm.end_effector_pose((0, 0, 0)), [4.6, 0.0, 0.0])
+    with pytest.raises(ValueError):
+        dm.joint_positions((0.0, 0.0), (1.0, 1.0, 1.0))
+
+
+def test_fake_inverse_kinematics_round_trips_through_forward_kinematics():
+    from common.dashboard.fake import inverse_kinematics
+
+    for chi in ((2.5, -1.5, -0.6), (1.0, 2.0, 0.3), (-3.0, -1.0, 2.0)):
+        np.testing.assert_allclose(dm.end_effector_pose(inverse_kinematics(chi)), chi, atol=1e-9)
+
+
+def test_yaw_quaternion_round_trip_and_gizmo_target_in_master_frame():
+    for phi in (-3.0, -0.5, 0.0, 1.2, 3.1):
+        assert dm.yaw_of_quaternion(dm.yaw_quaternion(phi)) == pytest.approx(phi)
+    off = (-3.5, 0.0, 0.0)
+    pos, wxyz = dm.gizmo_from_target([1.0, -2.0, 0.4], off)
+    np.testing.assert_allclose(pos, [-2.5, -2.0, 0.0])
+    assert dm.target_from_gizmo(pos, wxyz, off) == pytest.approx([1.0, -2.0, 0.4])
+
+
+# ---------------------------------------------------------------------------- ring buffers
+
+
+def test_time_ring_keeps_order_across_wraparound_and_windows_by_time():
+    r = dm.TimeRing(5, 2)
+    assert len(r) == 0 and r.value_at(1.0) is None
+    for i in range(8):
+        r.append(float(i), [i, 10 * i])
+    t, v = r.arrays()
+    np.testing.assert_array_equal(t, [3, 4, 5, 6, 7])          # oldest overwritten
+    np.testing.assert_array_equal(v[:, 1], [30, 40, 50, 60, 70])
+    t, v = r.window(2.0)                                         # newest 2 s: 5, 6, 7
+    np.testing.assert_array_equal(t, [5, 6, 7])
+    t, _ = r.window(1.5, t_now=6.0)                              # up to t_now only
+    np.testing.assert_array_equal(t, [5, 6])
+    np.testing.assert_allclose(r.value_at(4.5), [4.5, 45.0])     # linear interpolation
+    np.testing.assert_allclose(r.value_at(100.0), [7, 70])       # held at the ends
+    assert r.last_time() == 7.0
+    r.clear()
+    assert len(r) == 0 and r.window(10.0)[0].size == 0
+
+
+def test_time_ring_before_full_and_arrays_are_copies():
+    r = dm.TimeRing(4, 1)
+    r.append(0.0, [1.0])
+    r.append(1.0, [2.0])
+    t, v = r.arrays()
+    v[:] = 99
+    np.testing.assert_array_equal(r.arrays()[1][:, 0], [1.0, 2.0])
+    with pytest.raises(ValueError):
+        dm.TimeRing(0, 1)
+
+
+def test_inbox_is_bounded_and_thread_safe():
+    box = dm.Inbox(maxlen=100)
+
+    def put(n):
+        for i in range(n):
+            box.put("master", b"x", float(i))
+
+    threads = [threading.Thread(target=put, args=(500,)) for _ in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    items = box.drain()
+    assert len(items) == 100 and box.overflowed == 1900
+    assert box.drain() == []
+
+
+# ---------------------------------------------------------------------------- derived series
+
+
+def _tel(side: str, chi, chi_hat=None, x_d=None, link=None, safe=False, **extra) -> dict:
+    msg = {"v": 1, "side": side, "j": 1, "t_s": 0.001, "wall_ns": 0, "q": [0.1, 0.2, 0.3],
+           "link_lengths_m": [2.05, 2.05, 0.5], "chi": list(chi), "chi_dot": [0, 0, 0],
+           "chi_hat": list(chi_hat if chi_hat is not None else chi), "chi_dot_hat": [0, 0, 0],
+           "x_d": list(x_d if x_d is not None else [*chi, 0, 0, 0]), "theta_hat": [0.1, 0.2, 0.3],
+           "theta_true": [0.1, 0.25, 0.3], "s": [0.01, -0.02, 0.0], "band": [0.05, 0.05, 0.02],
+           "u": [1.0, 2.0, 3.0], "tau": [0, 0, 0], "force_ext": [0, 0, 0], "safe": safe,
+           "controller": "dsmc", "observer": "aeso", "link": link or {}, "loop": {}}
+    msg.update(extra)
+    return msg
+
+
+def test_derive_row_sync_tracking_and_estimation_errors():
+    m = _tel("master", [1.0, 2.0, 0.1], chi_hat=[1.003, 2.004, 0.1])
+    s = _tel("slave", [1.3, 2.4, 0.0], safe=True)
+    row = dm.derive_row(m, s, chi_m_delayed=np.array([1.3, 2.0, 0.0]), delay_s=0.1)
+    assert row[dm.COL["sync_err"]] == pytest.approx(0.5)              # |(0.3, 0.4)|
+    assert row[dm.COL["track_err"]] == pytest.approx(0.4)             # |chi_s - chi_m(t - T)|
+    assert row[dm.COL["pos_est_err_m"]] == pytest.approx(0.005)       # |(0.003, 0.004)|
+    assert row[dm.COL["pos_est_err_s"]] == pytest.approx(0.0)
+    assert row[dm.COL["safe_s"]] == 1.0 and row[dm.COL["safe_m"]] == 0.0
+    assert row[dm.COL["chi_s_y"]] == 2.4 and row[dm.COL["band_m_phi"]] == 0.02
+    assert row[dm.COL["track_delay_s"]] == 0.1
+
+
+def test_derive_row_missing_side_and_nulls_give_nan():
+    m = _tel("master", [1.0, 2.0, 0.1])
+    m["theta_true"] = [None, 1.0, None]                                # non-finite -> null in JSON
+    row = dm.derive_row(m, None, None, 0.0)
+    assert math.isnan(row[dm.COL["sync_err"]]) and math.isnan(row[dm.COL["track_err"]])
+    assert math.isnan(row[dm.COL["chi_s_x"]]) and math.isnan(row[dm.COL["theta_true_m_x"]])
+    assert row[dm.COL["theta_true_m_y"]] == 1.0
+
+
+def test_tracking_delay_prefers_the_slave_links_measurement_then_the_relay():
+    netem = {"m2s": {"impairment": {"delay_ms": 120.0}}}
+    slave = _tel("slave", [0, 0, 0], link={"delay_p50_ms": 101.5})
+    assert dm.tracking_delay_s(slave, netem) == pytest.approx(0.1015)
+    assert dm.tracking_delay_s(_tel("slave", [0, 0, 0], link={"delay_p50_ms": None}), netem) == pytest.approx(0.12)
+    assert dm.tracking_delay_s(None, None) == 0.0
+
+
+def test_model_delayed_tracking_error_uses_master_history():
+    """The master moves at 1 m/s along x; the slave equals the master of 0.2 s ago:
+    the sync error is 0.2 m, the delayed tracking error (T_m = 0.2 s) is ~0."""
+    mdl = dm.DashboardModel(window_s=10.0, sample_hz=50.0)
+    delay = 0.2
+    for k in range(200):
+        t = k * 0.02
+        mdl.ingest("master", telemetry.encode(_tel("master", [t, 0.0, 0.0])), t)
+        slave = _tel("slave", [max(0.0, t - delay), 0.0, 0.0], link={"delay_p50_ms": delay * 1e3})
+        mdl.ingest("slave", telemetry.encode(slave), t)
+        mdl.sample(t)
+    _, rows = mdl.history.window(1.0)
+    assert rows[-1, dm.COL["sync_err"]] == pytest.approx(0.2)
+    assert rows[-1, dm.COL["track_err"]] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_model_counts_and_ignores_garbage():
+    mdl = dm.DashboardModel()
+    assert mdl.sample(0.0) is None                                     # nothing yet
+    assert not mdl.ingest("master", b"\x00\xffnot json", 0.0)
+    assert not mdl.ingest("master", telemetry.encode(_tel("slave", [0, 0, 0])), 0.0)  # wrong key
+    assert not mdl.ingest("netem", b"[1, 2]", 0.0)
+    assert not mdl.ingest("slave", json.dumps({"v": 99, "side": "slave"}).encode(), 0.0)
+    assert mdl.garbage == {"master": 2, "slave": 1, "netem": 1}
+    assert mdl.received == {"master": 0, "slave": 0, "netem": 0}
+    assert mdl.ingest("master", telemetry.encode(_tel("master", [1, 2, 0])), 0.5)
+    assert mdl.ingest("netem", json.dumps({"m2s": {"impairment": {"delay_ms": 5}}}).encode(), 0.5)
+    assert mdl.received == {"master": 1, "slave": 0, "netem": 1}
+    assert mdl.sample(0.6) is not None and len(mdl.history) == 1
+    with pytest.raises(ValueError):
+        mdl.ingest("bogus", b"", 0.0)
+
+
+def test_model_arm_trail_and_clear():
+    mdl = dm.DashboardModel(trail_s=1.0)
+    for k in range(100):
+        mdl.ingest("slave", telemetry.encode(_tel("slave", [k * 0.01, 0, 0])), k * 0.02)
+    pts, pose, x_d = mdl.arm("slave")
+    np.testing.assert_allclose(pts[-1], dm.joint_positions([0.1, 0.2, 0.3])[-1])
+    assert pose[2] == pytest.approx(0.6) and x_d is not None
+    trail = mdl.trail("slave", 1.98)
+    assert len(trail) == 51 and trail[-1][0] == pytest.approx(0.99)  # the last 1 s at 50 Hz
+    assert mdl.arm("master") is None
+    mdl.clear()
+    assert len(mdl.trail("slave", 1.98)) == 0
+
+
+def test_fill_gaps_and_plot_data():
+    np.testing.assert_array_equal(dm._fill_gaps(np.array([np.nan, 1.0, np.nan, 3.0, np.nan])), [1, 1, 1, 3, 3])
+    np.testing.assert_array_equal(dm._fill_gaps(np.array([np.nan, np.nan])), [0, 0])
+    spec = next(p for p in dm.PLOTS if p.name == "sliding")
+    t = np.array([1.0, 2.0, 3.0])
+    rows = np.zeros((3, len(dm.COLUMNS)))
+    rows[:, dm.COL["s_m_y"]] = [1, 2, 3]
+    rows[:, dm.COL["band_m_y"]] = 0.5
+    data = dm.plot_data(spec, t, rows, t_now=3.0, axis="y")
+    assert len(data) == len(spec.series) + 1
+    np.testing.assert_array_equal(data[0], [-2.0, -1.0, 0.0])         # seconds before now
+    np.testing.assert_array_equal(data[1], [1, 2, 3])                  # s_m (y)
+    np.testing.assert_array_equal(data[3], [0.5] * 3)                  # +band_m
+    np.testing.assert_array_equal(data[4], [-0.5] * 3)                 # -band_m
+    with pytest.raises(ValueError):
+        dm.plot_data(spec, t, rows, 3.0, axis="z")
+    for p in dm.PLOTS:                                                 # every column exists
+        for s in p.series:
+            for a in dm.AXES:
+                assert s.column.format(a=a) in dm.COL
+
+
+def test_link_health_and_status_text():
+    mdl = dm.DashboardModel()
+    link = {"delay_p50_ms": 100.25, "delay_p99_ms": 130.0, "lost": 7, "reordered": 2, "duplicates": 3,
+            "dropped": {"bad_crc": 4, "stale": 0}, "safe_state_entries": 1}
+    mdl.ingest("slave", telemetry.encode(_tel("slave", [0, 0, 0], link=link, safe=True,
+                                                loop={"period_error_p99_us": 55.5, "missed_deadlines": 9})), 1.0)
+    mdl.ingest("netem", json.dumps({"m2s": {"netem": "delay 100ms", "sent": 1000, "dropped_loss": 12,
+                                            "loss_rate": 0.012, "delay_ms_p50": 100.0},
+                                    "s2m": {}, "release_error_us": {"p50": 1, "p99": 2, "max": 3},
+                                    "config_errors": 1, "last_config_error": "bad field"}).encode(), 1.0)
+    text = dm.link_health_markdown(mdl)
+    for piece in ("`delay 100ms`", "100.2 / 130.0 ms", "1.20 %", "(12 of 1000)", "bad_crc 4", "**SAFE**",
+                  "55.5 us", "| missed deadlines | – | 9 |", "last: bad field"):
+        assert piece in text, piece
+    assert "stale 0" not in text                                       # zero counts are not listed
+    status = dm.status_markdown(mdl, 1.5, tick_ms=2.5)
+    assert "**slave** 1 msgs" in status and "**master** 0 msgs (waiting)" in status and "tick 2.50 ms" in status
+    assert "stale 2.0 s" in dm.status_markdown(mdl, 3.0)
+
+
+def test_impairment_of_reads_only_known_finite_fields():
+    net = {"m2s": {"impairment": {"delay_ms": 120, "jitter_ms": None, "loss_pct": float("nan"), "rate": 5}}}
+    assert dm.impairment_of(net, "m2s") == {"delay_ms": 120.0}
+    assert dm.impairment_of(None, "s2m") == {}
+
+
+# ---------------------------------------------------------------------------- outgoing messages
+
+
+def test_outgoing_messages():
+    assert json.loads(dm.netem_config_message("m2s", {"delay_ms": 120, "loss_pct": 1})) == \
+        {"m2s": {"delay_ms": 120.0, "loss_pct": 1.0}}
+    with pytest.raises(ValueError):
+        dm.netem_config_message("up", {"delay_ms": 1})
+    with pytest.raises(ValueError):
+        dm.netem_config_message("m2s", {"rate": 1})
+    assert json.loads(dm.operator_message("drag", [1, 2, 0.5], 200, 20)) == \
+        {"mode": "drag", "target": [1.0, 2.0, 0.5], "stiffness_npm": 200.0, "damping_nspm": 20.0}
+    assert json.loads(dm.operator_message("pause")) == {"mode": "pause"}
+    with pytest.raises(ValueError):
+        dm.operator_message("fly")
+    with pytest.raises(ValueError):
+        dm.operator_message("drag", [1.0, float("nan"), 0.0])
+    assert json.loads(dm.reset_message()) == {"command": "reset"}
+
+
+def test_model_module_imports_neither_viser_nor_zenoh():
+    code = ("import sys; import common.dashboard.model; "
+            "bad = [m for m in ('viser', 'zenoh') if m in sys.modules]; print(bad); sys.exit(bool(bad))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+# ---------------------------------------------------------------------------- against fake peers
+
+
+@pytest.fixture
+def peers():
+    """Two loopback Zenoh peers on free ports (dashboard side listens, publisher dials)."""
+    pytest.importorskip("zenoh")
+    pytest.importorskip("viser")
+    from common.transport import Keys, ZenohConfig, loopback_endpoint, open_session
+
+    session = f"dash{os.getpid()}"
+    ep = loopback_endpoint()
+    a = open_session(ZenohConfig(listen=(ep,), session=session))
+    b = open_session(ZenohConfig(connect=(ep,), session=session))
+    yield a, b, Keys(session)
+    b.close()
+    a.close()
+
+
+def _wait(cond, timeout_s=10.0):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return cond()
+
+
+def test_dashboard_consumes_fake_telemetry_and_posts_settings(peers):
+    from common.dashboard.app import Dashboard
+    from common.dashboard.fake import FakePeers
+    from common.transport import free_tcp_port
+
+    a, b, keys = peers
+    dash = Dashboard(a, keys, port=free_tcp_port())
+    fake = FakePeers(b, keys)
+    try:
+        dash.start()
+        fake.start()
+        b.put(keys.master_telemetry, b"garbage")
+        assert _wait(lambda: min(dash.model.received.values()) >= 5 and dash.model.garbage["master"] == 1)
+        assert _wait(lambda: "**master**" in dash.gui_status.content and "Hz" in dash.gui_status.content)
+        assert _wait(lambda: "delay 0ms" in dash.gui_link.content)
+        assert dash.ticks > 0 and len(dash.model.history) > 0
+        # settings go out on their keys and the fake peers apply them
+        dash.post_netem("m2s", {"delay_ms": 150.0})
+        assert _wait(lambda: fake.impairment["m2s"]["delay_ms"] == 150.0)
+        assert _wait(lambda: "delay 150ms" in dash.gui_link.content)      # back through netem/stats
+        assert _wait(lambda: dash.gui_netem[("m2s", "delay_ms")].value == 150.0)  # slider synced
+        dash.post_operator("drag", [2.0, -1.0, 0.0])
+        assert _wait(lambda: fake.mode == "drag" and fake.target == [2.0, -1.0, 0.0])
+        assert _wait(lambda: abs(dash.model.arm("master")[1][0] - 2.0) < 0.05)
+        dash.post_reset()
+        assert _wait(lambda: fake.control_msgs == 1)
+        st = dash.tick_stats()
+        assert st["p50_ms"] < 20.0, st
+    finally:
+        fake.close()
+        dash.close()
+
+
+def test_cli_dashboard_prints_url_and_runs(tmp_path):
+    pytest.importorskip("zenoh")
+    pytest.importorskip("viser")
+    from common.transport import free_tcp_port, loopback_endpoint
+
+    port = free_tcp_port()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-m", "common.cli", "dashboard", "--port", str(port),
+                        "--listen", loopback_endpoint(), "--connect", loopback_endpoint(),
+                        "--session", "clitest", "--duration-s", "2"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"bilateral dashboard: http://127.0.0.1:{port}" in r.stdout
+    assert "ticks, tick p50" in r.stdout
