@@ -1,0 +1,101 @@
+"""Closed loop in lockstep: the paper's two questions, the printed method failing,
+and the default's targets on short runs (long runs: tests marked slow, and the
+README's numbers from `bilateral sim --compare`)."""
+import numpy as np
+import pytest
+
+from common.config import load_scenario
+from common.sim import simulate
+
+# short version of the paper scenario: F_h for 6 s, then 6 s released
+SHORT = ["sim.duration_s=12", "operator.release_s=6"]
+
+
+def run(*overrides):
+    return simulate(load_scenario("paper", SHORT + list(overrides)))
+
+
+@pytest.fixture(scope="module")
+def default_run():
+    return run()
+
+
+@pytest.fixture(scope="module")
+def pd_run():
+    return run("controller.kind=pd")
+
+
+def test_slave_follows_master(default_run):
+    """Question (1): when the master moves, the slave follows (delayed by T)."""
+    m = default_run.metrics
+    assert m["status"] == "ok"
+    assert m["operator_displacement_max_m"] >= 0.10
+    t = default_run.trace
+    d = 300  # steps of T = 300 ms
+    xm, xs = t["chi_m"][:-d, :2], t["chi_s"][d:, :2]
+    moved = np.linalg.norm(xm - xm[0], axis=1)
+    err = np.linalg.norm(xs - xm, axis=1)
+    assert err.max() < 0.1 * moved.max()
+    assert np.corrcoef(xm[:, 0], xs[:, 0])[0, 1] > 0.99
+
+
+def test_error_vanishes_after_release(default_run):
+    """Question (2): after F_h stops, the master-slave error vanishes."""
+    m = default_run.metrics
+    assert m["sync_error_after_release_max_m"] <= 1e-3
+    sync = np.linalg.norm(default_run.trace["chi_m"][:, :2] - default_run.trace["chi_s"][:, :2], axis=1)
+    assert sync[-500:].max() < 0.05 * sync.max()
+
+
+def test_default_beats_pd(default_run, pd_run):
+    m, p = default_run.metrics, pd_run.metrics
+    assert p["status"] == "ok"
+    assert m["delayed_tracking_rms_m"] <= 0.5 * p["delayed_tracking_rms_m"]
+    assert m["chattering_index"] <= p["chattering_index"]
+    assert m["growth_ratio"] <= 1.5
+
+
+def test_estimation_claims(default_run):
+    m = default_run.metrics
+    assert m["position_estimation_error_max_m"] < 0.02
+
+
+def test_paper_noise_2mm_stays_sound():
+    m = run("sim.noise_std_m=0.002").metrics
+    p = run("sim.noise_std_m=0.002", "controller.kind=pd").metrics
+    assert m["status"] == "ok" and m["growth_ratio"] <= 1.5
+    assert m["operator_displacement_max_m"] >= 0.10
+    assert m["delayed_tracking_rms_m"] <= 0.5 * p["delayed_tracking_rms_m"]
+    assert m["chattering_index"] <= p["chattering_index"]
+    assert m["position_estimation_error_max_m"] < 0.02
+
+
+def test_printed_method_diverges():
+    """The observer as printed, (I+theta) P, diverges within a second (ALGORITHM.md: 20 ms)."""
+    m = simulate(load_scenario("printed", ["sim.duration_s=2"])).metrics
+    assert m["status"] == "diverged"
+    assert m["diverged_at_s"] < 1.0
+
+
+def test_printed_observer_alone_diverges():
+    m = run("observer.form=printed", "observer.allow_unstable=true", "sim.duration_s=2").metrics
+    assert m["status"] == "diverged"
+
+
+def test_lockstep_is_deterministic():
+    a = run("sim.duration_s=1", "network.m2s.jitter_ms=5", "network.m2s.loss_pct=5").trace
+    b = run("sim.duration_s=1", "network.m2s.jitter_ms=5", "network.m2s.loss_pct=5").trace
+    np.testing.assert_array_equal(a["chi_s"], b["chi_s"])
+    c = run("sim.duration_s=1", "network.m2s.jitter_ms=5", "network.m2s.loss_pct=5", "sim.seed=9").trace
+    assert not np.array_equal(a["chi_s"], c["chi_s"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("noise", [0.0002, 0.002])
+@pytest.mark.parametrize("delay_ms", [300, 500])
+def test_default_stable_for_120_s(noise, delay_ms):
+    m = simulate(load_scenario("paper", ["sim.duration_s=120", f"sim.noise_std_m={noise}",
+                                         f"network.m2s.delay_ms={delay_ms}",
+                                         f"network.s2m.delay_ms={delay_ms}"])).metrics
+    assert m["status"] == "ok"
+    assert m["growth_ratio"] <= 1.5
