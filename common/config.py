@@ -133,18 +133,22 @@ class PDConfig:
 
 
 def sound_master_dsmc() -> DSMCConfig:
-    """The default master DSMC: the paper's surface and reaching law with
-    noise-aware gains, damping injection and a low-passed reference (README,
-    'Making it sound', has the ablation behind each value)."""
+    """The default master DSMC: the paper's surface (54) and tanh reaching law with
+    the index term (82)-(83), with noise-aware gains (reaching bandwidth
+    p + lambda/(sigma h) = 25 /s instead of 500 /s), damping injection (the only
+    damping in the delayed loop), a 1 Hz low-passed reference (whose next value
+    gives X_d(j+1) causally) and low-passed Theta^ (5 Hz) and velocity (20 Hz)
+    inputs. README 'Making it sound' has the ablation behind each choice."""
     return DSMCConfig(p=18.75, reaching_gain=0.00625, damping=(40.0, 40.0, 2.0),
-                      reference_cutoff_hz=1.0, disturbance_cutoff_hz=10.0, velocity_cutoff_hz=20.0)
+                      reference_cutoff_hz=1.0, disturbance_cutoff_hz=5.0, velocity_cutoff_hz=20.0)
 
 
 def sound_slave_dsmc() -> DSMCConfig:
-    """The default slave DSMC: no damping and no reference filter, so it tracks
-    the master without added lag; the master's damping breaks the delayed loop."""
+    """The default slave DSMC: stiffer (40 /s), no damping and only a light 3 Hz
+    reference filter, so it tracks the master with little added lag; the master's
+    damping alone breaks the marginal delayed loop."""
     return DSMCConfig(p=30.0, reaching_gain=0.01, reference_cutoff_hz=3.0,
-                      disturbance_cutoff_hz=10.0, velocity_cutoff_hz=20.0)
+                      disturbance_cutoff_hz=5.0, velocity_cutoff_hz=20.0)
 
 
 @dataclass
