@@ -46,16 +46,17 @@ def build_skeleton(cfg: ArmConfig, name: str = "arm") -> dart.dynamics.Skeleton:
     return skel
 
 
-def planar3_kinematics(l, q, dq):
-    """chi (101), J = d chi / dq and J-dot for the planar 3R arm, in closed form
-    (scalar math: this runs several times per control step)."""
+def planar3_kinematics_scalar(l, q0, q1, q2, dq0, dq1, dq2):
+    """chi (101), J = d chi / dq and J-dot for the planar 3R arm, in closed form on
+    Python floats (numpy calls cost more than the arithmetic at this size). Returns
+    chi (3-tuple), chi_dot = J dq (3-tuple), J and J_dot row-major (9-tuples)."""
     l1, l2, l3 = l
-    a1 = q[0]
-    a2 = a1 + q[1]
-    a3 = a2 + q[2]
-    w1 = dq[0]
-    w2 = w1 + dq[1]
-    w3 = w2 + dq[2]
+    a1 = q0
+    a2 = a1 + q1
+    a3 = a2 + q2
+    w1 = dq0
+    w2 = w1 + dq1
+    w3 = w2 + dq2
     c1, s1, c2, s2, c3, s3 = cos(a1), sin(a1), cos(a2), sin(a2), cos(a3), sin(a3)
     x3, y3 = l3 * c3, l3 * s3
     x2, y2 = l2 * c2 + x3, l2 * s2 + y3
@@ -63,21 +64,32 @@ def planar3_kinematics(l, q, dq):
     u3, v3 = x3 * w3, y3 * w3
     u2, v2 = l2 * c2 * w2 + u3, l2 * s2 * w2 + v3
     u1, v1 = l1 * c1 * w1 + u2, l1 * s1 * w1 + v2
-    chi = np.array((x1, y1, a3))
-    J = np.array(((-y1, -y2, -y3), (x1, x2, x3), (1.0, 1.0, 1.0)))
-    J_dot = np.array(((-u1, -u2, -u3), (-v1, -v2, -v3), (0.0, 0.0, 0.0)))
-    return chi, J, J_dot
+    J = (-y1, -y2, -y3, x1, x2, x3, 1.0, 1.0, 1.0)
+    J_dot = (-u1, -u2, -u3, -v1, -v2, -v3, 0.0, 0.0, 0.0)
+    chi_dot = (-y1 * dq0 + -y2 * dq1 + -y3 * dq2, x1 * dq0 + x2 * dq1 + x3 * dq2, dq0 + dq1 + dq2)
+    return (x1, y1, a3), chi_dot, J, J_dot
+
+
+def planar3_kinematics(l, q, dq):
+    """chi (101), J = d chi / dq and J-dot for the planar 3R arm as numpy arrays."""
+    chi, _, J, J_dot = planar3_kinematics_scalar(l, *(float(x) for x in q), *(float(x) for x in dq))
+    return np.array(chi), np.array(J).reshape(3, 3), np.array(J_dot).reshape(3, 3)
+
+
+def inv3_scalar(m):
+    """Inverse of a row-major 3x3 (9 floats) by its adjugate, as 9 floats."""
+    a, b, c, d, e, f, g, h, i = m
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * C
+    r = 1.0 / det
+    return (A * r, (c * h - b * i) * r, (b * f - c * e) * r,
+            B * r, (a * i - c * g) * r, (c * d - a * f) * r,
+            C * r, (b * g - a * h) * r, (a * e - b * d) * r)
 
 
 def inv3(m: np.ndarray) -> np.ndarray:
     """Inverse of a 3x3 matrix by its adjugate (no LAPACK call overhead)."""
-    (a, b, c), (d, e, f), (g, h, i) = m.tolist()
-    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
-    det = a * A + b * B + c * C
-    r = 1.0 / det
-    return np.array(((A * r, (c * h - b * i) * r, (b * f - c * e) * r),
-                     (B * r, (a * i - c * g) * r, (c * d - a * f) * r),
-                     (C * r, (b * g - a * h) * r, (a * e - b * d) * r)))
+    return np.array(inv3_scalar(np.asarray(m, dtype=float).ravel().tolist())).reshape(3, 3)
 
 
 class Arm:
@@ -101,7 +113,10 @@ class Arm:
         self._dist_a = np.asarray(cfg.disturbance_amplitude_nm, dtype=float)
         self._dist_w = np.asarray(cfg.disturbance_freq_radps, dtype=float)
         self._dist_p = np.asarray(cfg.disturbance_phase_rad, dtype=float)
+        self._dist = tuple(zip(self._dist_a.tolist(), self._dist_w.tolist(), self._dist_p.tolist()))
+        self._dist_any = bool(self._dist_a.any())
         self._state: ArmState | None = None
+        self._kin: tuple | None = None
         self.reset()
 
     def reset(self, q0=None) -> None:
@@ -112,18 +127,31 @@ class Arm:
         self.ddq = np.zeros(3)
         self.t_s = 0.0
         self._state = None
+        self._kin = None
 
     def joint_disturbance(self, t_s: float) -> np.ndarray:
         """B_q(t): the bounded external joint disturbance of section 4."""
         return self._dist_a * np.sin(self._dist_w * t_s + self._dist_p)
 
+    def kinematics(self) -> tuple:
+        """(q, dq, chi, chi_dot, J, J_dot, q_array, dq_array) at the current step on
+        Python floats: q, dq as lists, chi, chi_dot as 3-tuples, J, J_dot row-major
+        9-tuples; then q and dq as DART returned them (cached per step)."""
+        k = self._kin
+        if k is None:
+            qa = self.skel.getPositions()
+            dqa = self.skel.getVelocities()
+            q = qa.tolist()
+            dq = dqa.tolist()
+            k = self._kin = (q, dq) + planar3_kinematics_scalar(self._l, *q, *dq) + (qa, dqa)
+        return k
+
     def state(self) -> ArmState:
-        """State at the current step (computed once per step, then cached)."""
+        """State at the current step as numpy arrays (computed once per step, then cached)."""
         if self._state is None:
-            q = self.skel.getPositions()
-            dq = self.skel.getVelocities()
-            chi, J, J_dot = planar3_kinematics(self._l, q, dq)
-            self._state = ArmState(q, dq, chi, J @ dq, J, J_dot)
+            _, _, chi, chi_dot, J, J_dot, q, dq = self.kinematics()
+            self._state = ArmState(q, dq, np.array(chi), np.array(chi_dot),
+                                   np.array(J).reshape(3, 3), np.array(J_dot).reshape(3, 3))
         return self._state
 
     def nominal_dynamics(self, q: np.ndarray, dq: np.ndarray):
@@ -133,14 +161,44 @@ class Arm:
         sk.setVelocities(dq)
         return sk.getMassMatrix(), sk.getCoriolisForces(), sk.getGravityForces()
 
+    def nominal_dynamics_scalar(self, q, dq, gravity: bool = True):
+        """Nominal M (row-major, 9 floats), C dq and g (3 floats each; g None unless
+        ``gravity``: DART computes it on demand) at (q, dq), numpy arrays."""
+        sk = self.nominal_skel
+        sk.setPositions(q)
+        sk.setVelocities(dq)
+        (m0, m1, m2), (m3, m4, m5), (m6, m7, m8) = sk.getMassMatrix().tolist()
+        Cdq = sk.getCoriolisForces().tolist()
+        return (m0, m1, m2, m3, m4, m5, m6, m7, m8), Cdq, (sk.getGravityForces().tolist() if gravity else None)
+
     def step(self, tau: np.ndarray, task_force: np.ndarray | None = None) -> None:
         """Apply joint torque tau plus J^T F for an external task force F (operator or
         environment) and the joint disturbance, held over one step."""
-        total = tau - self.joint_disturbance(self.t_s)
+        F = None
         if task_force is not None and task_force.any():
-            total = total + self.state().J.T @ task_force
-        self.skel.setForces(total)
+            F = task_force.tolist()
+        self.step_scalar(*np.asarray(tau, dtype=float).tolist(), F)
+
+    def step_scalar(self, tau0: float, tau1: float, tau2: float, F=None) -> list:
+        """``step`` on floats: joint torque (tau0, tau1, tau2), task force F (3 floats, or
+        None for none). Returns ddq as a list (also kept as the array ``self.ddq``)."""
+        t = self.t_s
+        if self._dist_any:
+            (a0, w0, p0), (a1, w1, p1), (a2, w2, p2) = self._dist
+            tau0 = tau0 - a0 * sin(w0 * t + p0)
+            tau1 = tau1 - a1 * sin(w1 * t + p1)
+            tau2 = tau2 - a2 * sin(w2 * t + p2)
+        if F is not None:  # + J^T F
+            J = self.kinematics()[4]
+            f0, f1, f2 = F
+            tau0 = tau0 + (J[0] * f0 + J[3] * f1 + J[6] * f2)
+            tau1 = tau1 + (J[1] * f0 + J[4] * f1 + J[7] * f2)
+            tau2 = tau2 + (J[2] * f0 + J[5] * f1 + J[8] * f2)
+        skel = self.skel
+        skel.setForces(np.array((tau0, tau1, tau2)))
         self.world.step()
-        self.ddq = self.skel.getAccelerations()
-        self.t_s += self.h_s
+        self.ddq = ddq = skel.getAccelerations()
+        self.t_s = t + self.h_s
         self._state = None
+        self._kin = None
+        return ddq.tolist()

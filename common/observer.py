@@ -105,42 +105,69 @@ class AESO:
                 f"'{cfg.form}' gives observer error dynamics with spectral radius "
                 f"{self.spectral_radius:.3f} >= 1 (unstable); set observer.allow_unstable=true to run it anyway")
         A, B, _ = extended_matrices(h_s)
-        self._a01, self._a02, self._b0, self._b1 = A[0, 1], A[0, 2], B[0], B[1]
-        self.z = np.zeros((3, 3))
+        self._a01, self._a02, self._b0, self._b1 = (float(A[0, 1]), float(A[0, 2]), float(B[0]), float(B[1]))
+        # the schedule as tuples of floats for the scalar step
+        self._gains = [tuple(g) for g in self.gains.tolist()]
+        self._n_gains = len(self._gains)
+        self._L_inf = tuple(self.L_inf.tolist())
+        # Z^ on Python floats, row-major: chi^ (3), chi_dot^ (3), Theta^ (3)
+        self._z = [0.0] * 9
         self.j = 0
         self._started = False
 
     def reset(self) -> None:
-        self.z[:] = 0.0
+        self._z = [0.0] * 9
         self.j = 0
         self._started = False
 
     @property
+    def z(self) -> np.ndarray:
+        """Z^ as a 3 x 3 array (rows: position, velocity, disturbance; a copy)."""
+        return np.array(self._z).reshape(3, 3)
+
+    @property
     def chi_hat(self) -> np.ndarray:
-        return self.z[0]
+        return np.array(self._z[0:3])
 
     @property
     def chi_dot_hat(self) -> np.ndarray:
-        return self.z[1]
+        return np.array(self._z[3:6])
 
     @property
     def theta_hat(self) -> np.ndarray:
-        return self.z[2]
+        return np.array(self._z[6:9])
 
-    def initialise(self, y: np.ndarray) -> None:
+    def estimate(self) -> tuple:
+        """(chi^, chi_dot^) as 6 floats and Theta^ as 3 floats."""
+        z = self._z
+        return tuple(z[0:6]), tuple(z[6:9])
+
+    def initialise(self, y) -> None:
         """(14): Z^_1(0) = Y(0), the rest 0."""
-        self.z[:] = 0.0
-        self.z[0] = y
+        y0, y1, y2 = (float(x) for x in y)
+        self._z = [y0, y1, y2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
         self._started = True
 
-    def step(self, y: np.ndarray, v: np.ndarray) -> None:
+    def step(self, y, v) -> None:
+        self.step_scalar(*(float(x) for x in y), *(float(x) for x in v))
+
+    def step_scalar(self, y0: float, y1: float, y2: float, v0: float, v1: float, v2: float) -> None:
+        """(13) on floats, per axis k: Z1 += a01 Z2 + a02 Z3 + b0 v + L0 (y - Z1), ... (the
+        same operations, in the same order, as the 3 x 3 array form)."""
         if not self._started:
-            self.initialise(y)
-        L = self.gains[self.j] if self.j < len(self.gains) else self.L_inf
-        z0, z1, z2 = self.z
-        innov = y - z0
-        new0 = z0 + self._a01 * z1 + self._a02 * z2 + self._b0 * v + L[0] * innov
-        new1 = z1 + self._a01 * z2 + self._b1 * v + L[1] * innov
-        new2 = z2 + L[2] * innov
-        self.z[0], self.z[1], self.z[2] = new0, new1, new2
-        self.j += 1
+            self.initialise((y0, y1, y2))
+        j = self.j
+        l0, l1, l2 = self._gains[j] if j < self._n_gains else self._L_inf
+        a01, a02, b0, b1 = self._a01, self._a02, self._b0, self._b1
+        p0, p1, p2, d0, d1, d2, t0, t1, t2 = self._z
+        i0, i1, i2 = y0 - p0, y1 - p1, y2 - p2
+        self._z = [p0 + a01 * d0 + a02 * t0 + b0 * v0 + l0 * i0,
+                   p1 + a01 * d1 + a02 * t1 + b0 * v1 + l0 * i1,
+                   p2 + a01 * d2 + a02 * t2 + b0 * v2 + l0 * i2,
+                   d0 + a01 * t0 + b1 * v0 + l1 * i0,
+                   d1 + a01 * t1 + b1 * v1 + l1 * i1,
+                   d2 + a01 * t2 + b1 * v2 + l1 * i2,
+                   t0 + l2 * i0,
+                   t1 + l2 * i1,
+                   t2 + l2 * i2]
+        self.j = j + 1

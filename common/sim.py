@@ -18,13 +18,22 @@ from common.link import Link
 from common.metrics import compute
 from common.node import StateSender, derive_seeds as _seeds, hold_reference
 from common.packet import Codec, Side, key_from_env_or_config
-from common.side import SideCore
+from common.side import ROW_LAYOUT, ROW_WIDTH, SideCore
 from common.sliding_mode import switching_band
 from netem.core import Emulator
 from netem.timeline import ScheduledEmulator
 
 TRACE_VECTORS = ("chi", "chi_dot", "chi_hat", "chi_dot_hat", "theta_hat", "theta_true", "s", "u", "tau",
                  "force_ext", "x_d")
+
+
+def _bounded(u, bound: float) -> bool:
+    """All |u_k| <= bound (False for NaN)."""
+    return abs(u[0]) <= bound and abs(u[1]) <= bound and abs(u[2]) <= bound
+
+
+def _finite(x) -> bool:
+    return x[0] * 0.0 + x[1] * 0.0 + x[2] * 0.0 == 0.0
 
 
 @dataclass
@@ -56,31 +65,34 @@ class Lockstep:
                          Side.SLAVE: StateSender(Side.SLAVE, self.codec, nonce_s)}
         self.initial = {side: core.own_state_estimate() for side, core in
                         ((Side.MASTER, self.master), (Side.SLAVE, self.slave))}
+        self._initial_m, self._initial_s = self.initial[Side.MASTER], self.initial[Side.SLAVE]
+        self._environment = sc.environment.force
         self.j = 0
 
     def _reference(self, link: Link, own: Side, now_ns: int):
         return hold_reference(link, self.initial[own], now_ns)  # start pose until the first packet
 
-    def _send(self, side: Side, em: Emulator, x_hat: np.ndarray, safe: bool, now_ns: int) -> None:
+    def _send(self, side: Side, em: Emulator, x_hat, safe: bool, now_ns: int) -> None:
         em.send(self._senders[side].encode(self.j, now_ns, x_hat, safe), now_ns)
 
     def step(self):
         sc = self.scenario
         now = self.j * self.h_ns
+        link_s, link_m = self.link_s, self.link_m
         for data in self.m2s.poll(now):
-            self.link_s.receive(data, now)
+            link_s.receive(data, now)
         for data in self.s2m.poll(now):
-            self.link_m.receive(data, now)
+            link_m.receive(data, now)
         t_s = self.j * sc.h_s
-        xd_m, xdn_m, safe_m = self._reference(self.link_m, Side.MASTER, now)
-        xd_s, xdn_s, safe_s = self._reference(self.link_s, Side.SLAVE, now)
+        xd_m, xdn_m, safe_m = hold_reference(link_m, self._initial_m, now)
+        xd_s, xdn_s, safe_s = hold_reference(link_s, self._initial_s, now)
         f_h = sc.operator.force(t_s)
         rec_m = self.master.step(xd_m, xdn_m, f_h, safe_m)
-        st_s = self.slave.arm.state()
-        f_e = sc.environment.force(st_s.chi, st_s.chi_dot)
+        kin = self.slave.arm.kinematics()
+        f_e = self._environment(kin[2], kin[3])
         rec_s = self.slave.step(xd_s, xdn_s, f_e, safe_s)
-        self._send(Side.MASTER, self.m2s, rec_m.x_hat, safe_m, now)
-        self._send(Side.SLAVE, self.s2m, rec_s.x_hat, safe_s, now)
+        self._send(Side.MASTER, self.m2s, rec_m.x_hat_tuple, safe_m, now)
+        self._send(Side.SLAVE, self.s2m, rec_s.x_hat_tuple, safe_s, now)
         self.j += 1
         return rec_m, rec_s, safe_m, safe_s
 
@@ -93,31 +105,28 @@ class Lockstep:
                 trace[f"{k}_{side}"] = np.full((n, 6 if k == "x_d" else 3), np.nan)
             trace[f"safe_{side}"] = np.zeros(n, dtype=bool)
         bound = sc.sim.divergence_force_n
+        # rows of StepRecord.row() (+ safe), turned into the trace arrays once at the end
+        rows_m: list = []
+        rows_s: list = []
+        add_m, add_s = rows_m.append, rows_s.append
+        step = self.step
         t0 = time.perf_counter()
-        stopped = n
         for j in range(n):
-            rec_m, rec_s, safe_m, safe_s = self.step()
-            for side, rec, safe in (("m", rec_m, safe_m), ("s", rec_s, safe_s)):
-                trace[f"chi_{side}"][j] = rec.chi
-                trace[f"chi_dot_{side}"][j] = rec.chi_dot
-                trace[f"chi_hat_{side}"][j] = rec.x_hat[:3]
-                trace[f"chi_dot_hat_{side}"][j] = rec.x_hat[3:]
-                trace[f"theta_hat_{side}"][j] = rec.theta_hat
-                trace[f"theta_true_{side}"][j] = rec.theta_true
-                trace[f"s_{side}"][j] = rec.s
-                trace[f"u_{side}"][j] = rec.u
-                trace[f"tau_{side}"][j] = rec.tau
-                trace[f"force_ext_{side}"][j] = rec.force_ext
-                trace[f"x_d_{side}"][j] = rec.x_d
-                trace[f"safe_{side}"][j] = safe
-            if not (np.all(np.isfinite(rec_m.u)) and np.all(np.isfinite(rec_s.u))
-                    and np.abs(rec_m.u).max() <= bound and np.abs(rec_s.u).max() <= bound
-                    and np.all(np.isfinite(rec_m.chi)) and np.all(np.isfinite(rec_s.chi))):
-                stopped = j + 1
+            rec_m, rec_s, safe_m, safe_s = step()
+            add_m(rec_m.row() + (safe_m,))
+            add_s(rec_s.row() + (safe_s,))
+            if not (_bounded(rec_m.u_tuple, bound) and _bounded(rec_s.u_tuple, bound)
+                    and _finite(rec_m.chi_tuple) and _finite(rec_s.chi_tuple)):
                 break
             if progress is not None and j % 1000 == 0:
                 progress(j, n)
         wall = time.perf_counter() - t0
+        stopped = len(rows_m)
+        for side, rows in (("m", rows_m), ("s", rows_s)):
+            a = np.array(rows, dtype=float).reshape(-1, ROW_WIDTH + 1)
+            for name, c, w in ROW_LAYOUT:
+                trace[f"{name}_{side}"][:stopped] = a[:, c:c + w]
+            trace[f"safe_{side}"][:stopped] = a[:, ROW_WIDTH] != 0.0
         if stopped < n:
             trace = {k: v[:stopped] for k, v in trace.items()}
         release = sc.operator.release_s if sc.operator.profile != "none" else 0.0

@@ -1,0 +1,93 @@
+"""`bilateral bench`: the quick run writes complete results (no timing asserts: the
+machine is shared and noisy), and the statistics helpers are right."""
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import bench
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_quantile_matches_numpy():
+    rng = np.random.default_rng(0)
+    v = rng.integers(0, 10**6, 1001).tolist()
+    for q in (0.0, 0.01, 0.5, 0.99, 1.0):
+        assert bench.quantile(v, q) == pytest.approx(float(np.quantile(v, q)))
+    assert bench.quantile([5], 0.99) == 5
+    assert math.isnan(bench.quantile([], 0.5))
+    with pytest.raises(ValueError):
+        bench.quantile([1, 2], 1.5)
+
+
+def test_latency_stats_in_us_with_warmup_dropped():
+    ns = [10_000_000] * 5 + [1000, 2000, 3000, 4000, 5000]  # warm-up outliers first
+    s = bench.latency_stats(ns, discard=5)
+    assert s["n"] == 5
+    assert s["p50_us"] == pytest.approx(3.0)
+    assert s["max_us"] == pytest.approx(5.0)
+    assert s["mean_us"] == pytest.approx(3.0)
+    assert s["p99_us"] == pytest.approx(float(np.quantile([1, 2, 3, 4, 5], 0.99)))
+    assert bench.latency_stats([])["p50_us"] is None
+    st = bench.step_stats([1000, 3000, 2000])
+    assert st == {"median_us": pytest.approx(2.0), "p99_us": pytest.approx(2.98), "n": 3}
+
+
+def test_ratio_missed_fraction_and_targets():
+    assert bench.ratio(3.0, 2.0) == 1.5
+    assert bench.ratio(1.0, 0.0) is None
+    assert bench.ratio(None, 2.0) is None
+    assert bench.ratio(float("nan"), 2.0) is None
+    assert bench.missed_fraction(1, 999) == pytest.approx(0.001)
+    assert bench.missed_fraction(0, 0) == 0.0
+    assert bench.check_target(20.0, ">=", 20.0) is True
+    assert bench.check_target(7.0, "<=", 6.0) is False
+    assert bench.check_target(None, "<=", 6.0) is None
+
+
+def _numbers(tree):
+    if isinstance(tree, dict):
+        for v in tree.values():
+            yield from _numbers(v)
+    elif isinstance(tree, list):
+        for v in tree:
+            yield from _numbers(v)
+    elif isinstance(tree, (int, float)) and not isinstance(tree, bool):
+        yield tree
+
+
+@pytest.mark.integration
+def test_quick_bench_writes_json_and_markdown(tmp_path):
+    out = tmp_path / "bench"
+    proc = subprocess.run([sys.executable, "-m", "common.cli", "bench", "--quick", "--skip-stress",
+                           "--skip-realtime", "--steps", "500", "--lockstep-duration-s", "0.5",
+                           "--fuzz-n", "2000", "--out", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    r = json.loads((out / "bench.json").read_text())
+    for key in ("machine", "per_step_us", "lockstep", "packet_path", "results", "targets", "realtime", "stress"):
+        assert key in r
+    for key in ("cpu", "cores", "python", "numpy", "dartpy", "loadavg_start"):
+        assert r["machine"][key] is not None
+    for name in ("dart_step", "observer_step", "controller_step", "packet_encode", "packet_decode", "link",
+                 "side_step"):
+        s = r["per_step_us"][name]
+        assert s["median_us"] > 0 and s["p99_us"] >= s["median_us"] and s["n"] == 500
+    flat = r["results"]
+    for key in ("side_step_over_dart_step", "lockstep_realtime_factor", "lockstep_realtime_factor_pd",
+                "packet_path_latency_over_bare_zenoh"):
+        assert isinstance(flat[key], float) and math.isfinite(flat[key]) and flat[key] > 0, key
+    assert r["realtime"] is None and r["stress"] is None
+    assert flat["realtime_fifo_missed_deadlines"] is None
+    pp = r["packet_path"]
+    assert pp["packet_path"]["n"] > 1000 and pp["bare_zenoh_200B"]["n"] > 1000
+    assert all(math.isfinite(x) for x in _numbers(r))
+    assert {t["key"] for t in r["targets"]} == {t[0] for t in bench.TARGETS}
+    md = (out / "bench.md").read_text()
+    assert "side step / DART step" in md and "| CPU |" in md and "target" in md
+    assert "lockstep_realtime_factor" in proc.stdout  # the one-screen summary
