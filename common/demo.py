@@ -178,6 +178,8 @@ def run(args: argparse.Namespace) -> int:
         sc = dataclasses.replace(sc, zenoh=dataclasses.replace(sc.zenoh, session=args.session))
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise ConfigError("--duration-s", f"must be > 0, got {args.duration_s}")
+    from common.packet import key_from_env_or_config
+    key_from_env_or_config(sc.realtime.key or None)  # fail here, not in the children (ConfigError)
     if sc.zenoh.mode != "peer":
         raise UserError("bilateral demo runs everything in peer mode on loopback; for a router setup start "
                         "the processes yourself (bilateral router/master/slave/netem)")

@@ -28,6 +28,12 @@ together. A packet whose time is newer than the newest seen but whose index is
 not (or whose session nonce differs) is a restarted peer: tracking restarts from
 it. A packet that is older in time than the newest and of another session, or
 newer in index but not in time, is a leftover or a replay: dropped as ``stale``.
+A packet newer in index whose sequence number is more than ``seq_window`` behind the
+highest seen, or further ahead than its index gap (or its time gap in steps) plus
+``seq_window``, resynchronises
+the tracking on it (counted as a restart: a sender sends one packet per index, so a
+real peer never does this, and without it one such packet would get every later one
+dropped as ``stale``); an older sample with a newer sequence number is ``stale``.
 Exact copies within the last ``seq_window`` sequence numbers are ``duplicate``;
 copies older than that are ``stale`` or, past ``max_age_ms``, ``too_old``. If the
 watchdog has expired, a new session nonce is taken even with an older clock.
@@ -163,6 +169,7 @@ class Link:
         self.config = config
         self.h_s = float(h_s)
         self.peer = Side(peer)
+        self._h_ns = max(1, round(self.h_s * 1e9))
         self._codec = Codec(key)
         self._playout = config.mode == "playout"
         self._d_ns = round(config.playout_delay_ms * 1e6)
@@ -260,10 +267,6 @@ class Link:
         if not (-m <= x[0] <= m and -m <= x[1] <= m and -m <= x[2] <= m
                 and -m <= x[3] <= m and -m <= x[4] <= m and -m <= x[5] <= m):
             return "out_of_range"
-        self._delays[self._delay_i] = delay
-        self._delay_i = (self._delay_i + 1) % len(self._delays)
-        if self._delay_n < len(self._delays):
-            self._delay_n += 1
 
         j = pkt.sample_index
         if not self._have_peer:
@@ -280,10 +283,18 @@ class Link:
                     return "stale"  # an old session's leftover or replay
             elif j > self._newest_j and dt <= 0:
                 return "stale"  # inconsistent with the newest (a replay across a restart)
+            elif j > self._newest_j and not self._seq_plausible(pkt.seq, j - self._newest_j, dt):
+                # newer in index and time but the sequence number jumped out of the window
+                # (a sender sends one packet per index): resynchronise on it rather than
+                # drop every later packet of the stream as stale for ever
+                self._new_session(pkt, now_ns, restart=True)
             else:
+                if j <= self._newest_j and self._seq_ahead(pkt.seq):
+                    return "stale"  # an older sample with a newer sequence number: inconsistent
                 reason = self._track_seq(pkt.seq)
                 if reason is not None:
                     return reason
+                self._note_delay(delay)
                 if self._playout:
                     floor = self._late_floor_t
                     if floor is not None and t <= floor:
@@ -309,7 +320,17 @@ class Link:
         self._fresh(now_ns)
         return None
 
+    def _note_delay(self, delay: int) -> None:
+        """Only packets of the stream (taken, or dropped as late / buffer_full) measure the
+        delay that playout D follows: replays, duplicates and stale packets must not drag D
+        towards max_age_ms."""
+        self._delays[self._delay_i] = delay
+        self._delay_i = (self._delay_i + 1) % len(self._delays)
+        if self._delay_n < len(self._delays):
+            self._delay_n += 1
+
     def _new_session(self, pkt: StatePacket, now_ns: int, restart: bool) -> None:
+        self._note_delay(now_ns - pkt.sample_time_ns)
         if restart:
             self.peer_restarts += 1
         self._have_peer = True
@@ -328,6 +349,20 @@ class Link:
             self._pending.append(entry)
         else:
             self._cur = entry
+
+    def _unwrap(self, seq: int) -> int:
+        high = self._seq_high
+        return high + ((seq - high + _HALF) % _U32) - _HALF  # nearest to high modulo 2^32
+
+    def _seq_plausible(self, seq: int, dj: int, dt_ns: int) -> bool:
+        """A packet ``dj`` indices and ``dt_ns`` newer than the newest: its sequence number
+        is within the window behind the highest seen, or ahead of it by at most the index
+        gap (and the time gap in steps) plus the window."""
+        d = self._unwrap(seq) - self._seq_high
+        return -self._seq_w < d <= min(dj, dt_ns // self._h_ns + 1) + self._seq_w
+
+    def _seq_ahead(self, seq: int) -> bool:
+        return self._unwrap(seq) > self._seq_high
 
     def _track_seq(self, seq: int) -> str | None:
         """Sequence bookkeeping (u32 wrap-aware); a drop reason for duplicates."""

@@ -588,6 +588,7 @@ def load_from_args(args: argparse.Namespace):
         rt = dataclasses.replace(rt, duration_s=args.duration_s)
     if getattr(args, "realtime_priority", None) is not None:
         rt = dataclasses.replace(rt, realtime_priority=args.realtime_priority)
+    key_from_env_or_config(rt.key or None)  # a bad key fails at start in every process (ConfigError)
     return dataclasses.replace(sc, realtime=rt)
 
 

@@ -197,7 +197,7 @@ def key_from_env_or_config(value: str | None, env_var: str = "BILATERAL_KEY",
     Text ``hex:<hex digits>`` is decoded as hex; any other text is used as UTF-8.
     Keys shorter than 16 bytes are refused (ConfigError). ``environ`` defaults to os.environ.
     """
-    field = "key"
+    field = "realtime.key"  # the config field the value comes from
     if not value:
         env = os.environ if environ is None else environ
         value = env.get(env_var) or None

@@ -1,0 +1,147 @@
+"""A rogue publisher on the state keys, end to end with real processes.
+
+(a) shared HMAC key: the rogue's untagged and wrongly tagged packets reach the master,
+    are dropped and counted (missing_tag / bad_tag), and never become its reference;
+(b) router with user/password and the sample ACL (common/acl_example.json5): a client
+    with a wrong password cannot join, and an authenticated client without publish
+    rights cannot get a single sample onto the state keys.
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from common.packet import Codec, Side, StatePacket
+from common.transport import Keys, ZenohConfig, free_tcp_port, open_session
+from tests.proc_util import ROOT, Procs, endpoints
+from tests.test_faults import Watch
+
+pytestmark = pytest.mark.integration
+
+KEY = "hmac-key-for-the-acl-test-0123456789"
+ROGUE_X = (9.0, -9.0, 3.0, 0.0, 0.0, 0.0)   # far from anything the slave publishes
+
+
+def _rogue_packets(n: int, start_ns: int):
+    """Untagged, tagged with a wrong key and garbage-tagged slave packets, stamped now."""
+    plain, wrong = Codec(None), Codec(b"W" * 32)
+    out = []
+    for i in range(n):
+        pkt = StatePacket(Side.SLAVE, 10**6 + i, 10**6 + i, start_ns, ROGUE_X, 0, 77)
+        out.append((plain, wrong)[i % 2].encode(pkt))
+    return out
+
+
+def test_hmac_rogue_publisher_dropped_counted_arm_not_moved(tmp_path):
+    ports = {n: free_tcp_port() for n in ("master", "slave", "rogue")}
+    procs = Procs(tmp_path)
+    common = ["--duration-s", "25", "--set", "realtime.use_netem=false", "--set", f'realtime.key="{KEY}"']
+    watch = None
+    rogue = None
+    try:
+        procs.start("slave", ["-m", "slave", *endpoints(ports, "slave"), *common])
+        procs.start("master", ["-m", "master", *endpoints(ports, "master"), *common])
+        watch = Watch(ZenohConfig(listen=(f"tcp/127.0.0.1:{ports['rogue']}",),
+                                  connect=(f"tcp/127.0.0.1:{ports['master']}", f"tcp/127.0.0.1:{ports['slave']}")))
+        assert watch.wait_for("master", lambda m: m["link"].get("accepted", 0) > 500 and not m["safe"], 20), \
+            procs.log("master")
+        rogue = watch.session.declare_publisher(Keys().slave_state)
+        t_end = time.monotonic() + 3.0
+        sent = 0
+        t0 = time.monotonic()
+        while time.monotonic() < t_end:
+            for data in _rogue_packets(10, time.monotonic_ns()):
+                rogue.put(data)
+                sent += 1
+            time.sleep(0.005)
+        hit = watch.wait_for("master", lambda m: m["link"]["dropped"]["missing_tag"]
+                             + m["link"]["dropped"]["bad_tag"] >= 0.9 * sent, 5)
+        assert hit is not None, (sent, watch.since("master", t0)[-1][1]["link"])
+        link = hit[1]["link"]
+        assert link["dropped"]["missing_tag"] > 0 and link["dropped"]["bad_tag"] > 0, link
+        msgs = watch.since("master", t0)
+        chi0 = msgs[0][1]["chi"]
+        for _, m in msgs:
+            assert not m["safe"], "the rogue must not starve the link"
+            assert abs(m["x_d"][1] - ROGUE_X[1]) > 5, m["x_d"]            # never the rogue's reference
+            assert max(abs(a - b) for a, b in zip(m["chi"][:2], chi0[:2])) < 0.3, (m["chi"], chi0)
+    finally:
+        if watch is not None:
+            watch.close()
+        procs.stop_all()
+
+
+def _write_users(tmp: Path) -> Path:
+    p = tmp / "users.txt"
+    p.write_text("master:pw-master\nslave:pw-slave\nviewer:pw-viewer\n")
+    return p
+
+
+def test_router_acl_unauthorised_client_cannot_publish_state(tmp_path):
+    port = free_tcp_port()
+    procs = Procs(tmp_path)
+    users = _write_users(tmp_path)
+    ep = f"tcp/127.0.0.1:{port}"
+    common = ["--duration-s", "30", "--mode", "client", "--connect", ep, "--set", "realtime.use_netem=false"]
+    sessions = []
+    try:
+        procs.start("router", ["-m", "common.cli", "router", "--listen", ep, "--users-file", str(users),
+                               "--user", "master", "--password", "pw-master",
+                               "--acl", str(ROOT / "common" / "acl_example.json5"), "--duration-s", "40"])
+        time.sleep(1.5)
+        procs.start("slave", ["-m", "slave", *common, "--user", "slave", "--password", "pw-slave"])
+        procs.start("master", ["-m", "master", *common, "--user", "master", "--password", "pw-master"])
+        # a viewer: authenticated, may subscribe, may not publish state
+        viewer = Watch(ZenohConfig(mode="client", connect=(ep,), user="viewer", password="pw-viewer"))
+        sessions.append(viewer)
+        assert viewer.wait_for("master", lambda m: m["link"].get("accepted", 0) > 500 and not m["safe"], 25), \
+            procs.log("master") + procs.log("router")
+        # the viewer also watches the raw state key for anything that is not a slave packet
+        seen_rogue = []
+        lock = threading.Lock()
+
+        seen_legit = []
+
+        def on_state(sample):
+            with lock:
+                (seen_rogue if sample.payload.to_bytes().startswith(b"ROGUE") else seen_legit).append(1)
+
+        # a second session: a session delivers its own puts to its own subscribers locally
+        monitor = open_session(ZenohConfig(mode="client", connect=(ep,), user="viewer", password="pw-viewer"))
+        sessions.append(monitor)
+        subs = [monitor.declare_subscriber(k, on_state) for k in (Keys().slave_state, Keys().master_state)]  # noqa
+        time.sleep(0.5)
+        pub_s = viewer.session.declare_publisher(Keys().slave_state)
+        pub_m = viewer.session.declare_publisher(Keys().master_state)
+        t0 = time.monotonic()
+        for i in range(500):
+            pub_s.put(b"ROGUE" + bytes(90))
+            pub_m.put(b"ROGUE" + bytes(90))
+            time.sleep(0.002)
+        time.sleep(1.0)
+        with lock:
+            assert not seen_rogue, f"{len(seen_rogue)} rogue samples got through the router"
+            assert len(seen_legit) > 1000, len(seen_legit)  # the monitor does see the arms' packets
+        last = viewer.since("master", t0)[-1][1]
+        assert last["link"]["dropped"].get("bad_magic", 0) == 0 and not last["safe"], last["link"]
+        last_s = viewer.since("slave", t0)[-1][1]
+        assert last_s["link"]["dropped"].get("bad_magic", 0) == 0, last_s["link"]
+        # a stranger with a wrong password is refused outright (client: an exception)
+        with pytest.raises(Exception):
+            s = open_session(ZenohConfig(mode="client", connect=(ep,), user="viewer", password="nope"))
+            sessions.append(s)
+        with pytest.raises(Exception):
+            s = open_session(ZenohConfig(mode="client", connect=(ep,), user="mallory", password="x"))
+            sessions.append(s)
+    finally:
+        for s in sessions:
+            try:
+                s.close()
+            except Exception:
+                pass
+        procs.stop_all()
+    assert "Traceback" not in procs.log("router"), procs.log("router")
