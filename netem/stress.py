@@ -71,10 +71,11 @@ REPORT_COLUMNS = [  # (metric key, header, format)
 JITTER_NOTE = (
     "Jitter follows netem: each packet's delay is drawn independently and packets leave in "
     "due-time order, so **jitter reorders packets unless a rate is set** (`rate_bps` makes due "
-    "times monotonic; `preserve_order = true` is our non-netem alternative). The link layer keeps "
-    "the newest sample and drops the older ones as reordered, so with jitter most packets are "
-    "dropped on arrival (column *used* = accepted / sent, master -> slave) and the effective delay "
-    "is close to the low end of the jitter range.")
+    "times monotonic; `preserve_order = true` is our non-netem alternative). In the default "
+    "`playout` link mode the de-jitter buffer puts them back in order and releases each at its "
+    "sample time + D (D tracks the p99 delay), so the controller sees one constant delay; in "
+    "`latest` mode the older packets are dropped as reordered (column *used* = accepted / sent, "
+    "master -> slave).")
 
 
 def _impairment_fields() -> dict:
