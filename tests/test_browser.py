@@ -366,10 +366,12 @@ def test_end_to_end_with_real_relay_and_master(chromium, tmp_path):
         assert _wait(lambda: op().get("mode") == "drag" and op().get("target") is not None
                      and np.allclose(op()["target"], np.round(target, 2), atol=1e-6), 10.0), (op(), sent_ops)
         assert op().get("stiffness_npm") == 200.0
-        # ... and the spring pulls its end effector toward the target
+        # ... and the spring pulls its end effector toward the target. With no slave running the
+        # master holds its start pose (the link's hold state), so it moves part of the way only:
+        # ask for 10 cm of progress toward the target.
         chi = lambda: np.array(master.get()["chi"])
         d0 = np.linalg.norm(target[:2] - start[:2])
-        assert _wait(lambda: np.linalg.norm(chi()[:2] - target[:2]) < 0.7 * d0, 15.0), \
+        assert _wait(lambda: d0 - np.linalg.norm(chi()[:2] - target[:2]) > 0.10, 15.0), \
             f"master {chi()} did not move toward {target} from {start}"
         shot = tmp_path / "dashboard_e2e.png"
         pg.screenshot(path=str(shot))
