@@ -742,7 +742,7 @@ def run_side(args: argparse.Namespace, side: str) -> int:
                            f"{zcfg.session!r})")
                     if zcfg.user is not None:
                         raise UserError(msg + "; with user/password a peer that is refused fails silently")
-                    log(side, msg + f"; holding (safe state) until it appears", err=True)
+                    log(side, msg + "; holding (safe state) until it appears", err=True)
                 elif node.peer_alive and warned_peer:
                     warned_peer = False
                     log(side, f"{peer} is up")

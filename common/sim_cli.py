@@ -155,14 +155,6 @@ def json_safe(v):
     return v
 
 
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o).__name__)
-
-
 def _run_variant(job):
     from common.sim import simulate
 
