@@ -184,7 +184,10 @@ class OperatorConfig:
     def force(self, t_s: float) -> np.ndarray:
         if self.profile == "none" or t_s >= self.release_s:
             return np.zeros(3)
-        return np.asarray(self.amplitude_n) * np.sin(np.asarray(self.freq_radps) * t_s)
+        # math.sin on the 3 components (numpy's per-call overhead dominates at size 3;
+        # same values as np.sin)
+        a, w = self.amplitude_n, self.freq_radps
+        return np.array([a[0] * math.sin(w[0] * t_s), a[1] * math.sin(w[1] * t_s), a[2] * math.sin(w[2] * t_s)])
 
 
 @dataclass

@@ -51,6 +51,7 @@ TAG_SIZE = 16  # bytes of HMAC-SHA256 kept
 MIN_KEY_SIZE = 16  # bytes
 
 _LAYOUT = struct.Struct("<4sBBHIIQq6dI")  # everything up to and including the CRC
+_BODY = struct.Struct("<4sBBHIIQq6d")  # the bytes the CRC covers
 _CRC = struct.Struct("<I")
 CRC_OFFSET = 80
 PACKET_SIZE = _LAYOUT.size  # 84
@@ -124,14 +125,23 @@ class Codec:
         self.key = _check_key(key)
 
     def encode(self, pkt: StatePacket) -> bytes:
+        return self.encode_fields(pkt.side, pkt.seq, pkt.session, pkt.sample_index, pkt.sample_time_ns,
+                                  pkt.x, pkt.flags, pkt)
+
+    def encode_fields(self, side: int, seq: int, session: int, sample_index: int, sample_time_ns: int,
+                      x, flags: int = 0, _pkt=None) -> bytes:
+        """``encode(StatePacket(side, seq, sample_index, sample_time_ns, x, flags, session))``
+        without building the packet object."""
         key = self.key
-        flags = (pkt.flags & ~FLAG_TAG) | (FLAG_TAG if key is not None else 0)
+        flags = (flags & ~FLAG_TAG) | (FLAG_TAG if key is not None else 0)
         try:
-            body = _LAYOUT.pack(MAGIC, VERSION, pkt.side, flags, pkt.seq & 0xFFFFFFFF,
-                                pkt.session & 0xFFFFFFFF, pkt.sample_index, pkt.sample_time_ns,
-                                *pkt.x, 0)[:CRC_OFFSET]
-        except (struct.error, TypeError) as exc:
-            raise ValueError(f"cannot encode {pkt!r}: {exc}") from None
+            x0, x1, x2, x3, x4, x5 = x
+            body = _BODY.pack(MAGIC, VERSION, side, flags, seq & 0xFFFFFFFF, session & 0xFFFFFFFF,
+                              sample_index, sample_time_ns, x0, x1, x2, x3, x4, x5)
+        except (struct.error, TypeError, ValueError) as exc:
+            what = _pkt if _pkt is not None else StatePacket(side, seq, sample_index, sample_time_ns, x, flags,
+                                                              session)
+            raise ValueError(f"cannot encode {what!r}: {exc}") from None
         data = body + _CRC.pack(zlib.crc32(body))
         if key is not None:
             data += hmac.digest(key, data, "sha256")[:TAG_SIZE]
@@ -139,6 +149,11 @@ class Codec:
 
     def decode(self, data: bytes) -> StatePacket:
         """The packet in ``data``; raises PacketError(reason) and nothing else."""
+        return StatePacket(*self.decode_fields(data))
+
+    def decode_fields(self, data: bytes) -> tuple:
+        """``decode`` as the tuple of StatePacket's fields in order (side, seq,
+        sample_index, sample_time_ns, x, flags, session), without the packet object."""
         try:
             n = len(data)
             if n < PACKET_SIZE:
@@ -175,7 +190,7 @@ class Codec:
         # x * 0 is 0.0 for finite x and NaN for inf/NaN (no overflow for huge finite x)
         if (x0 * 0.0 + x1 * 0.0 + x2 * 0.0 + x3 * 0.0 + x4 * 0.0 + x5 * 0.0) != 0.0:
             raise PacketError("non_finite")
-        return StatePacket(side_enum, seq, j, t_ns, (x0, x1, x2, x3, x4, x5), flags, session)
+        return side_enum, seq, j, t_ns, (x0, x1, x2, x3, x4, x5), flags, session
 
 
 _PLAIN = Codec(None)

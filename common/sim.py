@@ -17,7 +17,7 @@ from common.config import Scenario
 from common.link import Link
 from common.metrics import compute
 from common.node import StateSender, derive_seeds as _seeds, hold_reference
-from common.packet import Codec, Side, key_from_env_or_config
+from common.packet import FLAG_SAFE_STATE, Codec, Side, key_from_env_or_config
 from common.side import ROW_LAYOUT, ROW_WIDTH, SideCore
 from common.sliding_mode import switching_band
 from netem.core import Emulator
@@ -55,6 +55,7 @@ class Lockstep:
         self.slave = SideCore(sc, "slave", np.random.default_rng(noise_s))
         key = key_from_env_or_config(sc.realtime.key or None)
         self.codec = Codec(key)
+        self._encode = self.codec.encode_fields
         tl_m2s, tl_s2m = sc.network.timeline("m2s"), sc.network.timeline("s2m")
         self.m2s = ScheduledEmulator(tl_m2s, em_m2s) if tl_m2s else Emulator(sc.network.m2s, em_m2s)
         self.s2m = ScheduledEmulator(tl_s2m, em_s2m) if tl_s2m else Emulator(sc.network.s2m, em_s2m)
@@ -65,35 +66,44 @@ class Lockstep:
                          Side.SLAVE: StateSender(Side.SLAVE, self.codec, nonce_s)}
         self.initial = {side: core.own_state_estimate() for side, core in
                         ((Side.MASTER, self.master), (Side.SLAVE, self.slave))}
-        self._initial_m, self._initial_s = self.initial[Side.MASTER], self.initial[Side.SLAVE]
+        # as 6-float tuples for Link.hold (hold_reference without the Reference object)
+        self._initial_m = tuple(self.initial[Side.MASTER].tolist())
+        self._initial_s = tuple(self.initial[Side.SLAVE].tolist())
         self._environment = sc.environment.force
+        self._operator = sc.operator.force
+        self._h_s = sc.h_s
+        self._slave_arm = self.slave.arm
         self.j = 0
 
     def _reference(self, link: Link, own: Side, now_ns: int):
         return hold_reference(link, self.initial[own], now_ns)  # start pose until the first packet
 
     def _send(self, side: Side, em: Emulator, x_hat, safe: bool, now_ns: int) -> None:
-        em.send(self._senders[side].encode(self.j, now_ns, x_hat, safe), now_ns)
+        # StateSender.encode without the StatePacket object (same bytes, same sequence numbers)
+        snd = self._senders[side]
+        em.send(self._encode(snd.side, snd.seq, snd.nonce, self.j, now_ns, tuple(x_hat),
+                             FLAG_SAFE_STATE if safe else 0), now_ns)
+        snd.seq = (snd.seq + 1) & 0xFFFFFFFF
 
     def step(self):
-        sc = self.scenario
-        now = self.j * self.h_ns
+        j = self.j
+        now = j * self.h_ns
         link_s, link_m = self.link_s, self.link_m
         for data in self.m2s.poll(now):
             link_s.receive(data, now)
         for data in self.s2m.poll(now):
             link_m.receive(data, now)
-        t_s = self.j * sc.h_s
-        xd_m, xdn_m, safe_m = hold_reference(link_m, self._initial_m, now)
-        xd_s, xdn_s, safe_s = hold_reference(link_s, self._initial_s, now)
-        f_h = sc.operator.force(t_s)
+        xd_m, xdn_m, safe_m = link_m.hold(self._initial_m, now)
+        xd_s, xdn_s, safe_s = link_s.hold(self._initial_s, now)
+        f_h = self._operator(j * self._h_s)
         rec_m = self.master.step(xd_m, xdn_m, f_h, safe_m)
-        kin = self.slave.arm.kinematics()
+        kin = self._slave_arm.kinematics()
         f_e = self._environment(kin[2], kin[3])
         rec_s = self.slave.step(xd_s, xdn_s, f_e, safe_s)
-        self._send(Side.MASTER, self.m2s, rec_m.x_hat_tuple, safe_m, now)
-        self._send(Side.SLAVE, self.s2m, rec_s.x_hat_tuple, safe_s, now)
-        self.j += 1
+        send = self._send  # an instance attribute may replace it (tests hook it)
+        send(Side.MASTER, self.m2s, rec_m.x_hat_tuple, safe_m, now)
+        send(Side.SLAVE, self.s2m, rec_s.x_hat_tuple, safe_s, now)
+        self.j = j + 1
         return rec_m, rec_s, safe_m, safe_s
 
     def run(self, progress=None) -> SimResult:

@@ -1114,7 +1114,13 @@ class Emulator:
             # fast path: one ordered queue, no slots/outages/events
             if not fifo or fifo[0][0] > now_ns:
                 return []
-            out = []
+            e = fifo.popleft()
+            t_rel = e[0] if e[0] > self._last_rel else self._last_rel
+            self._last_rel = t_rel
+            self._account(e, t_rel)
+            if not fifo or fifo[0][0] > now_ns:
+                return [e[2]]  # one packet per poll: the common lockstep case
+            out = [e[2]]
             pop = fifo.popleft
             while fifo and fifo[0][0] <= now_ns:
                 e = pop()
