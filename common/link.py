@@ -119,30 +119,65 @@ class LinkConfig:
         _check_count("delay_window", self.delay_window, 1)
 
 
-@dataclass(slots=True)
 class Reference:
     """What the controller tracks at one step. Arrays are read-only; they may be shared
-    between calls while the underlying sample does not change."""
-    # X_d(j), (chi, chi_dot)
-    x_d: np.ndarray
-    # X_d(j+1); see next_source
-    x_d_next: np.ndarray
-    next_source: NextSource
-    sample_index: int
-    # sender's clock; age_ns = now - sample_time_ns (== D in steady playout)
-    sample_time_ns: int
-    age_ns: int
-    # False until a first sample is available (playout: released)
-    valid: bool
-    # watchdog expired (or nothing received yet): the side should enter its safe state
-    stale: bool
-    # the peer reports it is in its safe state
-    peer_safe_state: bool
-    peer_restarts: int
+    between calls while the underlying sample does not change.
+
+    x_d: X_d(j), (chi, chi_dot); x_d_next: X_d(j+1), see next_source; sample_time_ns:
+    the sender's clock; age_ns = now - sample_time_ns (== D in steady playout); valid:
+    False until a first sample is available (playout: released); stale: watchdog expired
+    (or nothing received yet): the side should enter its safe state; peer_safe_state: the
+    peer reports it is in its safe state. The arrays are built on first access;
+    ``x_d_tuple`` / ``x_d_next_tuple`` give the same 6 floats without building them."""
+
+    __slots__ = ("x_d_tuple", "x_d_next_tuple", "_a", "_an", "next_source", "sample_index",
+                 "sample_time_ns", "age_ns", "valid", "stale", "peer_safe_state", "peer_restarts")
+
+    def __init__(self, x_d, x_d_next, next_source: NextSource, sample_index: int, sample_time_ns: int,
+                 age_ns: int, valid: bool, stale: bool, peer_safe_state: bool, peer_restarts: int):
+        if isinstance(x_d, np.ndarray):
+            self._a = x_d
+            x_d = tuple(x_d.tolist())
+        else:
+            self._a = None
+        if isinstance(x_d_next, np.ndarray):
+            self._an = x_d_next
+            x_d_next = tuple(x_d_next.tolist())
+        else:
+            self._an = None
+        self.x_d_tuple = x_d
+        self.x_d_next_tuple = x_d_next
+        self.next_source = next_source
+        self.sample_index = sample_index
+        self.sample_time_ns = sample_time_ns
+        self.age_ns = age_ns
+        self.valid = valid
+        self.stale = stale
+        self.peer_safe_state = peer_safe_state
+        self.peer_restarts = peer_restarts
+
+    @property
+    def x_d(self) -> np.ndarray:
+        a = self._a
+        if a is None:
+            a = self._a = _frozen(self.x_d_tuple)
+        return a
+
+    @property
+    def x_d_next(self) -> np.ndarray:
+        a = self._an
+        if a is None:
+            a = self._an = _frozen(self.x_d_next_tuple)
+        return a
 
     @property
     def usable(self) -> bool:
         return self.valid and not self.stale
+
+    def __repr__(self) -> str:
+        return ("Reference(" + ", ".join(f"{k}={getattr(self, k)!r}" for k in (
+            "x_d", "x_d_next", "next_source", "sample_index", "sample_time_ns", "age_ns", "valid",
+            "stale", "peer_safe_state", "peer_restarts")) + ")")
 
 
 def _frozen(values) -> np.ndarray:
@@ -152,6 +187,7 @@ def _frozen(values) -> np.ndarray:
 
 
 _ZEROS = _frozen([0.0] * 6)
+_ZEROS_T = (0.0,) * 6
 _U32 = 1 << 32
 _HALF = 1 << 31
 
@@ -171,6 +207,7 @@ class Link:
         self.peer = Side(peer)
         self._h_ns = max(1, round(self.h_s * 1e9))
         self._codec = Codec(key)
+        self._decode = self._codec.decode_fields
         self._playout = config.mode == "playout"
         self._d_ns = round(config.playout_delay_ms * 1e6)
         self._d_auto = config.playout_auto
@@ -222,7 +259,7 @@ class Link:
         # reference() cache: arrays rebuilt only when (cur, next) change
         self._cache_cur: tuple | None = None
         self._cache_next: tuple | None = None
-        self._cache = (_ZEROS, _ZEROS, "none")
+        self._cache = (_ZEROS_T, _ZEROS_T, "none")
 
     @property
     def bad(self) -> dict[str, int]:
@@ -238,12 +275,12 @@ class Link:
         """Decode, validate and store one packet; True if accepted. Never raises."""
         self.received += 1
         try:
-            pkt = self._codec.decode(data)
+            fields = self._decode(data)
         except PacketError as exc:
             self.dropped[exc.reason] += 1
             return False
         try:
-            reason = self._admit(pkt, now_ns)
+            reason = self._admit_fields(now_ns, *fields)
         except Exception:  # a bug must not stop a control loop; tests assert this stays 0
             reason = "internal_error"
         if reason is None:
@@ -254,44 +291,79 @@ class Link:
 
     def _admit(self, pkt: StatePacket, now_ns: int) -> str | None:
         """None if ``pkt`` is taken, else the drop reason."""
-        if pkt.side != self.peer:
+        return self._admit_fields(now_ns, pkt.side, seq, pkt.sample_index, pkt.sample_time_ns, pkt.x,
+                                  flags, pkt.session)
+
+    def _admit_fields(self, now_ns: int, side: Side, seq: int, j: int, t: int, x: tuple, flags: int,
+                      session: int) -> str | None:
+        """``_admit`` on the packet's fields (in StatePacket order after ``now_ns``)."""
+        if side != self.peer:
             return "wrong_side"
-        t = pkt.sample_time_ns
         delay = now_ns - t
         if delay < -self._skew_ns:
             return "from_future"
         if delay > self._max_age_ns:
             return "too_old"
-        x = pkt.x
         m = self._max_abs
         if not (-m <= x[0] <= m and -m <= x[1] <= m and -m <= x[2] <= m
                 and -m <= x[3] <= m and -m <= x[4] <= m and -m <= x[5] <= m):
             return "out_of_range"
 
-        j = pkt.sample_index
         if not self._have_peer:
-            self._new_session(pkt, now_ns, restart=False)
+            self._new_session(now_ns, False, seq, j, t, x, flags, session)
         else:
             dt = t - self._newest_t
-            same = pkt.session == self._session
-            if dt > 0 and (not same or j <= self._newest_j):
-                self._new_session(pkt, now_ns, restart=True)
+            same = session == self._session
+            if same and dt > 0 and j == self._newest_j + 1 and seq == (self._seq_high + 1) & 0xFFFFFFFF:
+                # fast path, the next packet of the stream in order (the common case): the
+                # general branch below would find it plausible, not ahead, not a duplicate
+                # (_track_seq: ext == high + 1, nothing lost) and newer than the newest
+                ext = self._seq_high = self._seq_high + 1
+                self._seq_ring[ext % self._seq_w] = ext
+                delays = self._delays
+                i = self._delay_i
+                delays[i] = delay
+                i += 1
+                self._delay_i = i if i < len(delays) else 0
+                if self._delay_n < len(delays):
+                    self._delay_n += 1
+                entry = (t, j, x, flags, self._epoch)
+                if self._playout:
+                    floor = self._late_floor_t
+                    if floor is not None and t <= floor:
+                        return "late"
+                    pending = self._pending
+                    if len(pending) >= self._buf_cap:
+                        return "buffer_full"
+                    if not pending or t >= pending[-1][_T]:
+                        pending.append(entry)
+                    else:
+                        i = len(pending) - 1
+                        while i >= 0 and pending[i][_T] > t:
+                            i -= 1
+                        pending.insert(i + 1, entry)
+                else:
+                    self._cur = entry
+                self._newest_j = j
+                self._newest_t = t
+            elif dt > 0 and (not same or j <= self._newest_j):
+                self._new_session(now_ns, True, seq, j, t, x, flags, session)
             elif not same:
                 if now_ns - self._last_fresh_ns > self._timeout_ns:
-                    self._new_session(pkt, now_ns, restart=True)  # peer back, its clock behind
+                    self._new_session(now_ns, True, seq, j, t, x, flags, session)  # peer back, its clock behind
                 else:
                     return "stale"  # an old session's leftover or replay
             elif j > self._newest_j and dt <= 0:
                 return "stale"  # inconsistent with the newest (a replay across a restart)
-            elif j > self._newest_j and not self._seq_plausible(pkt.seq, j - self._newest_j, dt):
+            elif j > self._newest_j and not self._seq_plausible(seq, j - self._newest_j, dt):
                 # newer in index and time but the sequence number jumped out of the window
                 # (a sender sends one packet per index): resynchronise on it rather than
                 # drop every later packet of the stream as stale for ever
-                self._new_session(pkt, now_ns, restart=True)
+                self._new_session(now_ns, True, seq, j, t, x, flags, session)
             else:
-                if j <= self._newest_j and self._seq_ahead(pkt.seq):
+                if j <= self._newest_j and self._seq_ahead(seq):
                     return "stale"  # an older sample with a newer sequence number: inconsistent
-                reason = self._track_seq(pkt.seq)
+                reason = self._track_seq(seq)
                 if reason is not None:
                     return reason
                 self._note_delay(delay)
@@ -302,7 +374,7 @@ class Link:
                     pending = self._pending
                     if len(pending) >= self._buf_cap:
                         return "buffer_full"
-                    entry = (t, j, x, pkt.flags, self._epoch)
+                    entry = (t, j, x, flags, self._epoch)
                     if not pending or t >= pending[-1][_T]:
                         pending.append(entry)
                     else:
@@ -311,7 +383,7 @@ class Link:
                             i -= 1
                         pending.insert(i + 1, entry)
                 elif j > self._newest_j:
-                    self._cur = (t, j, x, pkt.flags, self._epoch)
+                    self._cur = (t, j, x, flags, self._epoch)
                 else:
                     return "stale"  # older than the newest: reordered
                 if j > self._newest_j:
@@ -329,20 +401,20 @@ class Link:
         if self._delay_n < len(self._delays):
             self._delay_n += 1
 
-    def _new_session(self, pkt: StatePacket, now_ns: int, restart: bool) -> None:
-        self._note_delay(now_ns - pkt.sample_time_ns)
+    def _new_session(self, now_ns: int, restart: bool, seq: int, j: int, t: int, x: tuple, flags: int,
+                     session: int) -> None:
+        self._note_delay(now_ns - t)
         if restart:
             self.peer_restarts += 1
         self._have_peer = True
-        self._session = pkt.session
-        self._newest_t = pkt.sample_time_ns
-        self._newest_j = pkt.sample_index
-        seq = pkt.seq
+        self._session = session
+        self._newest_t = t
+        self._newest_j = j
         self._seq_high = self._seq_first = seq
         self._seq_ring = [None] * self._seq_w  # the old session's numbers mean nothing now
         self._seq_ring[seq % self._seq_w] = seq
         self._epoch += 1
-        entry = (pkt.sample_time_ns, pkt.sample_index, pkt.x, pkt.flags, self._epoch)
+        entry = (t, j, x, flags, self._epoch)
         if self._playout:
             self._pending.clear()  # the old session's pending samples are superseded
             self._late_floor_t = None
@@ -356,10 +428,11 @@ class Link:
 
     def _seq_plausible(self, seq: int, dj: int, dt_ns: int) -> bool:
         """A packet ``dj`` indices and ``dt_ns`` newer than the newest: its sequence number
-        is within the window behind the highest seen, or ahead of it by at most the index
-        gap (and the time gap in steps) plus the window."""
+        is ahead of the highest seen (a sender numbers its packets in index order), by at
+        most the index gap (and the time gap in steps) plus the window. A newer index with
+        an older sequence number means the newest was forged or left over: resynchronise."""
         d = self._unwrap(seq) - self._seq_high
-        return -self._seq_w < d <= min(dj, dt_ns // self._h_ns + 1) + self._seq_w
+        return 0 < d <= min(dj, dt_ns // self._h_ns + 1) + self._seq_w
 
     def _seq_ahead(self, seq: int) -> bool:
         return self._unwrap(seq) > self._seq_high
@@ -398,50 +471,78 @@ class Link:
             self.safe_state_entries += 1
         return self._stale
 
-    def reference(self, now_ns: int) -> Reference:
-        """X_d(j), X_d(j+1) and link health at ``now_ns``."""
-        stale = self._watchdog(now_ns)
+    def _advance(self, now_ns: int):
+        """Watchdog, playout release and the next-source count at ``now_ns``: (stale, cur);
+        ``self._cache`` holds (x_d, x_d_next, source) of ``cur`` (tuples)."""
+        stale = self._stale
+        if not stale and now_ns - self._last_fresh_ns > self._timeout_ns:
+            stale = self._stale = True
+            self.safe_state_entries += 1
         nxt = None
         if self._playout:
             if self._d_auto:
-                self._adapt_playout_delay()
+                if self._d_set:
+                    c = self._d_calls + 1
+                    if c < self._d_every:
+                        self._d_calls = c
+                    else:
+                        self._adapt_playout_delay()
+                else:
+                    self._adapt_playout_delay()
             pending = self._pending
             release_t = now_ns - self._d_ns
             cur = self._cur
-            while pending and pending[0][_T] <= release_t:
+            while pending and pending[0][0] <= release_t:
                 cur = pending.popleft()
             if cur is not self._cur:
                 self._cur = cur
-                self._late_floor_t = cur[_T]
+                self._late_floor_t = cur[0]
             if pending:
                 nxt = pending[0]
         cur = self._cur
         if cur is None:
             self.next_sources["none"] += 1
-            return Reference(_ZEROS, _ZEROS, "none", 0, 0, 0, False, stale, False, self.peer_restarts)
+            return stale, None
         if cur is not self._cache_cur or nxt is not self._cache_next:
-            self._cache = self._arrays(cur, nxt)
+            self._cache = self._values(cur, nxt)
             self._cache_cur = cur
             self._cache_next = nxt
+        self.next_sources[self._cache[2]] += 1
+        return stale, cur
+
+    def reference(self, now_ns: int) -> Reference:
+        """X_d(j), X_d(j+1) and link health at ``now_ns``."""
+        stale, cur = self._advance(now_ns)
+        if cur is None:
+            return Reference(_ZEROS, _ZEROS, "none", 0, 0, 0, False, stale, False, self.peer_restarts)
         x_d, x_next, source = self._cache
-        self.next_sources[source] += 1
         t = cur[_T]
         return Reference(x_d, x_next, source, cur[_J], t, now_ns - t, True, stale,
                          bool(cur[_F] & FLAG_SAFE_STATE), self.peer_restarts)
 
-    def _arrays(self, cur: tuple, nxt: tuple | None) -> tuple[np.ndarray, np.ndarray, str]:
+    def hold(self, x0: tuple, now_ns: int) -> tuple:
+        """``common.node.hold_reference`` on tuples, without a Reference: (x_d, x_d_next,
+        safe) at ``now_ns``; the start pose ``x0`` until the first sample. Same counters
+        and state changes as ``reference``."""
+        stale, cur = self._advance(now_ns)
+        if cur is None:
+            return x0, x0, False
+        c = self._cache
+        return c[0], c[1], stale
+
+    def _values(self, cur: tuple, nxt: tuple | None) -> tuple[tuple, tuple, str]:
         x = cur[_X]
         if nxt is not None and nxt[_S] == cur[_S] and nxt[_J] > cur[_J]:
             gap = nxt[_J] - cur[_J]
             if gap == 1:
-                return _frozen(x), _frozen(nxt[_X]), "buffer"
+                return x, nxt[_X], "buffer"
             xn = nxt[_X]
-            return _frozen(x), _frozen([a + (b - a) / gap for a, b in zip(x, xn)]), "interpolated"
+            return x, tuple([a + (b - a) / gap for a, b in zip(x, xn)]), "interpolated"
         h = self.h_s
         nx = (x[0] + h * x[3], x[1] + h * x[4], x[2] + h * x[5], x[3], x[4], x[5])
         if (nx[0] * 0.0 + nx[1] * 0.0 + nx[2] * 0.0) != 0.0:  # overflow (absurd h_s): hold
             nx = x
-        return _frozen(x), _frozen(nx), "extrapolated"
+        return x, nx, "extrapolated"
 
     def _adapt_playout_delay(self) -> None:
         if self._delay_n == 0:

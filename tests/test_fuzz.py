@@ -200,3 +200,17 @@ def test_with_a_key_forged_plausible_packets_are_all_dropped():
     assert link.dropped["missing_tag"] + link.dropped["bad_tag"] + link.dropped["long"] == 2000
     assert link.accepted == 1
     assert set(DECODE_REASONS) >= {"missing_tag", "bad_tag"}
+
+
+def test_forged_restart_with_an_ahead_sequence_number_does_not_wedge_the_stream():
+    """Regression (found by the property above): same nonce, index 0, newer time and a
+    sequence number 60 ahead looks like a restart; the genuine stream that follows has a
+    newer index but older sequence numbers and used to be dropped as 'duplicate' when it
+    reached the forged number. A newer index with an older sequence number now resyncs."""
+    link = Link(LinkConfig(mode="latest"), 1e-3, Side.MASTER)
+    acc, seq, j, t = _stream(link, 0, 1000, 10**10, 1000, 1234)
+    now = t + 3 * H
+    link.receive(Codec(None).encode(StatePacket(Side.MASTER, 1060, 0, now, (0.2,) * 6, 0, 1234)), now)
+    acc, *_ = _stream(link, seq, j, t, 300, 1234)
+    # the first 4 (times t .. t + 3h) are not newer than the forged one: stale; then all taken
+    assert all(acc[4:]), acc.index(False, 4)
