@@ -99,3 +99,23 @@ def test_default_stable_for_120_s(noise, delay_ms):
                                          f"network.s2m.delay_ms={delay_ms}"])).metrics
     assert m["status"] == "ok"
     assert m["growth_ratio"] <= 1.5
+
+
+def test_sim_cli_writes_metrics_trace_and_plots(tmp_path):
+    """`bilateral sim --out` writes metrics.json with the issue's keys, trace.npz and five PNGs."""
+    import json
+
+    from common.cli import main
+    assert main(["sim", "--duration-s", "1", "--out", str(tmp_path)]) == 0
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    for key in ("status", "diverged_at_s", "sync_error_rms_m", "sync_error_max_m",
+                "sync_error_after_release_max_m", "delayed_tracking_rms_m", "position_estimation_error_max_m",
+                "disturbance_estimation_error_rms", "chattering_index", "peak_force_n", "peak_torque_nm",
+                "operator_displacement_max_m", "growth_ratio", "sim_time_s", "wall_time_s", "config"):
+        assert key in m, key
+    assert m["config"]["sim"]["duration_s"] == 1.0
+    assert "chi_m" in np.load(tmp_path / "trace.npz").files
+    pngs = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert pngs == ["control_forces.png", "disturbance_estimation_error.png", "position_estimation_error.png",
+                    "sliding_variables.png", "trajectories.png"]
+    assert all((tmp_path / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
