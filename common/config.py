@@ -280,6 +280,9 @@ class RealtimeConfig:
     # SCHED_FIFO when permitted (root or CAP_SYS_NICE)
     realtime_priority: bool = False
     spin_us: float = 200.0
+    # telemetry is built on the loop thread only when this much time is left before the
+    # loop starts to spin for the next deadline (else a later step sends it)
+    telemetry_slack_us: float = 500.0
     # wait this long for the peer's liveliness token before saying it is unreachable
     peer_timeout_s: float = 5.0
     # run for this long and exit (0 = until Ctrl-C)
@@ -292,6 +295,7 @@ class RealtimeConfig:
     def __post_init__(self):
         _positive("telemetry_rate_hz", self.telemetry_rate_hz)
         _positive("spin_us", self.spin_us, allow_zero=True)
+        _positive("telemetry_slack_us", self.telemetry_slack_us, allow_zero=True)
         _positive("peer_timeout_s", self.peer_timeout_s)
         _positive("duration_s", self.duration_s, allow_zero=True)
 

@@ -203,6 +203,12 @@ class RateLoop:
         self.steps += 1
         return t
 
+    def slack_ns(self) -> int:
+        """Time left now before ``wait()`` starts to spin for the next deadline (< 0: late)."""
+        if self._next_deadline_ns is None:
+            return 0
+        return self._next_deadline_ns - self.spin_ns - self.clock.now_ns()
+
     def stats(self) -> dict:
         """Period error (actual - nominal period) p50/p99 over the window, max over the run."""
         n = min(self._n_errors, self._window)

@@ -276,7 +276,7 @@ class SideLoop:
                  publish_telemetry: Callable[[bytes], None] = lambda b: None,
                  force_source=None, nonce: int | None = None, realtime: bool = False,
                  record_trace: bool = False, on_state_packet: Callable | None = None,
-                 on_telemetry: Callable | None = None, threaded_telemetry: bool = False):
+                 on_telemetry: Callable | None = None):
         from common.side import SideCore
         from common.sliding_mode import switching_band
 
@@ -336,16 +336,15 @@ class SideLoop:
         self._band = (switching_band(dsmc, 0.0) * np.ones(3)).tolist() if self._controller == "dsmc" \
             else [float("nan")] * 3
         self._lengths = list(sc.arm.link_lengths_m)
-        # threaded: the loop thread only hands a snapshot over; building, encoding and
-        # publishing the message (~0.5 ms of Python) run on a telemetry thread while the
-        # loop thread sleeps (with a short GIL switch interval, see run_side)
+        # Telemetry (~0.1 ms of Python back to back, several times that cold) runs on the
+        # loop thread in the slack after a step: only when at least telemetry_slack_ns
+        # remain before the loop starts to spin for the next deadline, else it waits for a
+        # later step (newest wins). A telemetry thread instead held the GIL while the loop
+        # woke: p99 period error 300 us with SCHED_FIFO, 6 us without telemetry.
         self._tel_pending = None
-        self._tel_event = threading.Event()
-        self._tel_stop = False
-        self._tel_thread = None
-        if threaded_telemetry:
-            self._tel_thread = threading.Thread(target=self._telemetry_worker, name="telemetry", daemon=True)
-            self._tel_thread.start()
+        self.telemetry_slack_ns = int(sc.realtime.telemetry_slack_us * 1e3)
+        self.telemetry_deferred = 0   # steps a due message waited for slack
+        self._tel_waited = 0
 
     # -- control ---------------------------------------------------------------
     def handle_control(self, data: bytes) -> bool:
@@ -421,11 +420,19 @@ class SideLoop:
         if self.trace is not None:
             self.trace.append(rec, j, now, safe)
         if q is not None:
-            if self._tel_thread is not None:
-                self._tel_pending = (j, now, rec, q, safe)   # newest wins
-                self._tel_event.set()
+            self._tel_pending = (j, now, rec, q, safe)   # newest wins
+        if self._tel_pending is not None:
+            # an overloaded loop (never that much slack) still sends at half the rate
+            if self.loop.slack_ns() >= self.telemetry_slack_ns or self._tel_waited >= self.telemetry_every:
+                item, self._tel_pending = self._tel_pending, None
+                self._tel_waited = 0
+                try:
+                    self._telemetry(*item)
+                except Exception:  # telemetry must never take the arm down
+                    self.publish_errors += 1
             else:
-                self._telemetry(j, now, rec, q, safe)
+                self._tel_waited += 1
+                self.telemetry_deferred += 1
         self.steps += 1
         return rec
 
@@ -448,23 +455,8 @@ class SideLoop:
                             f"{self._u_bound:g} N): resetting this side", err=True)
         self.reset()
 
-    def _telemetry_worker(self) -> None:
-        while not self._tel_stop:
-            if not self._tel_event.wait(0.1):
-                continue
-            self._tel_event.clear()
-            item, self._tel_pending = self._tel_pending, None
-            if item is not None:
-                try:
-                    self._telemetry(*item)
-                except Exception:  # telemetry must never take the process down
-                    self.publish_errors += 1
-
     def close(self) -> None:
-        self._tel_stop = True
-        if self._tel_thread is not None:
-            self._tel_event.set()
-            self._tel_thread.join(timeout=1.0)
+        """Nothing to release (kept for the shell's shutdown sequence)."""
 
     def telemetry_message(self, j: int, now_ns: int, rec, q, safe: bool) -> dict:
         from common import telemetry
@@ -519,6 +511,7 @@ class SideLoop:
                      "delay_p50_ms": ls["delay_p50_ms"], "delay_p99_ms": ls["delay_p99_ms"],
                      "delay_samples": ls["delay_samples"], "stale": ls["stale"]},
             "state_sent": self.state_sent, "telemetry_sent": self.telemetry_sent,
+            "telemetry_deferred_steps": self.telemetry_deferred,
             "publish_errors": self.publish_errors, "resets": self.resets, "divergences": self.divergences,
             "invalid_control": self.invalid_control, "last_control_error": self.last_control_error,
             "safe_at_exit": bool(self.safe),
@@ -658,11 +651,10 @@ def run_side(args: argparse.Namespace, side: str) -> int:
     # The loop object first: with --realtime-priority it puts this thread in SCHED_FIFO
     # before zenoh starts its threads, so they inherit it (otherwise a normal-priority zenoh
     # thread holding the GIL is preempted by the other side's FIFO loop: priority inversion).
-    node = SideLoop(sc, side, realtime=rt.realtime_priority, record_trace=bool(args.out),
-                    threaded_telemetry=True)
+    node = SideLoop(sc, side, realtime=rt.realtime_priority, record_trace=bool(args.out))
     if node.loop.realtime_ok:
         # a thread waiting for the GIL gets it within 0.2 ms (default 5 ms): zenoh callbacks
-        # and the telemetry thread never hold up the loop for long, nor it them. Only under
+        # and the liveliness poller never hold up the loop for long, nor it them. Only under
         # SCHED_FIFO: with normal scheduling the extra GIL hand-offs cost far more misses.
         sys.setswitchinterval(2e-4)
     try:

@@ -58,19 +58,29 @@ VECTOR_FIELDS = ("q", "chi", "chi_dot", "chi_hat", "chi_dot_hat", "x_d", "theta_
                  "s", "band", "u", "tau", "force_ext")
 
 
+_isfinite = math.isfinite
+
+
 def _clean(v: Any) -> Any:
     """JSON-safe: arrays to lists, non-finite floats to None."""
-    if isinstance(v, np.ndarray):
-        v = v.tolist()
+    t = type(v)
+    if t is float:
+        return v if _isfinite(v) else None
+    if t is np.ndarray:
+        v, t = v.tolist(), list
+    if t is list or t is tuple:
+        return [_clean(x) for x in v]
+    if t is dict:
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        return v if _isfinite(v) else None
+    if isinstance(v, np.integer):
+        return int(v)
     if isinstance(v, (list, tuple)):
         return [_clean(x) for x in v]
     if isinstance(v, dict):
         return {str(k): _clean(x) for k, x in v.items()}
-    if isinstance(v, (float, np.floating)):
-        v = float(v)
-        return v if math.isfinite(v) else None
-    if isinstance(v, np.integer):
-        return int(v)
     return v
 
 
@@ -78,13 +88,15 @@ def build(side: str, j: int, t_s: float, wall_ns: int, record, q, link_lengths_m
           safe: bool, controller: str, observer: str, link: dict | None = None,
           loop: dict | None = None) -> dict:
     """A telemetry message from a ``common.side.StepRecord``."""
+    chi, chi_dot, _, x_hat, x_d, theta_hat, theta_true, s, u, tau, force_ext = record.values
+    x_hat = list(x_hat.tolist() if isinstance(x_hat, np.ndarray) else x_hat)
     return {
         "v": SCHEMA_VERSION, "side": side, "j": int(j), "t_s": float(t_s), "wall_ns": int(wall_ns),
         "q": q, "link_lengths_m": list(link_lengths_m),
-        "chi": record.chi, "chi_dot": record.chi_dot,
-        "chi_hat": record.x_hat[:3], "chi_dot_hat": record.x_hat[3:], "x_d": record.x_d,
-        "theta_hat": record.theta_hat, "theta_true": record.theta_true,
-        "s": record.s, "band": band, "u": record.u, "tau": record.tau, "force_ext": record.force_ext,
+        "chi": chi, "chi_dot": chi_dot,
+        "chi_hat": x_hat[:3], "chi_dot_hat": x_hat[3:], "x_d": x_d,
+        "theta_hat": theta_hat, "theta_true": theta_true,
+        "s": s, "band": band, "u": u, "tau": tau, "force_ext": force_ext,
         "safe": bool(safe), "controller": controller, "observer": observer,
         "link": link or {}, "loop": loop or {},
     }

@@ -39,6 +39,29 @@ def test_state_every_step_telemetry_decimated_to_rate():
     assert np.diff([p.sample_time_ns for p in pkts]).tolist() == [1_000_000] * 199
 
 
+def test_telemetry_waits_for_slack_before_the_next_deadline():
+    # telemetry runs on the loop thread only when >= telemetry_slack_us remain before the
+    # spin for the next deadline; a loop that never has that slack still sends at half rate
+    sc, node, states, tels = _loop(overrides=["realtime.telemetry_rate_hz=100", "realtime.spin_us=200",
+                                              "realtime.telemetry_slack_us=500"])
+    slow = {"ns": 0}
+    node.publish_state = lambda b: (states.append(b), node.clock.advance(slow["ns"]))
+    node.step()                          # step 0: 800 us of slack -> sent at once
+    assert len(tels) == 1 and json.loads(tels[0])["j"] == 0
+    slow["ns"] = 400_000                 # 1000 - 400 - 200 = 400 us < 500 us of slack
+    for _ in range(10):
+        node.step()
+    assert len(tels) == 1 and node.telemetry_deferred == 1    # step 10's message waits
+    slow["ns"] = 0
+    node.step()                          # step 11 has the slack: step 10's message goes out
+    assert len(tels) == 2 and json.loads(tels[1])["j"] == 10
+    slow["ns"] = 400_000
+    for _ in range(60):                  # never any slack: sent after 10 steps of waiting (newest)
+        node.step()
+    assert [json.loads(t)["j"] for t in tels[2:]] == [30, 50, 70]
+    assert node.summary()["telemetry_deferred_steps"] == node.telemetry_deferred > 0
+
+
 def test_packet_published_before_the_step_is_the_steps_estimate():
     sc, node, states, _ = _loop()
     recs = [node.step() for _ in range(50)]

@@ -136,17 +136,13 @@ class FakePeers:
         chi = np.asarray(chi, dtype=float)
         q = inverse_kinematics(chi)
         theta_true = np.array([0.3 * math.sin(1.3 * t), -0.5 + 0.1 * math.cos(0.7 * t), 0.05])
-        rec = type("R", (), {})()
-        rec.chi = chi
-        rec.chi_dot = np.zeros(3)
-        rec.x_hat = np.concatenate([chi + 0.002 * math.sin(5 * t), np.zeros(3)])
-        rec.x_d = np.asarray(x_d, dtype=float)
-        rec.theta_hat = theta_true + 0.05 * math.sin(3 * t)
-        rec.theta_true = theta_true
-        rec.s = 0.01 * np.array([math.sin(2 * t), math.cos(2 * t), 0.5 * math.sin(t)])
-        rec.u = 20.0 * np.array([math.sin(t), math.cos(t), 0.1])
-        rec.tau = np.zeros(3)
-        rec.force_ext = np.zeros(3)
+        from common.side import StepRecord
+
+        # StepRecord fields: chi, chi_dot, y, x_hat, x_d, theta_hat, theta_true, s, u, tau, force_ext
+        rec = StepRecord(chi, np.zeros(3), chi, np.concatenate([chi + 0.002 * math.sin(5 * t), np.zeros(3)]),
+                         np.asarray(x_d, dtype=float), theta_true + 0.05 * math.sin(3 * t), theta_true,
+                         0.01 * np.array([math.sin(2 * t), math.cos(2 * t), 0.5 * math.sin(t)]),
+                         20.0 * np.array([math.sin(t), math.cos(t), 0.1]), np.zeros(3), np.zeros(3))
         delay = self.impairment["m2s" if side == "slave" else "s2m"]["delay_ms"]
         link = {"received": j, "accepted": j, "dropped": {"bad_crc": j // 500}, "lost": j // 100,
                 "reordered": 0, "duplicates": 0, "safe_state_entries": 0, "delay_p50_ms": delay + 0.2,
