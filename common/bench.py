@@ -382,6 +382,47 @@ def bench_realtime(duration_s: float, fifo: bool, out_dir: Path, scenario_name: 
     return res
 
 
+def _child_floor(fifo: bool, duration_s: float, spin_us: float) -> int:
+    """A bare 1 kHz RateLoop, no work, no zenoh: prints its stats as one JSON line."""
+    from common.loop import MonotonicClock, RateLoop
+
+    loop = RateLoop(1_000_000, MonotonicClock(), int(spin_us * 1e3), realtime=fifo,
+                    window=int(duration_s * 1000) + 10)
+    n = int(duration_s * 1000)
+    while loop.steps + loop.missed_deadlines < n:
+        loop.wait()
+    print(json.dumps(loop.stats()), flush=True)
+    return 0
+
+
+def bench_realtime_floor(duration_s: float, fifo: bool, n_loops: int = 2) -> dict:
+    """What this machine allows a Python 1 kHz loop: ``n_loops`` bare RateLoops (the sides'
+    pacing and spin, no work, no zenoh) side by side for ``duration_s``. Misses here are
+    the host's (hypervisor, kernel), not ours; a C loop measured the same (README)."""
+    from common.config import RealtimeConfig
+
+    spin_us = RealtimeConfig().spin_us
+    log(f"real-time floor ({'SCHED_FIFO' if fifo else 'normal scheduling'}): {n_loops} bare 1 kHz loops "
+        f"for {duration_s:g} s ...")
+    cmd = [sys.executable, "-m", "common.bench", "--child", "floor", "1" if fifo else "0", f"{duration_s:g}",
+           f"{spin_us:g}"]
+    procs = [subprocess.Popen(cmd, cwd=str(ROOT), env=_child_env(), stdout=subprocess.PIPE, text=True)
+             for _ in range(n_loops)]
+    loops = []
+    for p in procs:
+        stdout, _ = p.communicate(timeout=duration_s + 60)
+        loops.append(json.loads(stdout.strip().splitlines()[-1]))
+    res = {"duration_s": duration_s, "loops": loops,
+           "missed_deadlines": sum(x["missed_deadlines"] for x in loops),
+           "missed_fraction": max(missed_fraction(x["missed_deadlines"], x["steps"]) for x in loops),
+           "period_error_p99_us": max(x["period_error_p99_us"] for x in loops),
+           "period_error_max_us": max(x["period_error_max_us"] for x in loops),
+           "realtime_granted": all(x["realtime"] for x in loops)}
+    log(f"  missed {res['missed_deadlines']}, period error p99 {_fmt(res['period_error_p99_us'])} us "
+        f"(max {_fmt(res['period_error_max_us'])})")
+    return res
+
+
 # --------------------------------------------------------------------------- packet path latency
 
 _PAYLOAD = 200
@@ -596,6 +637,9 @@ def flat_results(r: dict) -> dict:
         out[f"realtime_{name}_missed_deadlines"] = run.get("missed_deadlines")
         out[f"realtime_{name}_missed_fraction"] = run.get("missed_fraction")
         out[f"realtime_{name}_period_error_p99_us"] = run.get("period_error_p99_us")
+        floor = rt.get(f"floor_{name}") or {}
+        out[f"realtime_floor_{name}_missed_deadlines"] = floor.get("missed_deadlines")
+        out[f"realtime_floor_{name}_period_error_p99_us"] = floor.get("period_error_p99_us")
     src = fifo or normal or {}
     out["relay_release_error_p50_us"] = src.get("relay_release_error_p50_us")
     out["relay_release_error_p99_us"] = src.get("relay_release_error_p99_us")
@@ -658,6 +702,13 @@ def render_markdown(r: dict) -> str:
                                  f"{sd['missed_deadlines']} of {sd['steps'] + sd['missed_deadlines']} | "
                                  + (f"{_fmt(s['relay_release_error_p50_us'])} / "
                                     f"{_fmt(s['relay_release_error_p99_us'])} |" if side == "master" else " |"))
+            fl = rt.get(f"floor_{name}")
+            if fl:
+                for i, x in enumerate(fl["loops"]):
+                    lines.append(f"| {label}, {fl['duration_s']:g} s, *floor: bare loop {i + 1} (no work, no "
+                                 f"zenoh)* | {_fmt(x['period_error_p50_us'])} / {_fmt(x['period_error_p99_us'])} / "
+                                 f"{_fmt(x['period_error_max_us'])} | {x['missed_deadlines']} of "
+                                 f"{x['steps'] + x['missed_deadlines']} | |")
         lines.append("")
     pp = r.get("packet_path")
     if pp:
@@ -765,6 +816,11 @@ def run(args: argparse.Namespace) -> int:
             d = out / f"realtime_{name}"
             d.mkdir(parents=True, exist_ok=True)
             try:
+                r["realtime"][f"floor_{name}"] = bench_realtime_floor(rt_s, fifo)
+            except Exception as exc:
+                log(f"  floor run failed: {type(exc).__name__}: {exc}")
+                r["realtime"][f"floor_{name}"] = None
+            try:
                 r["realtime"][name] = bench_realtime(rt_s, fifo, d, args.scenario)
             except Exception as exc:  # keep the rest of the bench
                 log(f"  real-time run failed: {exc}")
@@ -817,6 +873,8 @@ def _json_clean(v):
 
 
 def _child_main(argv: list[str]) -> int:
+    if argv[0] == "floor":
+        return _child_floor(argv[1] == "1", float(argv[2]), float(argv[3]))
     role, mode, ep, key, dur = argv[:5]
     if role == "pub":
         return _child_pub(mode, ep, key, float(dur))

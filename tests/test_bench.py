@@ -91,3 +91,16 @@ def test_quick_bench_writes_json_and_markdown(tmp_path):
     md = (out / "bench.md").read_text()
     assert "side step / DART step" in md and "| CPU |" in md and "target" in md
     assert "lockstep_realtime_factor" in proc.stdout  # the one-screen summary
+
+
+def test_realtime_floor_runs_bare_loops_in_child_processes():
+    res = bench.bench_realtime_floor(0.3, fifo=False, n_loops=2)
+    assert len(res["loops"]) == 2
+    for x in res["loops"]:
+        assert x["steps"] + x["missed_deadlines"] == 300   # every deadline of 0.3 s at 1 kHz
+        assert x["period_us"] == 1000.0 and x["realtime"] is False
+    assert res["missed_deadlines"] == sum(x["missed_deadlines"] for x in res["loops"])
+    assert res["period_error_p99_us"] == max(x["period_error_p99_us"] for x in res["loops"])
+    flat = bench.flat_results({"realtime": {"floor_normal": res}})
+    assert flat["realtime_floor_normal_missed_deadlines"] == res["missed_deadlines"]
+    assert flat["realtime_floor_fifo_missed_deadlines"] is None
