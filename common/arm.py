@@ -109,6 +109,8 @@ class Arm:
                                                         for m in cfg.link_masses_kg))
         self.nominal_skel = build_skeleton(nominal_cfg, name + "_nominal")
         self.nominal_skel.setGravity(np.array([0.0, -cfg.gravity_mps2, 0.0]))
+        self._nominal_k = float(cfg.nominal_mass_factor)
+        self._tau_buf = np.zeros(3)
         self._l = tuple(float(x) for x in cfg.link_lengths_m)
         self._dist_a = np.asarray(cfg.disturbance_amplitude_nm, dtype=float)
         self._dist_w = np.asarray(cfg.disturbance_freq_radps, dtype=float)
@@ -161,15 +163,21 @@ class Arm:
         sk.setVelocities(dq)
         return sk.getMassMatrix(), sk.getCoriolisForces(), sk.getGravityForces()
 
-    def nominal_dynamics_scalar(self, q, dq, gravity: bool = True):
-        """Nominal M (row-major, 9 floats), C dq and g (3 floats each; g None unless
-        ``gravity``: DART computes it on demand) at (q, dq), numpy arrays."""
-        sk = self.nominal_skel
-        sk.setPositions(q)
-        sk.setVelocities(dq)
+    def nominal_dynamics_scalar(self, gravity: bool = True):
+        """``nominal_dynamics`` at the arm's current state on floats: M (row-major, 9
+        floats), C dq and g (3 floats each; g None unless ``gravity``). The nominal arm
+        differs from the plant only by the factor k on every link's mass (and so inertia),
+        and rigid-body dynamics are linear in those: M, C dq and g are k times the
+        plant's, read from the plant's skeleton at no set-state cost."""
+        sk = self.skel
+        k = self._nominal_k
         (m0, m1, m2), (m3, m4, m5), (m6, m7, m8) = sk.getMassMatrix().tolist()
-        Cdq = sk.getCoriolisForces().tolist()
-        return (m0, m1, m2, m3, m4, m5, m6, m7, m8), Cdq, (sk.getGravityForces().tolist() if gravity else None)
+        c0, c1, c2 = sk.getCoriolisForces().tolist()
+        M = (k * m0, k * m1, k * m2, k * m3, k * m4, k * m5, k * m6, k * m7, k * m8)
+        if gravity:
+            g0, g1, g2 = sk.getGravityForces().tolist()
+            return M, (k * c0, k * c1, k * c2), (k * g0, k * g1, k * g2)
+        return M, (k * c0, k * c1, k * c2), None
 
     def step(self, tau: np.ndarray, task_force: np.ndarray | None = None) -> None:
         """Apply joint torque tau plus J^T F for an external task force F (operator or
@@ -195,7 +203,11 @@ class Arm:
             tau1 = tau1 + (J[1] * f0 + J[4] * f1 + J[7] * f2)
             tau2 = tau2 + (J[2] * f0 + J[5] * f1 + J[8] * f2)
         skel = self.skel
-        skel.setForces(np.array((tau0, tau1, tau2)))
+        buf = self._tau_buf  # setForces copies it
+        buf[0] = tau0
+        buf[1] = tau1
+        buf[2] = tau2
+        skel.setForces(buf)
         self.world.step()
         self.ddq = ddq = skel.getAccelerations()
         self.t_s = t + self.h_s

@@ -177,7 +177,7 @@ class SideCore:
         # nominal model (5)-(7) from the encoders: M_o = J^-T M J^-1, H = M_o^-1 = J M^-1 J^T,
         # f = J' q' - J M^-1 C q' (gravity and the rest are in Theta)
         dsmc = self.kind == "dsmc"
-        M, Cdq, g = arm.nominal_dynamics_scalar(q_a, dq_a, gravity=not dsmc)
+        M, Cdq, g = arm.nominal_dynamics_scalar(gravity=not dsmc)
         Mi = inv3_scalar(M)
         Ji = inv3_scalar(J)
         j0, j1, j2, j3, j4, j5, j6, j7, j8 = J

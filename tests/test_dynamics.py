@@ -47,6 +47,24 @@ def test_dart_matches_analytic_model(arm, q, dq):
 
 
 @pytest.mark.parametrize("q,dq", CONFIGS)
+def test_nominal_dynamics_is_the_analytic_model_with_scaled_masses(arm, q, dq):
+    # the controller's fast path reads k M, k C dq, k g off the plant's skeleton
+    cfg = arm.cfg
+    k = cfg.nominal_mass_factor
+    assert k != 1.0
+    nominal = PlanarArmModel(cfg.link_lengths_m, tuple(k * m for m in cfg.link_masses_kg), cfg.gravity_mps2)
+    arm.skel.setPositions(q)
+    arm.skel.setVelocities(dq)
+    M, Cdq, g = arm.nominal_dynamics_scalar(gravity=True)
+    np.testing.assert_allclose(np.reshape(M, (3, 3)), nominal.mass_matrix(q), atol=1e-12)
+    np.testing.assert_allclose(Cdq, nominal.coriolis_forces(q, dq), atol=1e-11)
+    np.testing.assert_allclose(g, nominal.gravity_forces(q), atol=1e-11)
+    for a, b in zip((np.reshape(M, (3, 3)), Cdq, g), arm.nominal_dynamics(q, dq)):  # the nominal skeleton
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-14)
+    assert arm.nominal_dynamics_scalar(gravity=False)[2] is None
+
+
+@pytest.mark.parametrize("q,dq", CONFIGS)
 def test_coriolis_from_lagrangian(q, dq):
     """C(q, q') q' = M'(q) q' - 1/2 d/dq (q'^T M q'), by central differences."""
     model = PlanarArmModel((2.05, 2.05, 0.5), (1.0, 1.0, 0.3))
