@@ -84,15 +84,19 @@ def _clean(v: Any) -> Any:
     return v
 
 
+def _plain(v):
+    """A record field as plain Python (lists or tuples of floats)."""
+    return v.tolist() if isinstance(v, np.ndarray) else v
+
+
 def build(side: str, j: int, t_s: float, wall_ns: int, record, q, link_lengths_m, band,
           safe: bool, controller: str, observer: str, link: dict | None = None,
           loop: dict | None = None) -> dict:
     """A telemetry message from a ``common.side.StepRecord``."""
-    chi, chi_dot, _, x_hat, x_d, theta_hat, theta_true, s, u, tau, force_ext = record.values
-    x_hat = list(x_hat.tolist() if isinstance(x_hat, np.ndarray) else x_hat)
+    chi, chi_dot, _, x_hat, x_d, theta_hat, theta_true, s, u, tau, force_ext = map(_plain, record.values)
     return {
         "v": SCHEMA_VERSION, "side": side, "j": int(j), "t_s": float(t_s), "wall_ns": int(wall_ns),
-        "q": q, "link_lengths_m": list(link_lengths_m),
+        "q": _plain(q), "link_lengths_m": list(link_lengths_m),
         "chi": chi, "chi_dot": chi_dot,
         "chi_hat": x_hat[:3], "chi_dot_hat": x_hat[3:], "x_d": x_d,
         "theta_hat": theta_hat, "theta_true": theta_true,
@@ -102,8 +106,19 @@ def build(side: str, j: int, t_s: float, wall_ns: int, record, q, link_lengths_m
     }
 
 
+_dumps = json.JSONEncoder(separators=(",", ":"), check_circular=False).encode
+
+
 def encode(msg: dict) -> bytes:
-    return json.dumps(_clean(msg), separators=(",", ":")).encode()
+    """Compact JSON with non-finite floats as null. Straight to ``json`` when it can take
+    the message as is (the common case, a third of the cost of cleaning it first)."""
+    try:
+        text = _dumps(msg)
+    except TypeError:  # numpy scalars or arrays somewhere
+        text = None
+    if text is None or "NaN" in text or "Infinity" in text:
+        text = _dumps(_clean(msg))
+    return text.encode()
 
 
 def decode(data: bytes) -> dict | None:

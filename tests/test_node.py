@@ -192,3 +192,16 @@ def test_hold_reference_before_first_packet():
     x0 = np.arange(6.0)
     xd, xdn, safe = hold_reference(link, x0, 0)
     assert xd is x0 and xdn is x0 and safe is False
+
+
+def test_telemetry_encode_nonfinite_to_null_numpy_to_lists():
+    from common import telemetry
+
+    plain = {"v": 1, "u": [1.5, -2.0, 0.25], "link": {"delay_p50_ms": 300.5, "mode": "playout"}}
+    assert json.loads(telemetry.encode(plain)) == plain
+    odd = {"v": 1, "u": np.array([1.0, np.nan, np.inf]), "n": np.int64(3), "x": (float("-inf"), 2.0),
+           "loop": {"p99": float("nan"), "text": "no NaN here"}}
+    data = telemetry.encode(odd)
+    assert b"NaN" not in data.replace(b"no NaN here", b"") and b"Infinity" not in data
+    assert json.loads(data) == {"v": 1, "u": [1.0, None, None], "n": 3, "x": [None, 2.0],
+                                "loop": {"p99": None, "text": "no NaN here"}}
