@@ -291,14 +291,10 @@ class Link:
         self.dropped[reason] += 1
         return False
 
-    def _admit(self, pkt: StatePacket, now_ns: int) -> str | None:
-        """None if ``pkt`` is taken, else the drop reason."""
-        return self._admit_fields(now_ns, pkt.side, seq, pkt.sample_index, pkt.sample_time_ns, pkt.x,
-                                  flags, pkt.session)
-
     def _admit_fields(self, now_ns: int, side: Side, seq: int, j: int, t: int, x: tuple, flags: int,
                       session: int) -> str | None:
-        """``_admit`` on the packet's fields (in StatePacket order after ``now_ns``)."""
+        """None if the packet with these fields (in StatePacket order after ``now_ns``) is
+        taken, else the drop reason."""
         if side != self.peer:
             return "wrong_side"
         delay = now_ns - t
