@@ -60,7 +60,7 @@ from typing import Literal
 import numpy as np
 
 from common.errors import ConfigError
-from common.packet import FLAG_SAFE_STATE, REASONS, Codec, PacketError, Side, StatePacket
+from common.packet import FLAG_SAFE_STATE, REASONS, Codec, PacketError, Side
 
 NextSource = Literal["buffer", "interpolated", "extrapolated", "none"]
 
