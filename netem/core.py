@@ -125,6 +125,7 @@ import dataclasses
 import heapq
 import math
 import re
+from array import array
 from collections import deque
 from dataclasses import dataclass
 from itertools import count as _count
@@ -733,6 +734,23 @@ class Event(NamedTuple):
 
 _U_BLOCK = 4096
 _DELAY_RING = 65536
+
+
+def delay_percentiles_ms(ring_ns) -> tuple[float, float]:
+    """(p50, p99) in ms of an int64 buffer of delays in ns (numpy's linear
+    interpolation; NaN if empty). numpy sorts without the GIL."""
+    n = len(ring_ns)
+    if n == 0:
+        return float("nan"), float("nan")
+    a = np.sort(np.frombuffer(ring_ns, dtype=np.int64))
+    out = []
+    for q in (0.50, 0.99):
+        pos = q * (n - 1)
+        lo = int(pos)
+        hi = min(lo + 1, n - 1)
+        v_lo = float(a[lo])
+        out.append((v_lo + (float(a[hi]) - v_lo) * (pos - lo)) / 1e6)
+    return out[0], out[1]
 _COR_DELAY, _COR_LOSS, _COR_DUP, _COR_CORRUPT, _COR_REORDER = range(5)
 
 
@@ -786,7 +804,7 @@ class Emulator:
         self._d_m2 = 0.0
         self._d_min: int | None = None
         self._d_max: int | None = None
-        self._ring: list[int] = []
+        self._ring = array("q")  # int64: numpy reads it in place (a list costs 3x)
         self._ring_i = 0
         self._burst = 0
         self._bursts_n = 0
@@ -1242,8 +1260,13 @@ class Emulator:
         return self._queued()
 
     # ---- statistics ----------------------------------------------------------
-    def stats(self) -> dict:
-        """Counters and measured delays.
+    def delay_samples(self) -> array:
+        """A copy of the ring of the last delivered packets' delays (ns), for
+        ``delay_percentiles_ms`` away from a lock (``stats(percentiles=False)``)."""
+        return array("q", self._ring)
+
+    def stats(self, percentiles: bool = True) -> dict:
+        """Counters and measured delays (``percentiles=False``: p50/p99 left NaN).
 
         ``sent`` counts ``send`` calls; duplicates add to ``duplicated``, so
         ``sent + duplicated == delivered + dropped_loss + dropped_limit +
@@ -1254,12 +1277,7 @@ class Emulator:
         mean/std/min/max use all of them.  Loss bursts are runs of consecutive
         ``send`` calls dropped by the loss model (the running one included).
         """
-        ring = self._ring
-        if ring:
-            arr = np.asarray(ring, dtype=float)
-            p50, p99 = np.percentile(arr, [50, 99]) / 1e6
-        else:
-            p50 = p99 = float("nan")
+        p50, p99 = delay_percentiles_ms(self._ring) if percentiles else (float("nan"), float("nan"))
         n = self._d_n
         bursts_n, bursts_sum, bursts_max = self._bursts_n, self._bursts_sum, self._bursts_max
         if self._burst:

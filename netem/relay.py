@@ -28,7 +28,7 @@ from array import array
 from common import node
 from common.dataclass_io import from_dict, merge, to_dict
 from common.errors import ConfigError, UserError
-from netem.core import Emulator, Impairment
+from netem.core import Emulator, Impairment, delay_percentiles_ms
 
 DIRECTIONS = ("m2s", "s2m")
 STATS_RATE_HZ = 10.0
@@ -80,6 +80,12 @@ class ReleaseErrors:
         self._n += 1
         if err_ns > self.max_ns:
             self.max_ns = err_ns
+
+    def snapshot(self) -> "ReleaseErrors":
+        """A copy, for ``stats`` away from the release thread's lock."""
+        c = ReleaseErrors.__new__(ReleaseErrors)
+        c._a, c._n, c._w, c.max_ns = array("q", self._a), self._n, self._w, self.max_ns
+        return c
 
     def stats(self) -> dict:
         import numpy as np
@@ -192,17 +198,24 @@ class Relay:
             self._thread.join(timeout=2.0)
 
     def stats(self) -> dict:
+        # Under the lock only what is cheap: the counters and a copy of each delay ring.
+        # The percentiles of 65536 delays (0.35-1 ms) would hold up arrivals and releases.
         with self.cond:
             out = {}
+            rings = {}
             for d, em in self.emulators.items():
                 imp = em.impairment
-                out[d] = {**em.stats(), "netem": imp.to_netem(), "impairment": to_dict(imp),
+                out[d] = {**em.stats(percentiles=False), "netem": imp.to_netem(), "impairment": to_dict(imp),
                           "received": self.received[d], "published": self.published[d]}
-            out["release_error_us"] = self.errors.stats()
+                rings[d] = em.delay_samples()
             out["config_errors"] = self.config_errors
             out["last_config_error"] = self.last_config_error
             out["publish_errors"] = self.publish_errors
-            return out
+            errors = self.errors.snapshot()
+        for d, ring in rings.items():
+            out[d]["delay_ms_p50"], out[d]["delay_ms_p99"] = delay_percentiles_ms(ring)
+        out["release_error_us"] = errors.stats()
+        return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -617,3 +617,25 @@ def test_per_call_cost_on_a_constant_delay_link():
         emu.poll(now)
     per_call = (time.perf_counter() - t0) / (2 * n)
     assert per_call < 10e-6  # measured ~0.8 us; generous for slow CI machines
+
+
+def test_delay_percentiles_match_numpy_and_stats_without_them():
+    from array import array
+
+    from netem.core import delay_percentiles_ms
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 7, 1000):
+        ring = array("q", rng.integers(0, 10**9, n).tolist())
+        p50, p99 = delay_percentiles_ms(ring)
+        np.testing.assert_allclose((p50, p99), np.percentile(np.asarray(ring, dtype=float), [50, 99]) / 1e6,
+                                   rtol=1e-12)
+    assert all(np.isnan(delay_percentiles_ms(array("q"))))
+    em = Emulator(Impairment(delay_ms=10.0, jitter_ms=2.0), seed=1)
+    for k in range(500):
+        em.send(b"x", k * 1_000_000)
+        em.poll(k * 1_000_000)
+    full, lean = em.stats(), em.stats(percentiles=False)
+    assert np.isnan(lean["delay_ms_p99"]) and lean["delivered"] == full["delivered"] > 0
+    assert (full["delay_ms_p50"], full["delay_ms_p99"]) == delay_percentiles_ms(em.delay_samples())
+    assert 5.0 < full["delay_ms_p50"] < 15.0
