@@ -382,12 +382,12 @@ def bench_realtime(duration_s: float, fifo: bool, out_dir: Path, scenario_name: 
     return res
 
 
-def _child_floor(fifo: bool, duration_s: float, spin_us: float) -> int:
+def _child_floor(fifo: bool, duration_s: float, spin_us: float, fair_slice_us: float) -> int:
     """A bare 1 kHz RateLoop, no work, no zenoh: prints its stats as one JSON line."""
     from common.loop import MonotonicClock, RateLoop
 
     loop = RateLoop(1_000_000, MonotonicClock(), int(spin_us * 1e3), realtime=fifo,
-                    window=int(duration_s * 1000) + 10)
+                    window=int(duration_s * 1000) + 10, fair_slice_us=fair_slice_us)
     n = int(duration_s * 1000)
     while loop.steps + loop.missed_deadlines < n:
         loop.wait()
@@ -401,11 +401,11 @@ def bench_realtime_floor(duration_s: float, fifo: bool, n_loops: int = 2) -> dic
     the host's (hypervisor, kernel), not ours; a C loop measured the same (README)."""
     from common.config import RealtimeConfig
 
-    spin_us = RealtimeConfig().spin_us
+    rt = RealtimeConfig()   # the sides' pacing and scheduling settings
     log(f"real-time floor ({'SCHED_FIFO' if fifo else 'normal scheduling'}): {n_loops} bare 1 kHz loops "
         f"for {duration_s:g} s ...")
     cmd = [sys.executable, "-m", "common.bench", "--child", "floor", "1" if fifo else "0", f"{duration_s:g}",
-           f"{spin_us:g}"]
+           f"{rt.spin_us:g}", f"{rt.fair_slice_us:g}"]
     procs = [subprocess.Popen(cmd, cwd=str(ROOT), env=_child_env(), stdout=subprocess.PIPE, text=True)
              for _ in range(n_loops)]
     loops = []
@@ -874,7 +874,7 @@ def _json_clean(v):
 
 def _child_main(argv: list[str]) -> int:
     if argv[0] == "floor":
-        return _child_floor(argv[1] == "1", float(argv[2]), float(argv[3]))
+        return _child_floor(argv[1] == "1", float(argv[2]), float(argv[3]), float(argv[4]))
     role, mode, ep, key, dur = argv[:5]
     if role == "pub":
         return _child_pub(mode, ep, key, float(dur))

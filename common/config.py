@@ -280,6 +280,9 @@ class RealtimeConfig:
     # SCHED_FIFO when permitted (root or CAP_SYS_NICE)
     realtime_priority: bool = False
     spin_us: float = 200.0
+    # without SCHED_FIFO, ask the fair scheduler for this time slice (us; 0 = the kernel's
+    # default, 1.4 ms here): a waking loop then waits less behind other tasks
+    fair_slice_us: float = 100.0
     # telemetry is built on the loop thread only when this much time is left before the
     # loop starts to spin for the next deadline (else a later step sends it)
     telemetry_slack_us: float = 500.0
@@ -296,6 +299,9 @@ class RealtimeConfig:
         _positive("telemetry_rate_hz", self.telemetry_rate_hz)
         _positive("spin_us", self.spin_us, allow_zero=True)
         _positive("telemetry_slack_us", self.telemetry_slack_us, allow_zero=True)
+        if not (self.fair_slice_us == 0 or 100.0 <= self.fair_slice_us <= 100_000.0):
+            raise ConfigError("fair_slice_us", f"must be 0 (kernel default) or in [100, 100000] us, "
+                                               f"got {self.fair_slice_us}")
         _positive("peer_timeout_s", self.peer_timeout_s)
         _positive("duration_s", self.duration_s, allow_zero=True)
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import errno
 import os
+import sys
 import time
 from array import array
 from typing import Protocol
@@ -128,6 +129,7 @@ class RateLoop:
         *,
         window: int = 10_000,
         realtime_priority: int = 50,
+        fair_slice_us: float = 0.0,
     ):
         if int(period_ns) <= 0:
             raise ValueError(f"period_ns must be > 0, got {period_ns}")
@@ -144,6 +146,11 @@ class RateLoop:
         self.realtime_ok, self.realtime_message = (
             set_realtime_priority(realtime_priority) if realtime else (False, "not requested")
         )
+        # without SCHED_FIFO: a short fair-scheduler slice, so a waking loop waits less
+        # for a task in the middle of its slice (``set_fair_slice``)
+        self.slice_ok, self.slice_message = False, "not requested"
+        if fair_slice_us > 0 and not self.realtime_ok:
+            self.slice_ok, self.slice_message = set_fair_slice(fair_slice_us)
         self.reset()
 
     def reset(self) -> None:
@@ -228,6 +235,7 @@ class RateLoop:
             "steps": self.steps,
             "period_us": self.period_ns / 1e3,
             "realtime": self.realtime_ok,
+            "fair_slice": self.slice_ok,
         }
 
 
@@ -260,3 +268,45 @@ def set_realtime_priority(priority: int = 50) -> tuple[bool, str]:
         name = errno.errorcode.get(exc.errno or 0, str(exc.errno))
         return False, f"SCHED_FIFO failed ({name}: {exc.strerror}); continuing with normal scheduling"
     return True, f"SCHED_FIFO priority {priority}"
+
+
+# struct sched_attr of sched_setattr(2): size, policy, flags, nice, priority, runtime,
+# deadline, period, util_min, util_max
+_SCHED_ATTR = "IIQiIQQQII"
+_SYS_SCHED_SETATTR = {"x86_64": (314, 315), "aarch64": (274, 275)}  # (setattr, getattr)
+
+
+def set_fair_slice(slice_us: float) -> tuple[bool, str]:
+    """Ask the fair scheduler (EEVDF, Linux >= 6.12) for a ``slice_us`` time slice for
+    this thread (sched_setattr with sched_runtime under SCHED_OTHER: no privilege needed;
+    the kernel takes 100 us to 100 ms). (ok, message); never raises.
+
+    The default slice here is 1.4 ms: a loop that wakes while another task has just
+    started its slice may wait that long, which is a missed deadline at 1 kHz. With 100 us
+    the 1 kHz demo without SCHED_FIFO missed about half as many deadlines."""
+    import ctypes
+    import platform
+    import struct
+
+    nrs = _SYS_SCHED_SETATTR.get(platform.machine())
+    if not sys.platform.startswith("linux") or nrs is None:
+        return False, "a fair-scheduler slice needs Linux on x86_64 or aarch64; kernel default slice"
+    slice_ns = int(slice_us * 1e3)
+    if not 100_000 <= slice_ns <= 100_000_000:
+        return False, f"fair slice must be in [100, 100000] us, got {slice_us:g}; kernel default slice"
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        size = struct.calcsize(_SCHED_ATTR)
+        attr = ctypes.create_string_buffer(struct.pack(_SCHED_ATTR, size, os.SCHED_OTHER, 0,
+                                                       os.getpriority(os.PRIO_PROCESS, 0), 0, slice_ns,
+                                                       0, 0, 0, 0))
+        if libc.syscall(nrs[0], 0, attr, 0) != 0:
+            err = ctypes.get_errno()
+            return False, (f"fair slice not set ({errno.errorcode.get(err, err)}: {os.strerror(err)}); "
+                           f"kernel default slice")
+        got = ctypes.create_string_buffer(size)
+        if libc.syscall(nrs[1], 0, got, size, 0) != 0 or struct.unpack(_SCHED_ATTR, got.raw)[5] != slice_ns:
+            return False, "fair slice not taken (a kernel before 6.12 has none); kernel default slice"
+    except (OSError, AttributeError) as exc:
+        return False, f"fair slice not set ({exc}); kernel default slice"
+    return True, f"normal scheduling, {slice_us:g} us fair slice"

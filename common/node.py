@@ -306,7 +306,8 @@ class SideLoop:
         self.clock = clock if clock is not None else MonotonicClock()
         # a short window keeps the live loop.stats() cheap (it sorts the window); the whole
         # run's period errors are kept in period_errors_ns for summary()
-        self.loop = RateLoop(self.h_ns, self.clock, int(sc.realtime.spin_us * 1e3), realtime, window=2000)
+        self.loop = RateLoop(self.h_ns, self.clock, int(sc.realtime.spin_us * 1e3), realtime, window=2000,
+                             fair_slice_us=sc.realtime.fair_slice_us if clock is None else 0.0)
         self.period_errors_ns = array("q")
         self.telemetry_every = max(1, int(round(1.0 / (sc.h_s * sc.realtime.telemetry_rate_hz))))
         self.publish_state = publish_state
@@ -712,6 +713,8 @@ def run_side(args: argparse.Namespace, side: str) -> int:
         if rt.realtime_priority or not node.loop.realtime_ok:
             log(side, f"scheduling: {node.loop.realtime_message}", err=not node.loop.realtime_ok
                 and rt.realtime_priority)
+        if not node.loop.realtime_ok and rt.fair_slice_us > 0:
+            log(side, f"scheduling: {node.loop.slice_message}")
         if recorder is not None:
             log(side, f"recording to {args.record}")
 

@@ -212,3 +212,20 @@ def test_real_clock_runs_about_300_steps_at_1khz():
     assert 295 <= s["steps"] + s["missed_deadlines"] <= 302
     assert -1000.0 <= s["period_error_p50_us"] <= 1000.0
     assert s["period_error_p99_us"] <= s["period_error_max_us"]
+
+
+def test_fair_slice_request_is_reported_and_never_raises():
+    import platform
+    import sys
+
+    from common.loop import set_fair_slice
+
+    ok, msg = set_fair_slice(50.0)   # below the kernel's 100 us floor
+    assert not ok and "[100, 100000]" in msg
+    ok, msg = set_fair_slice(100.0)
+    assert isinstance(ok, bool) and msg
+    if sys.platform.startswith("linux") and tuple(map(int, platform.release().split(".")[:2])) >= (6, 12):
+        assert ok, msg   # sched_setattr with sched_runtime: no privilege needed
+    loop = RateLoop(1_000_000, FakeClock(), fair_slice_us=100.0)
+    assert loop.slice_ok == ok and loop.stats()["fair_slice"] == ok
+    assert RateLoop(1_000_000, FakeClock()).slice_message == "not requested"
