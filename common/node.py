@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import json
 import math
 import os
@@ -724,6 +725,11 @@ def run_side(args: argparse.Namespace, side: str) -> int:
         t_start = time.monotonic_ns()
         timeout_ns = int(rt.peer_timeout_s * 1e9)
         step = node.step
+        # what start-up built lives as long as the process: out of the collector's sight,
+        # so a collection in the loop walks only what the loop made (a 1-gen collection
+        # took 0.3-0.9 ms in the loop; the one full collection here takes ~8 ms, once)
+        gc.collect()
+        gc.freeze()
         while not stop.is_set():
             step()
             now = node.loop.timing.wake_ns

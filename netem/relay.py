@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import json
 import threading
 import time
@@ -300,6 +301,8 @@ def run(args: argparse.Namespace) -> int:
         subs = [session.declare_subscriber(keys.master_state, lambda s: relay.arrive("m2s", s.payload.to_bytes())),
                 session.declare_subscriber(keys.slave_state, lambda s: relay.arrive("s2m", s.payload.to_bytes())),
                 session.declare_subscriber(keys.netem_config, lambda s: relay.configure(s.payload.to_bytes()))]
+        gc.collect()   # start-up's objects out of the collector's sight (see common.node)
+        gc.freeze()
         relay.start()
         log("netem", f"zenoh {zcfg.describe()}")
         log("netem", f"{keys.master_state} -> [{network.m2s.to_netem() or 'no impairment'}] -> "
