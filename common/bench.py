@@ -300,6 +300,60 @@ def bench_lockstep(scenario_name: str, duration_s: float) -> dict:
     return out
 
 
+# where a lockstep step's time goes: cProfile's own time per function, by part
+_PROFILE_PARTS = (
+    ("DART calls (dartpy)", lambda f, fn: "dartpy" in fn or "dartpy" in f),
+    ("arm: kinematics, nominal model, torque (common/arm.py)", lambda f, fn: f.endswith("common/arm.py")),
+    ("observer (common/observer.py)", lambda f, fn: f.endswith("common/observer.py")),
+    ("controller (common/sliding_mode.py, pd.py)",
+     lambda f, fn: f.endswith("common/sliding_mode.py") or f.endswith("common/pd.py")),
+    ("side step glue (common/side.py)", lambda f, fn: f.endswith("common/side.py")),
+    ("link (common/link.py)", lambda f, fn: f.endswith("common/link.py")),
+    ("packets (common/packet.py)", lambda f, fn: f.endswith("common/packet.py")),
+    ("emulator (netem/)", lambda f, fn: "/netem/" in f),
+    ("lockstep loop, operator, environment (common/sim.py, config.py, node.py)",
+     lambda f, fn: f.endswith(("common/sim.py", "common/config.py", "common/node.py"))),
+)
+
+
+def bench_lockstep_profile(scenario_name: str, steps: int = 3000) -> dict:
+    """Shares of a lockstep step's time by part (cProfile own time; the profiler's
+    per-call cost inflates many small calls, so read them as proportions)."""
+    import cProfile
+    import pstats
+
+    from common.config import load_scenario
+    from common.sim import Lockstep
+
+    sc = load_scenario(scenario_name, [f"sim.duration_s={(steps + 1000) * 1e-3:g}"])
+    ls = Lockstep(sc)
+    for _ in range(1000):  # past the start-up transient
+        ls.step()
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(steps):
+        ls.step()
+    prof.disable()
+    st = pstats.Stats(prof).stats  # {(file, line, name): (cc, nc, tottime, cumtime, callers)}
+    parts = {name: 0.0 for name, _ in _PROFILE_PARTS}
+    parts["other"] = 0.0
+    calls = 0
+    for (f, _, fn), (_, nc, tt, _, _) in st.items():
+        calls += nc
+        for name, match in _PROFILE_PARTS:
+            if match(f.replace("\\", "/"), fn):
+                parts[name] += tt
+                break
+        else:
+            parts["other"] += tt
+    total = sum(parts.values()) or 1.0
+    out = {"steps": steps, "calls_per_step": calls / steps,
+           "share": {k: v / total for k, v in parts.items()}}
+    log("  lockstep profile: " + ", ".join(f"{k.split(' (')[0]} {100 * v:.0f}%" for k, v in out["share"].items())
+        + f"; {out['calls_per_step']:.0f} calls per step")
+    return out
+
+
 # --------------------------------------------------------------------------- ports
 
 
@@ -686,6 +740,14 @@ def render_markdown(r: dict) -> str:
                 lines.append(f"| {label}, {s['sim_time_s']:g} s | {_fmt(s['realtime_factor'])} | "
                              f"{_fmt(s['us_per_lockstep_step'])} |")
         lines.append("")
+        prof = ls.get("profile")
+        if prof:
+            us = (ls.get("dsmc") or {}).get("us_per_lockstep_step")
+            lines += [f"| where a lockstep step goes (cProfile own time, {prof['calls_per_step']:.0f} Python-level "
+                      f"calls per step) | share | ~us per step |", "|---|---:|---:|"]
+            for k, v in prof["share"].items():
+                lines.append(f"| {k} | {100 * v:.0f} % | {_fmt(v * us) if us else '-'} |")
+            lines.append("")
     rt = r.get("realtime")
     if rt:
         lines += ["| real time, 1 kHz, master + slave + relay + dashboard | period error p50 / p99 / max (us) | "
@@ -806,6 +868,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         log(f"lockstep: paper scenario, {lock_s:g} s simulated, DSMC and PD ...")
         r["lockstep"] = bench_lockstep(args.scenario, lock_s)
+        r["lockstep"]["profile"] = bench_lockstep_profile(args.scenario, 1000 if quick else 3000)
 
     if args.skip_realtime:
         r["realtime"] = None

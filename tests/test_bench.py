@@ -84,12 +84,17 @@ def test_quick_bench_writes_json_and_markdown(tmp_path):
         assert isinstance(flat[key], float) and math.isfinite(flat[key]) and flat[key] > 0, key
     assert r["realtime"] is None and r["stress"] is None
     assert flat["realtime_fifo_missed_deadlines"] is None
+    prof = r["lockstep"]["profile"]
+    assert sum(prof["share"].values()) == pytest.approx(1.0)
+    assert prof["share"]["DART calls (dartpy)"] > 0.02 and prof["share"]["link (common/link.py)"] > 0.02
+    assert 50 < prof["calls_per_step"] < 1000
     pp = r["packet_path"]
     assert pp["packet_path"]["n"] > 1000 and pp["bare_zenoh_200B"]["n"] > 1000
     assert all(math.isfinite(x) for x in _numbers(r))
     assert {t["key"] for t in r["targets"]} == {t[0] for t in bench.TARGETS}
     md = (out / "bench.md").read_text()
     assert "side step / DART step" in md and "| CPU |" in md and "target" in md
+    assert "where a lockstep step goes" in md
     assert "lockstep_realtime_factor" in proc.stdout  # the one-screen summary
 
 
