@@ -136,7 +136,11 @@ class StateSender:
         return pkt
 
     def encode(self, j: int, sample_time_ns: int, x_hat, safe: bool) -> bytes:
-        return self.codec.encode(self.packet(j, sample_time_ns, x_hat, safe))
+        """``codec.encode(self.packet(...))`` without the packet object (same bytes)."""
+        seq = self.seq
+        self.seq = (seq + 1) & 0xFFFFFFFF
+        return self.codec.encode_fields(self.side, seq, self.nonce, j, sample_time_ns, tuple(x_hat),
+                                        FLAG_SAFE_STATE if safe else 0)
 
 
 def packet_json(pkt: StatePacket) -> dict:
@@ -410,10 +414,10 @@ class SideLoop:
         # The first step after a (re)start initialises the observer: publish after it.
         early = not self._first_step
         if early:
-            self._publish(j, now, core.own_state_estimate(), safe)
+            self._publish(j, now, core.own_state_estimate_tuple(), safe)
         rec = core.step(x_d, x_d_next, f, safe)
         if not early:
-            self._publish(j, now, rec.x_hat, safe)
+            self._publish(j, now, rec.x_hat_tuple, safe)
             self._first_step = False
         if not (np.abs(rec.u).max() <= self._u_bound and np.isfinite(rec.chi).all()):
             self._diverged(rec)
@@ -439,13 +443,19 @@ class SideLoop:
         return rec
 
     def _publish(self, j: int, now: int, x_hat, safe: bool) -> None:
-        pkt = self.sender.packet(j, now, x_hat, safe)
+        sender = self.sender
+        pkt = None
+        if self.on_state_packet is None:
+            data = sender.encode(j, now, x_hat, safe)
+        else:
+            pkt = sender.packet(j, now, x_hat, safe)
+            data = sender.codec.encode(pkt)
         try:
-            self.publish_state(self.sender.codec.encode(pkt))
+            self.publish_state(data)
             self.state_sent += 1
         except Exception:  # a transport hiccup must not stop the arm
             self.publish_errors += 1
-        if self.on_state_packet is not None:
+        if pkt is not None:
             self.on_state_packet(pkt)
 
     def _diverged(self, rec) -> None:

@@ -17,7 +17,7 @@ from common.config import Scenario
 from common.link import Link
 from common.metrics import compute
 from common.node import StateSender, derive_seeds as _seeds, hold_reference
-from common.packet import FLAG_SAFE_STATE, Codec, Side, key_from_env_or_config
+from common.packet import Codec, Side, key_from_env_or_config
 from common.side import ROW_LAYOUT, ROW_WIDTH, SideCore
 from common.sliding_mode import switching_band
 from netem.core import Emulator
@@ -55,7 +55,6 @@ class Lockstep:
         self.slave = SideCore(sc, "slave", np.random.default_rng(noise_s))
         key = key_from_env_or_config(sc.realtime.key or None)
         self.codec = Codec(key)
-        self._encode = self.codec.encode_fields
         tl_m2s, tl_s2m = sc.network.timeline("m2s"), sc.network.timeline("s2m")
         self.m2s = ScheduledEmulator(tl_m2s, em_m2s) if tl_m2s else Emulator(sc.network.m2s, em_m2s)
         self.s2m = ScheduledEmulator(tl_s2m, em_s2m) if tl_s2m else Emulator(sc.network.s2m, em_s2m)
@@ -79,11 +78,7 @@ class Lockstep:
         return hold_reference(link, self.initial[own], now_ns)  # start pose until the first packet
 
     def _send(self, side: Side, em: Emulator, x_hat, safe: bool, now_ns: int) -> None:
-        # StateSender.encode without the StatePacket object (same bytes, same sequence numbers)
-        snd = self._senders[side]
-        em.send(self._encode(snd.side, snd.seq, snd.nonce, self.j, now_ns, tuple(x_hat),
-                             FLAG_SAFE_STATE if safe else 0), now_ns)
-        snd.seq = (snd.seq + 1) & 0xFFFFFFFF
+        em.send(self._senders[side].encode(self.j, now_ns, x_hat, safe), now_ns)
 
     def step(self):
         j = self.j
