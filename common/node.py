@@ -467,9 +467,6 @@ class SideLoop:
                             f"{self._u_bound:g} N): resetting this side", err=True)
         self.reset()
 
-    def close(self) -> None:
-        """Nothing to release (kept for the shell's shutdown sequence)."""
-
     def telemetry_message(self, j: int, now_ns: int, rec, q, safe: bool) -> dict:
         from common import telemetry
 
@@ -770,7 +767,6 @@ def run_side(args: argparse.Namespace, side: str) -> int:
         return 0
     finally:
         stop.restore()
-        node.close()
         if args.out:
             node.write_out(args.out)
         if session is not None:
