@@ -228,9 +228,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="constant delay of both directions (replaces their delay_ms)")
     parser.add_argument("--realtime-priority", action=argparse.BooleanOptionalAction, default=None,
                         help="SCHED_FIFO for the release thread (default: realtime.realtime_priority)")
-    parser.add_argument("--spin-us", type=float, default=100.0,
-                        help="spin this long before each release instead of sleeping (default 100; each direction "
-                        "releases 1000 packets/s, so this is up to 20%% of a core)")
+    parser.add_argument("--spin-us", type=float, default=200.0,
+                        help="spin this long before each release instead of sleeping (default 200, as the sides: "
+                        "a sleeping thread here wakes 40 us late at p50 and 140-190 us at p99; each direction "
+                        "releases 1000 packets/s, so this is up to 40%% of a core)")
 
 
 def network_from_args(args: argparse.Namespace, network):
