@@ -736,21 +736,28 @@ _U_BLOCK = 4096
 _DELAY_RING = 65536
 
 
-def delay_percentiles_ms(ring_ns) -> tuple[float, float]:
-    """(p50, p99) in ms of an int64 buffer of delays in ns (numpy's linear
-    interpolation; NaN if empty). numpy sorts without the GIL."""
-    n = len(ring_ns)
+def ring_quantiles(ring, qs=(0.50, 0.99), n: int | None = None) -> list[float]:
+    """Quantiles of the first ``n`` (default: all) entries of an int64 buffer (array('q'))
+    with numpy's linear interpolation; NaN each if none. One sort, which numpy runs
+    without the GIL."""
+    n = len(ring) if n is None else n
     if n == 0:
-        return float("nan"), float("nan")
-    a = np.sort(np.frombuffer(ring_ns, dtype=np.int64))
+        return [float("nan")] * len(qs)
+    a = np.sort(np.frombuffer(ring, dtype=np.int64, count=n))
     out = []
-    for q in (0.50, 0.99):
+    for q in qs:
         pos = q * (n - 1)
         lo = int(pos)
         hi = min(lo + 1, n - 1)
         v_lo = float(a[lo])
-        out.append((v_lo + (float(a[hi]) - v_lo) * (pos - lo)) / 1e6)
-    return out[0], out[1]
+        out.append(v_lo + (float(a[hi]) - v_lo) * (pos - lo))
+    return out
+
+
+def delay_percentiles_ms(ring_ns) -> tuple[float, float]:
+    """(p50, p99) in ms of an int64 buffer of delays in ns (NaN if empty)."""
+    p50, p99 = ring_quantiles(ring_ns)
+    return p50 / 1e6, p99 / 1e6
 _COR_DELAY, _COR_LOSS, _COR_DUP, _COR_CORRUPT, _COR_REORDER = range(5)
 
 

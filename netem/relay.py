@@ -29,7 +29,7 @@ from array import array
 from common import node
 from common.dataclass_io import from_dict, merge, to_dict
 from common.errors import ConfigError, UserError
-from netem.core import Emulator, Impairment, delay_percentiles_ms
+from netem.core import Emulator, Impairment, delay_percentiles_ms, ring_quantiles
 
 DIRECTIONS = ("m2s", "s2m")
 STATS_RATE_HZ = 10.0
@@ -68,9 +68,11 @@ def parse_config_message(data: bytes, current: dict[str, Impairment]) -> dict[st
 
 
 class ReleaseErrors:
-    """Release error samples (ns) in a ring; p50/p99 over the ring, max over the run."""
+    """Release error samples (ns) in a ring; p50/p99 over the ring, max over the run. The
+    default ring holds 65 s of both directions at 1 kHz: a bench run's whole 60 s, not its
+    last 10 s, where one host stall could set the p99."""
 
-    def __init__(self, window: int = 20000):
+    def __init__(self, window: int = 1 << 17):
         self._a = array("q", bytes(8 * window))
         self._n = 0
         self._w = window
@@ -89,13 +91,11 @@ class ReleaseErrors:
         return c
 
     def stats(self) -> dict:
-        import numpy as np
         n = min(self._n, self._w)
         if not n:
             return {"p50": None, "p99": None, "max": None, "n": 0}
-        a = np.frombuffer(self._a, dtype=np.int64)[:n]
-        p50, p99 = np.percentile(a, [50, 99]) / 1e3
-        return {"p50": float(p50), "p99": float(p99), "max": self.max_ns / 1e3, "n": self._n}
+        p50, p99 = ring_quantiles(self._a, n=n)
+        return {"p50": p50 / 1e3, "p99": p99 / 1e3, "max": self.max_ns / 1e3, "n": self._n}
 
 
 class Relay:

@@ -639,3 +639,21 @@ def test_delay_percentiles_match_numpy_and_stats_without_them():
     assert np.isnan(lean["delay_ms_p99"]) and lean["delivered"] == full["delivered"] > 0
     assert (full["delay_ms_p50"], full["delay_ms_p99"]) == delay_percentiles_ms(em.delay_samples())
     assert 5.0 < full["delay_ms_p50"] < 15.0
+
+
+def test_release_errors_cover_a_minute_and_match_numpy():
+    from netem.relay import ReleaseErrors
+
+    r = ReleaseErrors()
+    rng = np.random.default_rng(5)
+    v = rng.integers(0, 400_000, 120_000)    # 60 s of both directions at 1 kHz
+    for x in v.tolist():
+        r.add(x)
+    s = r.snapshot().stats()
+    assert s["n"] == 120_000 and s["max"] == v.max() / 1e3
+    np.testing.assert_allclose((s["p50"], s["p99"]), np.percentile(v, [50, 99]) / 1e3, rtol=1e-12)
+    small = ReleaseErrors(window=4)
+    for x in (10, 20, 30, 40, 1000):         # the ring keeps the last 4; max is over the run
+        small.add(x)
+    assert small.stats()["p50"] == pytest.approx(np.percentile([1000, 20, 30, 40], 50) / 1e3)
+    assert small.stats()["max"] == 1.0 and ReleaseErrors().stats()["p99"] is None
