@@ -718,11 +718,10 @@ def run_side(args: argparse.Namespace, side: str) -> int:
         log(side, f"publishing {state_key} every {sc.h_s * 1e3:g} ms and {telem_key} at "
                   f"{1 / (node.telemetry_every * sc.h_s):g} Hz; reading {peer_key}"
                   + (" (through bilateral netem)" if rt.use_netem else " (direct, no emulator)"))
-        if rt.realtime_priority or not node.loop.realtime_ok:
-            log(side, f"scheduling: {node.loop.realtime_message}", err=not node.loop.realtime_ok
-                and rt.realtime_priority)
-        if not node.loop.realtime_ok and rt.fair_slice_us > 0:
-            log(side, f"scheduling: {node.loop.slice_message}")
+        if rt.realtime_priority:
+            log(side, f"scheduling: {node.loop.realtime_message}", err=not node.loop.realtime_ok)
+        if not node.loop.realtime_ok:
+            log(side, f"scheduling: {node.loop.slice_message if rt.fair_slice_us > 0 else 'normal scheduling'}")
         if recorder is not None:
             log(side, f"recording to {args.record}")
 
