@@ -391,10 +391,25 @@ def _side_loop(summary: dict, side: str) -> dict | None:
         return None
     lp = s["loop"]
     steps, missed = int(lp.get("steps") or 0), int(lp.get("missed_deadlines") or 0)
-    return {"period_error_p50_us": lp.get("period_error_p50_us"), "period_error_p99_us": lp.get("period_error_p99_us"),
-            "period_error_max_us": lp.get("period_error_max_us"), "missed_deadlines": missed, "steps": steps,
-            "missed_fraction": missed_fraction(missed, steps), "late_steps": lp.get("late_steps"),
-            "realtime": lp.get("realtime")}
+    out = {"period_error_p50_us": lp.get("period_error_p50_us"), "period_error_p99_us": lp.get("period_error_p99_us"),
+           "period_error_max_us": lp.get("period_error_max_us"), "missed_deadlines": missed, "steps": steps,
+           "missed_fraction": missed_fraction(missed, steps), "late_steps": lp.get("late_steps"),
+           "realtime": lp.get("realtime")}
+    # the one-way delay this side measured on what it received, beyond the configured delay
+    link = s.get("link") or {}
+    incoming = summary.get("s2m" if side == "master" else "m2s")
+    out["receiver_delay_excess_p50_ms"] = out["receiver_delay_excess_p99_ms"] = None
+    try:
+        from netem.core import Impairment
+
+        delay_ms = Impairment.from_netem(incoming).delay_ms if isinstance(incoming, str) else None
+    except Exception:
+        delay_ms = None
+    if delay_ms is not None:
+        for q in ("p50", "p99"):
+            v = link.get(f"delay_{q}_ms")
+            out[f"receiver_delay_excess_{q}_ms"] = None if v is None else v - delay_ms
+    return out
 
 
 def bench_realtime(duration_s: float, fifo: bool, out_dir: Path, scenario_name: str) -> dict:
@@ -751,7 +766,8 @@ def render_markdown(r: dict) -> str:
     rt = r.get("realtime")
     if rt:
         lines += ["| real time, 1 kHz, master + slave + relay + dashboard | period error p50 / p99 / max (us) | "
-                  "missed deadlines | relay release error p50 / p99 (us) |", "|---|---|---:|---|"]
+                  "missed deadlines | relay release error p50 / p99 (us) | received delay beyond configured, "
+                  "p50 / p99 (ms) |", "|---|---|---:|---|---|"]
         for name, label in (("normal", "normal scheduling"), ("fifo", "SCHED_FIFO")):
             s = rt.get(name)
             if not s:
@@ -763,14 +779,16 @@ def render_markdown(r: dict) -> str:
                                  f"{_fmt(sd['period_error_p99_us'])} / {_fmt(sd['period_error_max_us'])} | "
                                  f"{sd['missed_deadlines']} of {sd['steps'] + sd['missed_deadlines']} | "
                                  + (f"{_fmt(s['relay_release_error_p50_us'])} / "
-                                    f"{_fmt(s['relay_release_error_p99_us'])} |" if side == "master" else " |"))
+                                    f"{_fmt(s['relay_release_error_p99_us'])} |" if side == "master" else " |")
+                                 + f" {_fmt(sd.get('receiver_delay_excess_p50_ms'), 2)} / "
+                                   f"{_fmt(sd.get('receiver_delay_excess_p99_ms'), 2)} |")
             fl = rt.get(f"floor_{name}")
             if fl:
                 for i, x in enumerate(fl["loops"]):
                     lines.append(f"| {label}, {fl['duration_s']:g} s, *floor: bare loop {i + 1} (no work, no "
                                  f"zenoh)* | {_fmt(x['period_error_p50_us'])} / {_fmt(x['period_error_p99_us'])} / "
                                  f"{_fmt(x['period_error_max_us'])} | {x['missed_deadlines']} of "
-                                 f"{x['steps'] + x['missed_deadlines']} | |")
+                                 f"{x['steps'] + x['missed_deadlines']} | | |")
         lines.append("")
     pp = r.get("packet_path")
     if pp:

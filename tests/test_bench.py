@@ -109,3 +109,16 @@ def test_realtime_floor_runs_bare_loops_in_child_processes():
     flat = bench.flat_results({"realtime": {"floor_normal": res}})
     assert flat["realtime_floor_normal_missed_deadlines"] == res["missed_deadlines"]
     assert flat["realtime_floor_fifo_missed_deadlines"] is None
+
+
+def test_receiver_delay_beyond_configured_per_side():
+    summary = {"m2s": "delay 300ms 5ms", "s2m": "delay 120ms",
+               "master": {"loop": {"steps": 10, "missed_deadlines": 0}, "link": {"delay_p50_ms": 120.5,
+                                                                                "delay_p99_ms": 122.0}},
+               "slave": {"loop": {"steps": 10, "missed_deadlines": 1}, "link": {"delay_p50_ms": 300.25,
+                                                                               "delay_p99_ms": None}}}
+    m, s = bench._side_loop(summary, "master"), bench._side_loop(summary, "slave")
+    assert m["receiver_delay_excess_p50_ms"] == pytest.approx(0.5)     # the master receives s2m
+    assert m["receiver_delay_excess_p99_ms"] == pytest.approx(2.0)
+    assert s["receiver_delay_excess_p50_ms"] == pytest.approx(0.25)    # the slave receives m2s
+    assert s["receiver_delay_excess_p99_ms"] is None and s["missed_fraction"] == pytest.approx(1 / 11)
