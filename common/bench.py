@@ -457,9 +457,10 @@ def _child_floor(fifo: bool, duration_s: float, spin_us: float, fair_slice_us: f
 
     loop = RateLoop(1_000_000, MonotonicClock(), int(spin_us * 1e3), realtime=fifo,
                     window=int(duration_s * 1000) + 10, fair_slice_us=fair_slice_us)
-    n = int(duration_s * 1000)
-    while loop.steps + loop.missed_deadlines < n:
-        loop.wait()
+    loop.start()
+    end_ns = loop.clock.now_ns() + int(duration_s * 1e9)   # wall time, as the sides' duration
+    while loop.wait().wake_ns < end_ns:
+        pass
     print(json.dumps(loop.stats()), flush=True)
     return 0
 
