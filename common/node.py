@@ -618,6 +618,18 @@ def _payload(sample) -> bytes:
     return sample.payload.to_bytes()
 
 
+def close_quietly(session, recorder=None) -> None:
+    """End of a process shell: close the Zenoh session (a failure there changes nothing
+    any more) and then the MCAP recorder, either of them None."""
+    if session is not None:
+        try:
+            session.close()
+        except Exception:
+            pass
+    if recorder is not None:
+        recorder.close()
+
+
 def log(name: str, text: str, err: bool = False) -> None:
     print(f"bilateral {name}: {text}", file=sys.stderr if err else sys.stdout, flush=True)
 
@@ -768,10 +780,4 @@ def run_side(args: argparse.Namespace, side: str) -> int:
         stop.restore()
         if args.out:
             node.write_out(args.out)
-        if session is not None:
-            try:
-                session.close()
-            except Exception:
-                pass
-        if recorder is not None:
-            recorder.close()
+        close_quietly(session, recorder)

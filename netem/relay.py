@@ -347,10 +347,4 @@ def run(args: argparse.Namespace) -> int:
                 out = Path(args.out)
                 out.mkdir(parents=True, exist_ok=True)
                 (out / "netem.json").write_text(json.dumps(node._json_safe(relay.stats()), indent=2) + "\n")
-        if session is not None:
-            try:
-                session.close()
-            except Exception:
-                pass
-        if recorder is not None:
-            recorder.close()
+        node.close_quietly(session, recorder)

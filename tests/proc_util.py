@@ -63,3 +63,15 @@ def endpoints(ports: dict[str, int], name: str, host: str = "127.0.0.1") -> list
         if other != name:
             args += ["--connect", f"tcp/{host}:{port}"]
     return args
+
+
+def loopback_session_pair(prefix: str):
+    """Two Zenoh peers on loopback, the first listening and the second dialling it, in a
+    session of their own: (listener, dialler, Keys)."""
+    from common.transport import Keys, ZenohConfig, loopback_endpoint, open_session
+
+    session = f"{prefix}{os.getpid()}"
+    ep = loopback_endpoint()
+    a = open_session(ZenohConfig(listen=(ep,), session=session))
+    b = open_session(ZenohConfig(connect=(ep,), session=session))
+    return a, b, Keys(session)

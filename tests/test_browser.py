@@ -127,13 +127,10 @@ def fake_system():
     pytest.importorskip("zenoh")
     from common.dashboard.app import Dashboard
     from common.dashboard.fake import FakePeers
-    from common.transport import Keys, ZenohConfig, free_tcp_port, loopback_endpoint, open_session
+    from common.transport import free_tcp_port
+    from tests.proc_util import loopback_session_pair
 
-    session = f"browser{os.getpid()}"
-    ep = loopback_endpoint()
-    a = open_session(ZenohConfig(listen=(ep,), session=session))
-    b = open_session(ZenohConfig(connect=(ep,), session=session))
-    keys = Keys(session)
+    a, b, keys = loopback_session_pair("browser")
     dash = Dashboard(a, keys, port=free_tcp_port())
     fake = FakePeers(b, keys)
     dash.start()

@@ -24,6 +24,8 @@ from common.errors import ConfigError
     ("link.watchdog_timeout_ms=0", "link.watchdog_timeout_ms", "> 0"),
     ("arm.link_masses_kg=[1, 0, 1]", "arm.link_masses_kg[1]", "> 0"),
     ("zenoh.mode=satellite", "zenoh.mode", ""),
+    ("realtime.fair_slice_us=50", "realtime.fair_slice_us", "[100, 100000]"),
+    ("realtime.telemetry_slack_us=-1", "realtime.telemetry_slack_us", ">= 0"),
     ("nosuchsection.x=1", "nosuchsection", "unknown key"),
 ])
 def test_bad_field_is_named(override, field, reason):

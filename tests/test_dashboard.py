@@ -286,13 +286,10 @@ def peers():
     """Two loopback Zenoh peers on free ports (dashboard side listens, publisher dials)."""
     pytest.importorskip("zenoh")
     pytest.importorskip("viser")
-    from common.transport import Keys, ZenohConfig, loopback_endpoint, open_session
+    from tests.proc_util import loopback_session_pair
 
-    session = f"dash{os.getpid()}"
-    ep = loopback_endpoint()
-    a = open_session(ZenohConfig(listen=(ep,), session=session))
-    b = open_session(ZenohConfig(connect=(ep,), session=session))
-    yield a, b, Keys(session)
+    a, b, keys = loopback_session_pair("dash")
+    yield a, b, keys
     b.close()
     a.close()
 

@@ -205,3 +205,13 @@ def test_telemetry_encode_nonfinite_to_null_numpy_to_lists():
     assert b"NaN" not in data.replace(b"no NaN here", b"") and b"Infinity" not in data
     assert json.loads(data) == {"v": 1, "u": [1.0, None, None], "n": 3, "x": [None, 2.0],
                                 "loop": {"p99": None, "text": "no NaN here"}}
+
+
+def test_state_sender_encode_is_the_packets_bytes():
+    # the fast path (no packet object) and encode(packet) give the same bytes and sequence
+    for key in (None, b"k" * 16):
+        fast, slow = StateSender(Side.SLAVE, Codec(key), 77), StateSender(Side.SLAVE, Codec(key), 77)
+        for j, safe in ((0, False), (1, True), (2, False)):
+            x = np.array([0.1, -0.2, 0.3, 1e-3, 0.0, -4.5]) * (j + 1)
+            assert fast.encode(j, 10**9 + j, x, safe) == slow.codec.encode(slow.packet(j, 10**9 + j, x, safe))
+        assert fast.seq == slow.seq == 3
