@@ -14,6 +14,7 @@ import numpy as np
 
 from common.config import ArmConfig
 from common.dynamics import PlanarArmModel
+from common.jit import kernel
 
 
 @dataclass(slots=True)
@@ -46,6 +47,7 @@ def build_skeleton(cfg: ArmConfig, name: str = "arm") -> dart.dynamics.Skeleton:
     return skel
 
 
+@kernel
 def planar3_kinematics_scalar(l, q0, q1, q2, dq0, dq1, dq2):
     """chi (101), J = d chi / dq and J-dot for the planar 3R arm, in closed form on
     Python floats (numpy calls cost more than the arithmetic at this size). Returns
@@ -72,10 +74,12 @@ def planar3_kinematics_scalar(l, q0, q1, q2, dq0, dq1, dq2):
 
 def planar3_kinematics(l, q, dq):
     """chi (101), J = d chi / dq and J-dot for the planar 3R arm as numpy arrays."""
-    chi, _, J, J_dot = planar3_kinematics_scalar(l, *(float(x) for x in q), *(float(x) for x in dq))
+    chi, _, J, J_dot = planar3_kinematics_scalar(tuple(float(x) for x in l), *(float(x) for x in q),
+                                                 *(float(x) for x in dq))
     return np.array(chi), np.array(J).reshape(3, 3), np.array(J_dot).reshape(3, 3)
 
 
+@kernel
 def inv3_scalar(m):
     """Inverse of a row-major 3x3 (9 floats) by its adjugate, as 9 floats."""
     a, b, c, d, e, f, g, h, i = m
@@ -89,7 +93,7 @@ def inv3_scalar(m):
 
 def inv3(m: np.ndarray) -> np.ndarray:
     """Inverse of a 3x3 matrix by its adjugate (no LAPACK call overhead)."""
-    return np.array(inv3_scalar(np.asarray(m, dtype=float).ravel().tolist())).reshape(3, 3)
+    return np.array(inv3_scalar(tuple(np.asarray(m, dtype=float).ravel().tolist()))).reshape(3, 3)
 
 
 class Arm:
@@ -115,8 +119,11 @@ class Arm:
         self._dist_a = np.asarray(cfg.disturbance_amplitude_nm, dtype=float)
         self._dist_w = np.asarray(cfg.disturbance_freq_radps, dtype=float)
         self._dist_p = np.asarray(cfg.disturbance_phase_rad, dtype=float)
-        self._dist = tuple(zip(self._dist_a.tolist(), self._dist_w.tolist(), self._dist_p.tolist()))
-        self._dist_any = bool(self._dist_a.any())
+        # (amplitude, frequency, phase) per joint, for the kernel
+        self.disturbance_params = np.column_stack([self._dist_a, self._dist_w, self._dist_p]).ravel()
+        self.has_disturbance = bool(self._dist_a.any())
+        self.link_lengths = self._l
+        self.nominal_k = self._nominal_k
         self._state: ArmState | None = None
         self._kin: tuple | None = None
         self.reset()
@@ -130,6 +137,7 @@ class Arm:
         self.t_s = 0.0
         self._state = None
         self._kin = None
+        self._joint = None
 
     def joint_disturbance(self, t_s: float) -> np.ndarray:
         """B_q(t): the bounded external joint disturbance of section 4."""
@@ -141,12 +149,18 @@ class Arm:
         9-tuples; then q and dq as DART returned them (cached per step)."""
         k = self._kin
         if k is None:
-            qa = self.skel.getPositions()
-            dqa = self.skel.getVelocities()
+            qa, dqa = self.joint_state()
             q = qa.tolist()
             dq = dqa.tolist()
             k = self._kin = (q, dq) + planar3_kinematics_scalar(self._l, *q, *dq) + (qa, dqa)
         return k
+
+    def joint_state(self) -> tuple:
+        """(q, dq) as DART returned them (arrays, cached per step)."""
+        js = self._joint
+        if js is None:
+            js = self._joint = (self.skel.getPositions(), self.skel.getVelocities())
+        return js
 
     def state(self) -> ArmState:
         """State at the current step as numpy arrays (computed once per step, then cached)."""
@@ -190,27 +204,39 @@ class Arm:
     def step_scalar(self, tau0: float, tau1: float, tau2: float, F=None) -> list:
         """``step`` on floats: joint torque (tau0, tau1, tau2), task force F (3 floats, or
         None for none). Returns ddq as a list (also kept as the array ``self.ddq``)."""
-        t = self.t_s
-        if self._dist_any:
-            (a0, w0, p0), (a1, w1, p1), (a2, w2, p2) = self._dist
-            tau0 = tau0 - a0 * sin(w0 * t + p0)
-            tau1 = tau1 - a1 * sin(w1 * t + p1)
-            tau2 = tau2 - a2 * sin(w2 * t + p2)
-        if F is not None:  # + J^T F
-            J = self.kinematics()[4]
-            f0, f1, f2 = F
-            tau0 = tau0 + (J[0] * f0 + J[3] * f1 + J[6] * f2)
-            tau1 = tau1 + (J[1] * f0 + J[4] * f1 + J[7] * f2)
-            tau2 = tau2 + (J[2] * f0 + J[5] * f1 + J[8] * f2)
+        has_f = F is not None
+        buf = self._tau_buf
+        buf[:] = applied_torque(float(tau0), float(tau1), float(tau2), self.t_s, self.disturbance_params,
+                                self.has_disturbance, self.kinematics()[4],
+                                tuple(float(x) for x in F) if has_f else (0.0, 0.0, 0.0), has_f)
+        return self.advance(buf).tolist()
+
+    def advance(self, joint_torque: np.ndarray) -> np.ndarray:
+        """Hold the total joint torque (3, disturbance and J^T F included) over one step.
+        Returns ddq (the array ``self.ddq``)."""
         skel = self.skel
-        buf = self._tau_buf  # setForces copies it
-        buf[0] = tau0
-        buf[1] = tau1
-        buf[2] = tau2
-        skel.setForces(buf)
+        skel.setForces(joint_torque)  # copies it
         self.world.step()
         self.ddq = ddq = skel.getAccelerations()
-        self.t_s = t + self.h_s
+        self.t_s = self.t_s + self.h_s
         self._state = None
         self._kin = None
-        return ddq.tolist()
+        self._joint = None
+        return ddq
+
+
+@kernel
+def applied_torque(tau0, tau1, tau2, t_s, disturbance_params, has_disturbance, J, F, has_f):
+    """The joint torque the plant receives over a step: tau - B_q(t) (section 4's joint
+    disturbance, amplitude a, frequency w, phase p per joint) + J^T F for a task force F."""
+    if has_disturbance:
+        d = disturbance_params
+        tau0 = tau0 - d[0] * sin(d[1] * t_s + d[2])
+        tau1 = tau1 - d[3] * sin(d[4] * t_s + d[5])
+        tau2 = tau2 - d[6] * sin(d[7] * t_s + d[8])
+    if has_f:
+        f0, f1, f2 = F
+        tau0 = tau0 + (J[0] * f0 + J[3] * f1 + J[6] * f2)
+        tau1 = tau1 + (J[1] * f0 + J[4] * f1 + J[7] * f2)
+        tau2 = tau2 + (J[2] * f0 + J[5] * f1 + J[8] * f2)
+    return tau0, tau1, tau2

@@ -179,18 +179,6 @@ def _time_calls(fn, n: int, warmup: int = 200) -> array:
     return out
 
 
-def _capture(obj, name: str, store: list):
-    """Wrap obj.name (an instance attribute shadowing the method) to record its arguments."""
-    original = getattr(obj, name)
-
-    def wrapper(*a, **k):
-        store.append((a, k))
-        return original(*a, **k)
-
-    setattr(obj, name, wrapper)
-    return original
-
-
 def bench_per_step(scenario_name: str, n: int) -> dict:
     import numpy as np
 
@@ -199,7 +187,8 @@ def bench_per_step(scenario_name: str, n: int) -> dict:
     from common.link import Link
     from common.node import StateSender
     from common.packet import Codec, Side
-    from common.side import SideCore
+    from common.arm import inv3_scalar
+    from common.side import S_V, SideCore
 
     sc = load_scenario(scenario_name)
     out: dict = {}
@@ -221,22 +210,24 @@ def bench_per_step(scenario_name: str, n: int) -> dict:
     f_h = np.asarray(sc.operator.force(0.5), dtype=float)
     for _ in range(500):  # past the observer's start and the gain schedule's first steps
         core.step(x0, x0, f_h, False)
-    obs_args: list = []
-    ctl_args: list = []
-    # the method SideCore.step calls: the scalar fast path where there is one
-    obs_name = "step_scalar" if hasattr(core.observer, "step_scalar") else "step"
-    ctl_name = "step_scalar" if hasattr(core.controller, "step_scalar") else "step"
-    obs_orig = _capture(core.observer, obs_name, obs_args)
-    ctl_orig = _capture(core.controller, ctl_name, ctl_args)
-    core.step(x0, x0, f_h, False)
-    delattr(core.observer, obs_name)  # back to the class methods
-    delattr(core.controller, ctl_name)
-    if obs_args:
-        (oa, ok) = obs_args[-1]
-        out["observer_step"] = step_stats(_time_calls(lambda: obs_orig(*oa, **ok), n))
-    if ctl_args:
-        (ca, ck) = ctl_args[-1]
-        out["controller_step"] = step_stats(_time_calls(lambda: ctl_orig(*ca, **ck), n))
+    # the observer and the controller, called from Python with the side's current values
+    # (inside a side step the same compiled code runs without the call's boxing)
+    rec = core.step(x0, x0, f_h, False)
+    y0, y1, y2 = rec.y.tolist()
+    v0, v1, v2 = core.state[S_V:S_V + 3].tolist()
+    obs = core.observer
+    out["observer_step"] = step_stats(_time_calls(lambda: obs.step_scalar(y0, y1, y2, v0, v1, v2), n))
+    x_hat, theta_hat = obs.estimate()
+    ctl = core.controller
+    if core.kind == "dsmc":
+        J = core.arm.kinematics()[4]
+        M = core.arm.nominal_dynamics_scalar(gravity=False)[0]
+        Ji = inv3_scalar(J)
+        f = (0.0, 0.0, 0.0)
+        out["controller_step"] = step_stats(_time_calls(
+            lambda: ctl.step_scalar(x_hat, x_hat, x_hat, Ji, M, f, theta_hat), n))
+    else:
+        out["controller_step"] = step_stats(_time_calls(lambda: ctl.step_scalar(x_hat, x_hat, theta_hat), n))
 
     # packet encode / decode
     codec = Codec(None)

@@ -14,6 +14,7 @@ import numpy as np
 
 from common.config import ObserverConfig
 from common.errors import ConfigError
+from common.jit import kernel
 
 
 def extended_matrices(h_s: float):
@@ -105,69 +106,80 @@ class AESO:
                 f"'{cfg.form}' gives observer error dynamics with spectral radius "
                 f"{self.spectral_radius:.3f} >= 1 (unstable); set observer.allow_unstable=true to run it anyway")
         A, B, _ = extended_matrices(h_s)
-        self._a01, self._a02, self._b0, self._b1 = (float(A[0, 1]), float(A[0, 2]), float(B[0]), float(B[1]))
-        # the schedule as tuples of floats for the scalar step
-        self._gains = [tuple(g) for g in self.gains.tolist()]
-        self._n_gains = len(self._gains)
-        self._L_inf = tuple(self.L_inf.tolist())
-        # Z^ on Python floats, row-major: chi^ (3), chi_dot^ (3), Theta^ (3)
-        self._z = [0.0] * 9
+        # (A~_01, A~_02, B~_0, B~_1): the entries of (13) that are neither 0 nor 1
+        self._consts = np.array([A[0, 1], A[0, 2], B[0], B[1]])
+        # the schedule, C-contiguous for the kernel; its last row is L_inf
+        self._gain_rows = np.ascontiguousarray(self.gains, dtype=float)
+        # Z^ row-major: chi^ (3), chi_dot^ (3), Theta^ (3)
+        self._z = np.zeros(9)
         self.j = 0
         self._started = False
 
     def reset(self) -> None:
-        self._z = [0.0] * 9
+        self._z = np.zeros(9)
         self.j = 0
         self._started = False
 
     @property
     def z(self) -> np.ndarray:
         """Z^ as a 3 x 3 array (rows: position, velocity, disturbance; a copy)."""
-        return np.array(self._z).reshape(3, 3)
+        return self._z.reshape(3, 3).copy()
 
     @property
     def chi_hat(self) -> np.ndarray:
-        return np.array(self._z[0:3])
+        return self._z[0:3].copy()
 
     @property
     def chi_dot_hat(self) -> np.ndarray:
-        return np.array(self._z[3:6])
+        return self._z[3:6].copy()
 
     @property
     def theta_hat(self) -> np.ndarray:
-        return np.array(self._z[6:9])
+        return self._z[6:9].copy()
 
     def estimate(self) -> tuple:
         """(chi^, chi_dot^) as 6 floats and Theta^ as 3 floats."""
-        z = self._z
+        z = self._z.tolist()
         return tuple(z[0:6]), tuple(z[6:9])
 
     def initialise(self, y) -> None:
         """(14): Z^_1(0) = Y(0), the rest 0."""
         y0, y1, y2 = (float(x) for x in y)
-        self._z = [y0, y1, y2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        self._z = np.array([y0, y1, y2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
         self._started = True
 
     def step(self, y, v) -> None:
         self.step_scalar(*(float(x) for x in y), *(float(x) for x in v))
 
     def step_scalar(self, y0: float, y1: float, y2: float, v0: float, v1: float, v2: float) -> None:
-        """(13) on floats, per axis k: Z1 += a01 Z2 + a02 Z3 + b0 v + L0 (y - Z1), ... (the
-        same operations, in the same order, as the 3 x 3 array form)."""
+        """(13) with the measured position y and v = H u + f (+ H F_h)."""
         if not self._started:
             self.initialise((y0, y1, y2))
-        j = self.j
-        l0, l1, l2 = self._gains[j] if j < self._n_gains else self._L_inf
-        a01, a02, b0, b1 = self._a01, self._a02, self._b0, self._b1
-        p0, p1, p2, d0, d1, d2, t0, t1, t2 = self._z
-        i0, i1, i2 = y0 - p0, y1 - p1, y2 - p2
-        self._z = [p0 + a01 * d0 + a02 * t0 + b0 * v0 + l0 * i0,
-                   p1 + a01 * d1 + a02 * t1 + b0 * v1 + l0 * i1,
-                   p2 + a01 * d2 + a02 * t2 + b0 * v2 + l0 * i2,
-                   d0 + a01 * t0 + b1 * v0 + l1 * i0,
-                   d1 + a01 * t1 + b1 * v1 + l1 * i1,
-                   d2 + a01 * t2 + b1 * v2 + l1 * i2,
-                   t0 + l2 * i0,
-                   t1 + l2 * i1,
-                   t2 + l2 * i2]
-        self.j = j + 1
+        aeso_update(self._z, self._gain_rows, self.j, self._consts, y0, y1, y2, v0, v1, v2)
+        self.j += 1
+
+
+@kernel
+def aeso_update(z, gain_rows, j, consts, y0, y1, y2, v0, v1, v2):
+    """(13) in place on Z^ (9 floats, row-major), per axis k:
+    Z1 += a01 Z2 + a02 Z3 + b0 v + L0 (y - Z1), Z2 += a01 Z3 + b1 v + L1 (y - Z1),
+    Z3 += L2 (y - Z1), with L_j = gain_rows[j] (held at the last row, L_inf)."""
+    r = min(j, gain_rows.shape[0] - 1)
+    l0 = gain_rows[r, 0]
+    l1 = gain_rows[r, 1]
+    l2 = gain_rows[r, 2]
+    a01 = consts[0]
+    a02 = consts[1]
+    b0 = consts[2]
+    b1 = consts[3]
+    p0, p1, p2, d0, d1, d2, t0, t1, t2 = z[0], z[1], z[2], z[3], z[4], z[5], z[6], z[7], z[8]
+    i0, i1, i2 = y0 - p0, y1 - p1, y2 - p2
+    z[0] = p0 + a01 * d0 + a02 * t0 + b0 * v0 + l0 * i0
+    z[1] = p1 + a01 * d1 + a02 * t1 + b0 * v1 + l0 * i1
+    z[2] = p2 + a01 * d2 + a02 * t2 + b0 * v2 + l0 * i2
+    z[3] = d0 + a01 * t0 + b1 * v0 + l1 * i0
+    z[4] = d1 + a01 * t1 + b1 * v1 + l1 * i1
+    z[5] = d2 + a01 * t2 + b1 * v2 + l1 * i2
+    z[6] = t0 + l2 * i0
+    z[7] = t1 + l2 * i1
+    z[8] = t2 + l2 * i2

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import PDConfig
+from common.jit import kernel
 
 
 class DelayedPD:
@@ -16,34 +17,36 @@ class DelayedPD:
         self.kp = np.asarray(cfg.kp, dtype=float)
         self.kd = np.asarray(cfg.kd, dtype=float)
         self.damping = np.asarray(cfg.damping, dtype=float)
-        self._kp = tuple(self.kp.tolist())
-        self._kd = tuple(self.kd.tolist())
-        self._damp = tuple(self.damping.tolist())
-        self._gravity = bool(cfg.gravity_compensation)
-        self._s = (0.0, 0.0, 0.0)
+        # the law's constants for the kernel: Kp, Kd, damping (3 each), gravity compensation
+        self.params = np.concatenate([self.kp, self.kd, self.damping, [float(bool(cfg.gravity_compensation))]])
+        self.state = np.zeros(3)  # the position error, reported in place of a sliding variable
         self.s_target = np.zeros(3)
 
     @property
     def s(self) -> np.ndarray:
-        return np.array(self._s)
+        return self.state.copy()
 
     def reset(self) -> None:
-        self._s = (0.0, 0.0, 0.0)
+        self.state = np.zeros(3)
 
     def step(self, x: np.ndarray, x_d: np.ndarray, gravity_task: np.ndarray) -> np.ndarray:
-        f = lambda v: np.asarray(v, dtype=float).tolist()  # noqa: E731
-        return np.array(self.step_scalar(f(x), f(x_d), f(gravity_task)))
+        return np.array(self.step_scalar(x, x_d, gravity_task))
 
     def step_scalar(self, x, x_d, gravity_task) -> tuple:
         """``step`` on floats (x, x_d: 6; gravity_task: 3); returns u (3 floats)."""
-        kp, kd, b = self._kp, self._kd, self._damp
-        e0, e1, e2, e3, e4, e5 = (x[0] - x_d[0], x[1] - x_d[1], x[2] - x_d[2],
-                                  x[3] - x_d[3], x[4] - x_d[4], x[5] - x_d[5])
-        self._s = (e0, e1, e2)  # reported in place of a sliding variable: the position error
-        u0 = -kp[0] * e0 - kd[0] * e3 - b[0] * x[3]
-        u1 = -kp[1] * e1 - kd[1] * e4 - b[1] * x[4]
-        u2 = -kp[2] * e2 - kd[2] * e5 - b[2] * x[5]
-        if self._gravity:
-            g = gravity_task
-            u0, u1, u2 = u0 + g[0], u1 + g[1], u2 + g[2]
-        return u0, u1, u2
+        f = lambda v: tuple(np.asarray(v, dtype=float).tolist())  # noqa: E731
+        return pd_force(self.params, self.state, f(x), f(x_d), f(gravity_task))
+
+
+@kernel
+def pd_force(P, S, x, x_d, gravity_task):
+    """u = -Kp e_p - Kd e_v - B chi_dot (+ g_task), e = X - X_d."""
+    e0, e1, e2, e3, e4, e5 = (x[0] - x_d[0], x[1] - x_d[1], x[2] - x_d[2],
+                              x[3] - x_d[3], x[4] - x_d[4], x[5] - x_d[5])
+    S[0], S[1], S[2] = e0, e1, e2
+    u0 = -P[0] * e0 - P[3] * e3 - P[6] * x[3]
+    u1 = -P[1] * e1 - P[4] * e4 - P[7] * x[4]
+    u2 = -P[2] * e2 - P[5] * e5 - P[8] * x[5]
+    if P[9]:
+        u0, u1, u2 = u0 + gravity_task[0], u1 + gravity_task[1], u2 + gravity_task[2]
+    return u0, u1, u2

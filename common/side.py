@@ -9,96 +9,109 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.arm import Arm, inv3_scalar
+from common.arm import Arm, applied_torque, inv3_scalar, planar3_kinematics_scalar
 from common.config import Scenario
 from common.errors import ConfigError
-from common.observer import AESO
-from common.pd import DelayedPD
-from common.sliding_mode import DSMC
+from common.jit import kernel
+from common.observer import AESO, aeso_update
+from common.pd import DelayedPD, pd_force
+from common.sliding_mode import DSMC, S_S as DSMC_S, dsmc_force
 
 
 _FIELDS = ("chi", "chi_dot", "y", "x_hat", "x_d", "theta_hat", "theta_true", "s", "u", "tau", "force_ext")
 
+# (name, first column, width) of a record's data: the trace row (ROW_LAYOUT, 36 floats), then y
+ROW_LAYOUT = (("chi", 0, 3), ("chi_dot", 3, 3), ("chi_hat", 6, 3), ("chi_dot_hat", 9, 3), ("theta_hat", 12, 3),
+              ("theta_true", 15, 3), ("s", 18, 3), ("u", 21, 3), ("tau", 24, 3), ("force_ext", 27, 3),
+              ("x_d", 30, 6))
+ROW_WIDTH = 36
+R_CHI, R_CHI_DOT, R_X_HAT, R_THETA_HAT, R_THETA_TRUE, R_S, R_U, R_TAU, R_FORCE_EXT, R_X_D, R_Y = (
+    0, 3, 6, 12, 15, 18, 21, 24, 27, 30, 36)
+RECORD_SIZE = 39
+_SLICES = {"chi": (R_CHI, 3), "chi_dot": (R_CHI_DOT, 3), "y": (R_Y, 3), "x_hat": (R_X_HAT, 6),
+           "x_d": (R_X_D, 6), "theta_hat": (R_THETA_HAT, 3), "theta_true": (R_THETA_TRUE, 3), "s": (R_S, 3),
+           "u": (R_U, 3), "tau": (R_TAU, 3), "force_ext": (R_FORCE_EXT, 3)}
 
-def _lazy_array(index: int):
+
+def _field(name: str):
+    start, width = _SLICES[name]
+
     def get(self):
-        arrays = self._arrays
-        if arrays is None:
-            arrays = self._arrays = [None] * len(_FIELDS)
-        a = arrays[index]
-        if a is None:
-            v = self.values[index]
-            a = arrays[index] = v if isinstance(v, np.ndarray) else np.array(v, dtype=float)
-        return a
+        return self.data[start:start + width]
 
-    return property(get, doc=f"{_FIELDS[index]} as a numpy array (built on first access)")
+    return property(get, doc=f"{name} (a view of the record's data)")
 
 
 class StepRecord:
-    """Everything one step produced, for telemetry, traces and metrics.
+    """Everything one step produced, for telemetry, traces and metrics: one array of
+    ``RECORD_SIZE`` floats the step kernel wrote, each field a view of it.
 
-    The step computes on Python floats; each field is a numpy array built on first
-    access (most steps of a lockstep run are only traced, through ``row()``).
     chi, chi_dot: true task state before the step; y: measured position; x_hat: the
     published estimate (chi^, chi_dot^) at j; x_d: the reference tracked at j;
     theta_hat; theta_true: ground-truth lumped disturbance at j; s; u: task force
     (N, N, N m); tau: joint torque (N m); force_ext: F_h on the master, -F_e on the slave.
     """
 
-    __slots__ = ("values", "_arrays")
+    __slots__ = ("data",)
 
-    def __init__(self, *values):
-        # the fields in _FIELDS order: tuples of floats, or arrays as the caller gave them
-        self.values = values
-        self._arrays = None
+    def __init__(self, data: np.ndarray):
+        self.data = data
 
-    chi = _lazy_array(0)
-    chi_dot = _lazy_array(1)
-    y = _lazy_array(2)
-    x_hat = _lazy_array(3)
-    x_d = _lazy_array(4)
-    theta_hat = _lazy_array(5)
-    theta_true = _lazy_array(6)
-    s = _lazy_array(7)
-    u = _lazy_array(8)
-    tau = _lazy_array(9)
-    force_ext = _lazy_array(10)
+    @classmethod
+    def from_fields(cls, chi, chi_dot, y, x_hat, x_d, theta_hat, theta_true, s, u, tau, force_ext) -> StepRecord:
+        data = np.empty(RECORD_SIZE)
+        for name, v in zip(_FIELDS, (chi, chi_dot, y, x_hat, x_d, theta_hat, theta_true, s, u, tau, force_ext)):
+            start, width = _SLICES[name]
+            data[start:start + width] = v
+        return cls(data)
+
+    chi = _field("chi")
+    chi_dot = _field("chi_dot")
+    y = _field("y")
+    x_hat = _field("x_hat")
+    x_d = _field("x_d")
+    theta_hat = _field("theta_hat")
+    theta_true = _field("theta_true")
+    s = _field("s")
+    u = _field("u")
+    tau = _field("tau")
+    force_ext = _field("force_ext")
+
+    @property
+    def values(self) -> tuple:
+        """The fields in ``_FIELDS`` order as lists of floats."""
+        d = self.data.tolist()
+        return tuple(d[a:a + w] for a, w in (_SLICES[n] for n in _FIELDS))
 
     @property
     def x_hat_tuple(self) -> tuple:
-        """x_hat as 6 floats (what the side publishes), without building an array."""
-        return self.values[3]
+        """x_hat as 6 floats (what the side publishes)."""
+        return tuple(self.data[R_X_HAT:R_X_HAT + 6].tolist())
 
-    @property
-    def u_tuple(self) -> tuple:
-        return self.values[8]
+    def row(self) -> np.ndarray:
+        """The trace row: 36 floats in ``ROW_LAYOUT`` order (a view)."""
+        return self.data[:ROW_WIDTH]
 
-    @property
-    def chi_tuple(self) -> tuple:
-        return self.values[0]
-
-    def row(self) -> tuple:
-        """chi, chi_dot, x_hat (6), theta_hat, theta_true, s, u, tau, force_ext, x_d (6):
-        36 floats, the order of ``ROW_LAYOUT``."""
-        chi, chi_dot, _, x_hat, xd, theta_hat, theta_true, s, u, tau, fe = self.values
-        return (chi + chi_dot + x_hat + theta_hat + theta_true + s + u + tau
-                + (tuple(fe.tolist()) if isinstance(fe, np.ndarray) else tuple(fe))
-                + (tuple(xd.tolist()) if isinstance(xd, np.ndarray) else tuple(xd)))
+    def within(self, bound: float) -> bool:
+        """|u_k| <= bound for all k (False for NaN) and chi finite: the divergence check."""
+        d = self.data
+        u0, u1, u2 = d[R_U:R_U + 3].tolist()
+        c0, c1, c2 = d[R_CHI:R_CHI + 3].tolist()
+        return (abs(u0) <= bound and abs(u1) <= bound and abs(u2) <= bound
+                and c0 * 0.0 + c1 * 0.0 + c2 * 0.0 == 0.0)
 
     def __repr__(self) -> str:
         return "StepRecord(" + ", ".join(f"{f}={getattr(self, f)!r}" for f in _FIELDS) + ")"
 
 
-# (name, first column, width) of StepRecord.row()
-ROW_LAYOUT = (("chi", 0, 3), ("chi_dot", 3, 3), ("chi_hat", 6, 3), ("chi_dot_hat", 9, 3), ("theta_hat", 12, 3),
-              ("theta_true", 15, 3), ("s", 18, 3), ("u", 21, 3), ("tau", 24, 3), ("force_ext", 27, 3),
-              ("x_d", 30, 6))
-ROW_WIDTH = 36
-
-
-def _floats6(v):
-    return v.tolist() if isinstance(v, np.ndarray) else v
-
+# SideCore.params: link lengths (3), nominal mass factor, F known to the observer, safe-state
+# damping (3), controller (0 DSMC, 1 PD)
+P_L, P_K, P_FORCE_KNOWN, P_SAFE_DAMPING, P_PD = 0, 3, 4, 5, 8
+P_SIZE = 9
+# SideCore.state: the safe state's held reference (6) and whether it is held; J (9), J' q' (3)
+# and v (3) of the step, for the ground truth after DART's step
+S_HOLD, S_HOLDING, S_J, S_JD, S_V = 0, 6, 7, 16, 19
+S_SIZE = 22
 
 class SideCore:
     """One arm with its observer and controller, stepped at h."""
@@ -121,16 +134,27 @@ class SideCore:
             if part.h_s != h_s:
                 raise ConfigError("sim.h_s", f"{type(part).__name__} has h = {part.h_s}, side has {h_s}")
         self.safe_damping = tuple(float(x) for x in ctrl.safe_damping)
-        self.safe_hold: tuple | None = None
         self.noise_std_m = scenario.sim.noise_std_m
         self.rng = rng
         self.force_known = scenario.operator.force_input == "measured"
-        self._noise_buf: list = []
+        # one row of zeros without noise; with noise, blocks drawn as they are used
+        self._noise_buf = np.zeros((0 if self.noise_std_m > 0 else 1, 3))
         self._noise_i = 0
+        self._pd = self.kind != "dsmc"
+        P = np.zeros(P_SIZE)
+        P[P_L:P_L + 3] = self.arm.link_lengths
+        P[P_K] = self.arm.nominal_k
+        P[P_FORCE_KNOWN] = self.force_known
+        P[P_SAFE_DAMPING:P_SAFE_DAMPING + 3] = self.safe_damping
+        P[P_PD] = self._pd
+        self.params = P
+        self.state = np.zeros(S_SIZE)
+        self._torque = np.zeros(3)
+        self._zeros3 = np.zeros(3)
         self.j = 0
 
     def reset(self) -> None:
-        self.safe_hold = None
+        self.state[:] = 0.0
         self.arm.reset()
         self.observer.reset()
         self.controller.reset()
@@ -146,95 +170,150 @@ class SideCore:
             return self.arm.kinematics()[2] + (0.0, 0.0, 0.0)
         return self.observer.estimate()[0]
 
-    def _noise(self) -> tuple:
-        """The next measurement noise sample (3 floats). Drawn from ``rng`` in blocks: a
-        block of (n, 3) normals is the same stream as n draws of 3 (numpy Generator)."""
-        buf = self._noise_buf
+    def _noise_row(self) -> int:
+        """Index of the next measurement noise sample (3 floats) in ``_noise_buf``. Drawn
+        from ``rng`` in blocks: a block of (n, 3) normals is the same stream as n draws of 3
+        (numpy Generator). Without noise, one row of zeros."""
+        if self.noise_std_m <= 0:
+            return 0
         i = self._noise_i
-        if i >= len(buf):
-            buf = self._noise_buf = self.rng.normal(0.0, self.noise_std_m, (self.NOISE_BLOCK, 3)).tolist()
+        if i >= len(self._noise_buf):
+            self._noise_buf = self.rng.normal(0.0, self.noise_std_m, (self.NOISE_BLOCK, 3))
             i = 0
         self._noise_i = i + 1
-        return buf[i]
+        return i
 
     NOISE_BLOCK = 1000
 
     def step(self, x_d, x_d_next, force_ext, safe: bool = False) -> StepRecord:
         """One step (see the module docstring). x_d, x_d_next: 6 values; force_ext: 3
-        values (arrays or sequences). The arithmetic runs on Python floats: at 3 x 3,
-        numpy's per-call overhead costs more than the arithmetic."""
+        values (arrays or sequences)."""
         arm = self.arm
-        q, dq, chi, chi_dot, J, Jd, q_a, dq_a = arm.kinematics()
-        if self.noise_std_m > 0:
-            n0, n1, n2 = self._noise()
-            y = (chi[0] + n0, chi[1] + n1, chi[2] + n2)
-        else:
-            y = chi
         obs = self.observer
+        q, dq = arm.joint_state()
+        i = self._noise_row()
         if not obs._started:
-            obs.initialise(y)
-        x_hat, theta_hat = obs.estimate()
-        # nominal model (5)-(7) from the encoders: M_o = J^-T M J^-1, H = M_o^-1 = J M^-1 J^T,
-        # f = J' q' - J M^-1 C q' (gravity and the rest are in Theta)
-        dsmc = self.kind == "dsmc"
-        M, Cdq, g = arm.nominal_dynamics_scalar(gravity=not dsmc)
-        Mi = inv3_scalar(M)
-        Ji = inv3_scalar(J)
-        j0, j1, j2, j3, j4, j5, j6, j7, j8 = J
-        c0, c1, c2 = Cdq
-        mc0 = Mi[0] * c0 + Mi[1] * c1 + Mi[2] * c2
-        mc1 = Mi[3] * c0 + Mi[4] * c1 + Mi[5] * c2
-        mc2 = Mi[6] * c0 + Mi[7] * c1 + Mi[8] * c2
-        dq0, dq1, dq2 = dq
-        jd0 = Jd[0] * dq0 + Jd[1] * dq1 + Jd[2] * dq2
-        jd1 = Jd[3] * dq0 + Jd[4] * dq1 + Jd[5] * dq2
-        jd2 = Jd[6] * dq0 + Jd[7] * dq1 + Jd[8] * dq2
-        f = (jd0 - (j0 * mc0 + j1 * mc1 + j2 * mc2),
-             jd1 - (j3 * mc0 + j4 * mc1 + j5 * mc2),
-             jd2 - (j6 * mc0 + j7 * mc1 + j8 * mc2))
-        if safe:
-            # safe state: the reference freezes where the side was when it entered it
-            if self.safe_hold is None:
-                self.safe_hold = x_hat[:3] + (0.0, 0.0, 0.0)
-            x_d = x_d_next = self.safe_hold
-        else:
-            self.safe_hold = None
-        xd = _floats6(x_d)
-        if dsmc:
-            u0, u1, u2 = self.controller.step_scalar(x_hat, xd, _floats6(x_d_next), Ji, M, f, theta_hat)
-        else:
-            g0, g1, g2 = g  # task-space gravity J^-T g
-            u0, u1, u2 = self.controller.step_scalar(x_hat, xd, (Ji[0] * g0 + Ji[3] * g1 + Ji[6] * g2,
-                                                                 Ji[1] * g0 + Ji[4] * g1 + Ji[7] * g2,
-                                                                 Ji[2] * g0 + Ji[5] * g1 + Ji[8] * g2))
-        if safe:
-            b = self.safe_damping
-            u0, u1, u2 = u0 - b[0] * x_hat[3], u1 - b[1] * x_hat[4], u2 - b[2] * x_hat[5]
-        # tau = J^T u
-        tau = (j0 * u0 + j3 * u1 + j6 * u2, j1 * u0 + j4 * u1 + j7 * u2, j2 * u0 + j5 * u1 + j8 * u2)
-        F = force_ext.tolist() if isinstance(force_ext, np.ndarray) else force_ext
-        F0, F1, F2 = F
-        has_f = F0 != 0.0 or F1 != 0.0 or F2 != 0.0
-        a0, a1, a2 = arm.step_scalar(tau[0], tau[1], tau[2], F if has_f else None)
-        # H w = J M^-1 J^T w with w = u (+ F_h when it is measured)
-        if self.force_known and has_f:
-            w0, w1, w2 = u0 + F0, u1 + F1, u2 + F2
-            t0 = j0 * w0 + j3 * w1 + j6 * w2
-            t1 = j1 * w0 + j4 * w1 + j7 * w2
-            t2 = j2 * w0 + j5 * w1 + j8 * w2
-        else:
-            t0, t1, t2 = tau
-        m0 = Mi[0] * t0 + Mi[1] * t1 + Mi[2] * t2
-        m1 = Mi[3] * t0 + Mi[4] * t1 + Mi[5] * t2
-        m2 = Mi[6] * t0 + Mi[7] * t1 + Mi[8] * t2
-        v0 = j0 * m0 + j1 * m1 + j2 * m2 + f[0]
-        v1 = j3 * m0 + j4 * m1 + j5 * m2 + f[1]
-        v2 = j6 * m0 + j7 * m1 + j8 * m2 + f[2]
-        # theta_true = chi'' - v, chi'' = J q'' + J' q'
-        theta_true = (j0 * a0 + j1 * a1 + j2 * a2 + jd0 - v0,
-                      j3 * a0 + j4 * a1 + j5 * a2 + jd1 - v1,
-                      j6 * a0 + j7 * a1 + j8 * a2 + jd2 - v2)
-        obs.step_scalar(y[0], y[1], y[2], v0, v1, v2)
+            obs.initialise(np.asarray(arm.kinematics()[2]) + self._noise_buf[i])
+        if type(x_d) is not tuple:
+            x_d = tuple(float(v) for v in x_d)
+        if type(x_d_next) is not tuple:
+            x_d_next = tuple(float(v) for v in x_d_next)
+        if not isinstance(force_ext, np.ndarray) or force_ext.dtype != np.float64:
+            force_ext = np.asarray(force_ext, dtype=float)
+        sk = arm.skel
+        rec = np.empty(RECORD_SIZE)
+        torque = self._torque
+        side_control(q, dq, sk.getMassMatrix(), sk.getCoriolisForces(),
+                     sk.getGravityForces() if self._pd else self._zeros3, self._noise_buf, i,
+                     x_d, x_d_next, force_ext, bool(safe), arm.t_s, arm.disturbance_params, arm.has_disturbance,
+                     self.params, self.state, obs._z, obs._gain_rows, obs.j, obs._consts,
+                     self.controller.params, self.controller.state, torque, rec)
+        side_truth(arm.advance(torque), self.state, rec)
+        obs.j += 1
         self.j += 1
-        return StepRecord(chi, chi_dot, y, x_hat, x_d, theta_hat, theta_true, self.controller._s,
-                          (u0, u1, u2), tau, force_ext)
+        return StepRecord(rec)
+
+
+@kernel
+def side_control(q, dq, M_joint, Cdq_joint, g_joint, noise, noise_row, x_d, x_d_next, F, safe, t_s,
+                 disturbance_params, has_disturbance, P, S, z, gain_rows, obs_j, obs_consts,
+                 ctrl_params, ctrl_state, torque, rec):
+    """Measure, observe, control: everything of a step before DART's. Writes the joint
+    torque to apply into ``torque`` and the record's fields but theta_true into ``rec``;
+    updates the observer's Z^ and the controller's state in place."""
+    q0, q1, q2 = q[0], q[1], q[2]
+    dq0, dq1, dq2 = dq[0], dq[1], dq[2]
+    chi, chi_dot, J, Jd = planar3_kinematics_scalar((P[P_L], P[P_L + 1], P[P_L + 2]), q0, q1, q2, dq0, dq1, dq2)
+    y0 = chi[0] + noise[noise_row, 0]  # (9)
+    y1 = chi[1] + noise[noise_row, 1]
+    y2 = chi[2] + noise[noise_row, 2]
+    x_hat = (z[0], z[1], z[2], z[3], z[4], z[5])
+    theta_hat = (z[6], z[7], z[8])
+    # nominal model (5)-(7) from the encoders: M_o = J^-T M J^-1, H = M_o^-1 = J M^-1 J^T,
+    # f = J' q' - J M^-1 C q' (gravity and the rest are in Theta). The nominal arm is the
+    # plant with every link's mass times k: M, C q' and g are k times the plant's.
+    k = P[P_K]
+    M = (k * M_joint[0, 0], k * M_joint[0, 1], k * M_joint[0, 2], k * M_joint[1, 0], k * M_joint[1, 1],
+         k * M_joint[1, 2], k * M_joint[2, 0], k * M_joint[2, 1], k * M_joint[2, 2])
+    c0, c1, c2 = k * Cdq_joint[0], k * Cdq_joint[1], k * Cdq_joint[2]
+    Mi = inv3_scalar(M)
+    Ji = inv3_scalar(J)
+    j0, j1, j2, j3, j4, j5, j6, j7, j8 = J
+    mc0 = Mi[0] * c0 + Mi[1] * c1 + Mi[2] * c2
+    mc1 = Mi[3] * c0 + Mi[4] * c1 + Mi[5] * c2
+    mc2 = Mi[6] * c0 + Mi[7] * c1 + Mi[8] * c2
+    jd0 = Jd[0] * dq0 + Jd[1] * dq1 + Jd[2] * dq2
+    jd1 = Jd[3] * dq0 + Jd[4] * dq1 + Jd[5] * dq2
+    jd2 = Jd[6] * dq0 + Jd[7] * dq1 + Jd[8] * dq2
+    f = (jd0 - (j0 * mc0 + j1 * mc1 + j2 * mc2),
+         jd1 - (j3 * mc0 + j4 * mc1 + j5 * mc2),
+         jd2 - (j6 * mc0 + j7 * mc1 + j8 * mc2))
+    if safe:
+        # safe state: the reference freezes where the side was when it entered it
+        if not S[S_HOLDING]:
+            S[S_HOLD], S[S_HOLD + 1], S[S_HOLD + 2] = x_hat[0], x_hat[1], x_hat[2]
+            S[S_HOLD + 3], S[S_HOLD + 4], S[S_HOLD + 5] = 0.0, 0.0, 0.0
+            S[S_HOLDING] = 1.0
+        x_d = (S[S_HOLD], S[S_HOLD + 1], S[S_HOLD + 2], S[S_HOLD + 3], S[S_HOLD + 4], S[S_HOLD + 5])
+        x_d_next = x_d
+    else:
+        S[S_HOLDING] = 0.0
+    if P[P_PD]:
+        g0, g1, g2 = k * g_joint[0], k * g_joint[1], k * g_joint[2]  # task-space gravity J^-T g
+        u0, u1, u2 = pd_force(ctrl_params, ctrl_state, x_hat, x_d,
+                              (Ji[0] * g0 + Ji[3] * g1 + Ji[6] * g2, Ji[1] * g0 + Ji[4] * g1 + Ji[7] * g2,
+                               Ji[2] * g0 + Ji[5] * g1 + Ji[8] * g2))
+        s0, s1, s2 = ctrl_state[0], ctrl_state[1], ctrl_state[2]
+    else:
+        u0, u1, u2 = dsmc_force(ctrl_params, ctrl_state, x_hat, x_d, x_d_next, Ji, M, f, theta_hat)
+        s0, s1, s2 = ctrl_state[DSMC_S], ctrl_state[DSMC_S + 1], ctrl_state[DSMC_S + 2]
+    if safe:
+        b = P_SAFE_DAMPING
+        u0, u1, u2 = u0 - P[b] * x_hat[3], u1 - P[b + 1] * x_hat[4], u2 - P[b + 2] * x_hat[5]
+    # tau = J^T u
+    tau0, tau1, tau2 = j0 * u0 + j3 * u1 + j6 * u2, j1 * u0 + j4 * u1 + j7 * u2, j2 * u0 + j5 * u1 + j8 * u2
+    F0, F1, F2 = F[0], F[1], F[2]
+    has_f = F0 != 0.0 or F1 != 0.0 or F2 != 0.0
+    torque[0], torque[1], torque[2] = applied_torque(tau0, tau1, tau2, t_s, disturbance_params,
+                                                     has_disturbance, J, (F0, F1, F2), has_f)
+    # H w = J M^-1 J^T w with w = u (+ F_h when it is measured)
+    if P[P_FORCE_KNOWN] and has_f:
+        w0, w1, w2 = u0 + F0, u1 + F1, u2 + F2
+        t0 = j0 * w0 + j3 * w1 + j6 * w2
+        t1 = j1 * w0 + j4 * w1 + j7 * w2
+        t2 = j2 * w0 + j5 * w1 + j8 * w2
+    else:
+        t0, t1, t2 = tau0, tau1, tau2
+    m0 = Mi[0] * t0 + Mi[1] * t1 + Mi[2] * t2
+    m1 = Mi[3] * t0 + Mi[4] * t1 + Mi[5] * t2
+    m2 = Mi[6] * t0 + Mi[7] * t1 + Mi[8] * t2
+    v0 = j0 * m0 + j1 * m1 + j2 * m2 + f[0]
+    v1 = j3 * m0 + j4 * m1 + j5 * m2 + f[1]
+    v2 = j6 * m0 + j7 * m1 + j8 * m2 + f[2]
+    for n in range(9):
+        S[S_J + n] = J[n]
+    S[S_JD], S[S_JD + 1], S[S_JD + 2] = jd0, jd1, jd2
+    S[S_V], S[S_V + 1], S[S_V + 2] = v0, v1, v2
+    aeso_update(z, gain_rows, obs_j, obs_consts, y0, y1, y2, v0, v1, v2)
+    for n in range(3):
+        rec[R_CHI + n] = chi[n]
+        rec[R_CHI_DOT + n] = chi_dot[n]
+        rec[R_THETA_HAT + n] = theta_hat[n]
+        rec[R_FORCE_EXT + n] = F[n]
+    for n in range(6):
+        rec[R_X_HAT + n] = x_hat[n]
+        rec[R_X_D + n] = x_d[n]
+    rec[R_S], rec[R_S + 1], rec[R_S + 2] = s0, s1, s2
+    rec[R_U], rec[R_U + 1], rec[R_U + 2] = u0, u1, u2
+    rec[R_TAU], rec[R_TAU + 1], rec[R_TAU + 2] = tau0, tau1, tau2
+    rec[R_Y], rec[R_Y + 1], rec[R_Y + 2] = y0, y1, y2
+
+
+@kernel
+def side_truth(ddq, S, rec):
+    """theta_true = chi'' - v with chi'' = J q'' + J' q', from DART's q'' after the step."""
+    a0, a1, a2 = ddq[0], ddq[1], ddq[2]
+    J = S[S_J:S_J + 9]
+    rec[R_THETA_TRUE] = J[0] * a0 + J[1] * a1 + J[2] * a2 + S[S_JD] - S[S_V]
+    rec[R_THETA_TRUE + 1] = J[3] * a0 + J[4] * a1 + J[5] * a2 + S[S_JD + 1] - S[S_V + 1]
+    rec[R_THETA_TRUE + 2] = J[6] * a0 + J[7] * a1 + J[8] * a2 + S[S_JD + 2] - S[S_V + 2]

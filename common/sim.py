@@ -18,22 +18,13 @@ from common.link import Link
 from common.metrics import compute
 from common.node import StateSender, derive_seeds as _seeds, hold_reference
 from common.packet import Codec, Side, key_from_env_or_config
-from common.side import ROW_LAYOUT, ROW_WIDTH, SideCore
+from common.side import RECORD_SIZE, ROW_LAYOUT, SideCore
 from common.sliding_mode import switching_band
 from netem.core import Emulator
 from netem.timeline import ScheduledEmulator
 
 TRACE_VECTORS = ("chi", "chi_dot", "chi_hat", "chi_dot_hat", "theta_hat", "theta_true", "s", "u", "tau",
                  "force_ext", "x_d")
-
-
-def _bounded(u, bound: float) -> bool:
-    """All |u_k| <= bound (False for NaN)."""
-    return abs(u[0]) <= bound and abs(u[1]) <= bound and abs(u[2]) <= bound
-
-
-def _finite(x) -> bool:
-    return x[0] * 0.0 + x[1] * 0.0 + x[2] * 0.0 == 0.0
 
 
 @dataclass
@@ -110,28 +101,30 @@ class Lockstep:
                 trace[f"{k}_{side}"] = np.full((n, 6 if k == "x_d" else 3), np.nan)
             trace[f"safe_{side}"] = np.zeros(n, dtype=bool)
         bound = sc.sim.divergence_force_n
-        # rows of StepRecord.row() (+ safe), turned into the trace arrays once at the end
+        # each step's record data (ROW_LAYOUT first), turned into the trace arrays once at the end
         rows_m: list = []
         rows_s: list = []
-        add_m, add_s = rows_m.append, rows_s.append
+        safes: list = []
+        add_m, add_s, add_safe = rows_m.append, rows_s.append, safes.append
         step = self.step
         t0 = time.perf_counter()
         for j in range(n):
             rec_m, rec_s, safe_m, safe_s = step()
-            add_m(rec_m.row() + (safe_m,))
-            add_s(rec_s.row() + (safe_s,))
-            if not (_bounded(rec_m.u_tuple, bound) and _bounded(rec_s.u_tuple, bound)
-                    and _finite(rec_m.chi_tuple) and _finite(rec_s.chi_tuple)):
+            add_m(rec_m.data)
+            add_s(rec_s.data)
+            add_safe((safe_m, safe_s))
+            if not (rec_m.within(bound) and rec_s.within(bound)):
                 break
             if progress is not None and j % 1000 == 0:
                 progress(j, n)
         wall = time.perf_counter() - t0
         stopped = len(rows_m)
-        for side, rows in (("m", rows_m), ("s", rows_s)):
-            a = np.array(rows, dtype=float).reshape(-1, ROW_WIDTH + 1)
+        safe_flags = np.array(safes, dtype=bool).reshape(-1, 2)
+        for k, (side, rows) in enumerate((("m", rows_m), ("s", rows_s))):
+            a = np.array(rows, dtype=float).reshape(-1, RECORD_SIZE)
             for name, c, w in ROW_LAYOUT:
                 trace[f"{name}_{side}"][:stopped] = a[:, c:c + w]
-            trace[f"safe_{side}"][:stopped] = a[:, ROW_WIDTH] != 0.0
+            trace[f"safe_{side}"][:stopped] = safe_flags[:, k]
         if stopped < n:
             trace = {k: v[:stopped] for k, v in trace.items()}
         release = sc.operator.release_s if sc.operator.profile != "none" else 0.0

@@ -6,6 +6,7 @@ from math import exp, tanh
 import numpy as np
 
 from common.config import DSMCConfig
+from common.jit import kernel
 
 
 class ReachingLaw:
@@ -59,171 +60,207 @@ class DSMC:
         self.vel_alpha = 1.0 - np.exp(-2 * np.pi * fv * h_s) if fv > 0 else None
         fd = cfg.disturbance_cutoff_hz
         self.dist_alpha = 1.0 - np.exp(-2 * np.pi * fd * h_s) if fd > 0 else None
-        # constants on Python floats for the scalar law (same values as the arrays)
-        self._l1 = tuple(self.lambda1.tolist())
-        self._l2 = tuple(self.lambda2.tolist())
-        self._lb = tuple(self.lambda_b.tolist())
-        self._la2 = tuple(self.lambda_a2.tolist())
-        self._damp = tuple(self.damping.tolist()) if self.damping.any() else None
-        self._ref_a = None if self.ref_alpha is None else float(self.ref_alpha)
-        self._vel_a = None if self.vel_alpha is None else float(self.vel_alpha)
-        self._dist_a = None if self.dist_alpha is None else float(self.dist_alpha)
-        self._decay = float(self.reaching_law.decay)
-        self._delta = float(cfg.delta)
-        self._one_m_delta = 1.0 - cfg.delta
-        self._neg_phi = -cfg.phi
-        self._gamma = cfg.gamma
-        self._gain = cfg.reaching_gain
-        self._sigma = cfg.sigma
-        self._sign = cfg.reaching == "sign"
-        self._compensate = bool(cfg.compensate_disturbance)
+        # the law's constants for the kernel (P_* index them; a cut-off of 0 leaves its alpha 0, off)
+        P = np.zeros(P_SIZE)
+        P[P_L1:P_L1 + 3] = self.lambda1
+        P[P_L2:P_L2 + 3] = self.lambda2
+        P[P_LB:P_LB + 3] = self.lambda_b
+        P[P_LA2:P_LA2 + 3] = self.lambda_a2
+        P[P_DAMP:P_DAMP + 3] = self.damping
+        P[P_REF_A] = self.ref_alpha or 0.0
+        P[P_VEL_A] = self.vel_alpha or 0.0
+        P[P_DIST_A] = self.dist_alpha or 0.0
+        P[P_DECAY] = self.reaching_law.decay
+        P[P_DELTA] = cfg.delta
+        P[P_ONE_M_DELTA] = 1.0 - cfg.delta
+        P[P_NEG_PHI] = -cfg.phi
+        P[P_GAMMA] = cfg.gamma
+        P[P_GAIN] = cfg.reaching_gain
+        P[P_SIGMA] = cfg.sigma
+        P[P_SIGN] = cfg.reaching == "sign"
+        P[P_COMPENSATE] = bool(cfg.compensate_disturbance)
+        P[P_HAS_DAMP] = bool(self.damping.any())
+        self.params = P
         self.reset()
 
     def reset(self) -> None:
-        self._v_f = None        # low-passed own velocity (3 floats)
-        self._x_ref = None      # low-passed reference (6 floats)
-        self._theta_comp = None  # low-passed Theta^ (3 floats)
-        self._s = (0.0, 0.0, 0.0)
-        self._s_target = (0.0, 0.0, 0.0)
+        # filter states, s and s*(j+1) (S_* index them)
+        self.state = np.zeros(S_SIZE)
 
-    # filter states and s as arrays (views for telemetry and tests; the law runs on floats)
+    def _filter(self, start: int, flag: int, n: int):
+        return self.state[start:start + n].copy() if self.state[flag] else None
+
+    # views for telemetry and tests (copies)
     @property
     def s(self) -> np.ndarray:
-        return np.array(self._s)
+        return self.state[S_S:S_S + 3].copy()
 
     @property
     def s_target(self) -> np.ndarray:
-        return np.array(self._s_target)
+        return self.state[S_S_TARGET:S_S_TARGET + 3].copy()
 
     @property
     def x_ref(self):
-        return None if self._x_ref is None else np.array(self._x_ref)
+        """The low-passed reference (6), or None before the first step or with no filter."""
+        return self._filter(S_X_REF, S_HAS_X_REF, 6)
 
     @property
     def v_f(self):
-        return None if self._v_f is None else np.array(self._v_f)
+        """The low-passed own velocity (3), or None."""
+        return self._filter(S_V_F, S_HAS_V_F, 3)
 
     @property
     def theta_comp(self):
-        return None if self._theta_comp is None else np.array(self._theta_comp)
+        """The low-passed Theta^ the law compensates (3), or None."""
+        return self._filter(S_THETA_COMP, S_HAS_THETA_COMP, 3)
 
     def sliding_variable(self, x: np.ndarray, x_d: np.ndarray) -> np.ndarray:
         """s = Lambda e, e = X - X_d (54)."""
         e = np.asarray(x) - np.asarray(x_d)
         return self.lambda1 * e[:3] + self.lambda2 * e[3:]
 
-    def reference(self, x_d, x_d_next):
-        """(X_d(j), X_d(j+1)) the law tracks: as received, or low-passed (6 floats each)."""
-        a = self._ref_a
-        if a is None:
-            return x_d, x_d_next
-        r = self._x_ref
-        if r is None:
-            r = tuple(x_d)
-        r0, r1, r2, r3, r4, r5 = r
-        d0, d1, d2, d3, d4, d5 = x_d
-        new = (r0 + a * (d0 - r0), r1 + a * (d1 - r1), r2 + a * (d2 - r2),
-               r3 + a * (d3 - r3), r4 + a * (d4 - r4), r5 + a * (d5 - r5))
-        self._x_ref = new
-        return r, new
-
-    def _w(self, x, x_d, x_d_next, f, theta_hat):
-        """w with u = -M_o w (84), and the velocity the damping acts on; all on floats."""
-        ref, ref_next = self.reference(x_d, x_d_next)
-        x0, x1, x2, xd0, xd1, xd2 = x
-        va = self._vel_a
-        if va is not None:
-            # low-passed own velocity: the observer's velocity is the noisiest input
-            vf = self._v_f
-            if vf is None:
-                vf = (xd0, xd1, xd2)
-            xd0 = vf[0] + va * (xd0 - vf[0])
-            xd1 = vf[1] + va * (xd1 - vf[1])
-            xd2 = vf[2] + va * (xd2 - vf[2])
-            self._v_f = (xd0, xd1, xd2)
-        l1, l2 = self._l1, self._l2
-        # (54)
-        s0 = l1[0] * (x0 - ref[0]) + l2[0] * (xd0 - ref[3])
-        s1 = l1[1] * (x1 - ref[1]) + l2[1] * (xd1 - ref[4])
-        s2 = l1[2] * (x2 - ref[2]) + l2[2] * (xd2 - ref[5])
-        self._s = (s0, s1, s2)
-        # reaching law (82)-(83)
-        delta, omd, nphi, gam, gain, dec = (self._delta, self._one_m_delta, self._neg_phi, self._gamma,
-                                            self._gain, self._decay)
-        p0 = delta + omd * exp(nphi * abs(s0) ** gam)
-        p1 = delta + omd * exp(nphi * abs(s1) ** gam)
-        p2 = delta + omd * exp(nphi * abs(s2) ** gam)
-        if self._sign:
-            w0, w1, w2 = _sign(s0), _sign(s1), _sign(s2)
-        else:
-            sg = self._sigma
-            w0, w1, w2 = tanh(s0 / sg), tanh(s1 / sg), tanh(s2 / sg)
-        t0 = dec * p0 * s0 - (gain / p0) * w0
-        t1 = dec * p1 * s1 - (gain / p1) * w1
-        t2 = dec * p2 * s2 - (gain / p2) * w2
-        self._s_target = (t0, t1, t2)
-        lb, la2 = self._lb, self._la2
-        w0 = (l1[0] * x0 + la2[0] * xd0 + lb[0] * f[0] - (l1[0] * ref_next[0] + l2[0] * ref_next[3]) - t0) / lb[0]
-        w1 = (l1[1] * x1 + la2[1] * xd1 + lb[1] * f[1] - (l1[1] * ref_next[1] + l2[1] * ref_next[4]) - t1) / lb[1]
-        w2 = (l1[2] * x2 + la2[2] * xd2 + lb[2] * f[2] - (l1[2] * ref_next[2] + l2[2] * ref_next[5]) - t2) / lb[2]
-        if self._compensate:
-            th0, th1, th2 = theta_hat
-            da = self._dist_a
-            if da is not None:
-                tc = self._theta_comp
-                if tc is not None:
-                    th0 = tc[0] + da * (th0 - tc[0])
-                    th1 = tc[1] + da * (th1 - tc[1])
-                    th2 = tc[2] + da * (th2 - tc[2])
-                self._theta_comp = (th0, th1, th2)
-            w0, w1, w2 = w0 + th0, w1 + th1, w2 + th2
-        return w0, w1, w2, xd0, xd1, xd2
-
-    def _damped(self, u0, u1, u2, xd0, xd1, xd2):
-        d = self._damp
-        if d is None:
-            return u0, u1, u2
-        return u0 - d[0] * xd0, u1 - d[1] * xd1, u2 - d[2] * xd2
-
     def step(self, x: np.ndarray, x_d: np.ndarray, x_d_next: np.ndarray, M_o: np.ndarray,
              f: np.ndarray, theta_hat: np.ndarray) -> np.ndarray:
         """The law with the task inertia M_o given as a 3 x 3 array."""
-        w0, w1, w2, xd0, xd1, xd2 = self._w(_floats(x), _floats(x_d), _floats(x_d_next), _floats(f),
-                                            _floats(theta_hat))
+        w0, w1, w2, xd0, xd1, xd2 = dsmc_w(self.params, self.state, _floats(x), _floats(x_d),
+                                           _floats(x_d_next), _floats(f), _floats(theta_hat))
         m = np.asarray(M_o, dtype=float).ravel().tolist()
-        u = self._damped(-(m[0] * w0 + m[1] * w1 + m[2] * w2), -(m[3] * w0 + m[4] * w1 + m[5] * w2),
-                         -(m[6] * w0 + m[7] * w1 + m[8] * w2), xd0, xd1, xd2)
-        return np.array(u)
+        u0, u1, u2 = -(m[0] * w0 + m[1] * w1 + m[2] * w2), -(m[3] * w0 + m[4] * w1 + m[5] * w2), \
+            -(m[6] * w0 + m[7] * w1 + m[8] * w2)
+        if self.params[P_HAS_DAMP]:
+            d = self.damping
+            u0, u1, u2 = u0 - d[0] * xd0, u1 - d[1] * xd1, u2 - d[2] * xd2
+        return np.array([u0, u1, u2])
 
     def step_scalar(self, x, x_d, x_d_next, J_inv, M, f, theta_hat) -> tuple:
-        """The law on floats (sequences: x, x_d, x_d_next of 6, f, theta_hat of 3; J^-1 and the
-        joint-space M row-major, 9). M_o = J^-T M J^-1 is applied as J^-T (M (J^-1 w)),
-        never formed. Returns u (3 floats)."""
-        w0, w1, w2, xd0, xd1, xd2 = self._w(x, x_d, x_d_next, f, theta_hat)
-        a, b, c, d, e, g, h, i, k = J_inv
-        # r = J^-1 w
-        r0 = a * w0 + b * w1 + c * w2
-        r1 = d * w0 + e * w1 + g * w2
-        r2 = h * w0 + i * w1 + k * w2
-        # p = M r
-        m = M
-        p0 = m[0] * r0 + m[1] * r1 + m[2] * r2
-        p1 = m[3] * r0 + m[4] * r1 + m[5] * r2
-        p2 = m[6] * r0 + m[7] * r1 + m[8] * r2
-        # u = -J^-T p - damping chi_dot
-        dm = self._damp
-        if dm is None:
-            return -(a * p0 + d * p1 + h * p2), -(b * p0 + e * p1 + i * p2), -(c * p0 + g * p1 + k * p2)
-        return (-(a * p0 + d * p1 + h * p2) - dm[0] * xd0, -(b * p0 + e * p1 + i * p2) - dm[1] * xd1,
-                -(c * p0 + g * p1 + k * p2) - dm[2] * xd2)
+        """The law on floats (x, x_d, x_d_next: 6; f, theta_hat: 3; J^-1 and the joint-space
+        M row-major, 9). Returns u (3 floats)."""
+        return dsmc_force(self.params, self.state, _floats(x), _floats(x_d), _floats(x_d_next),
+                          _floats(J_inv), _floats(M), _floats(f), _floats(theta_hat))
 
 
-def _sign(x: float) -> float:
+# DSMC.params: Lambda1, Lambda2, Lambda B-bar, Lambda1 h + Lambda2, damping (3 each), then scalars
+P_L1, P_L2, P_LB, P_LA2, P_DAMP = 0, 3, 6, 9, 12
+(P_REF_A, P_VEL_A, P_DIST_A, P_DECAY, P_DELTA, P_ONE_M_DELTA, P_NEG_PHI, P_GAMMA, P_GAIN, P_SIGMA,
+ P_SIGN, P_COMPENSATE, P_HAS_DAMP) = range(15, 28)
+P_SIZE = 28
+# DSMC.state: low-passed reference (6), own velocity (3) and Theta^ (3); s, s*(j+1); "has" flags
+S_X_REF, S_V_F, S_THETA_COMP, S_S, S_S_TARGET = 0, 6, 9, 12, 15
+S_HAS_X_REF, S_HAS_V_F, S_HAS_THETA_COMP = 18, 19, 20
+S_SIZE = 21
+
+
+@kernel
+def _sign(x):
     return 1.0 if x > 0 else (-1.0 if x < 0 else (0.0 if x == 0 else x))
 
 
+@kernel
+def dsmc_reference(P, S, x_d, x_d_next):
+    """(X_d(j), X_d(j+1)) the law tracks: as received, or low-passed (6 floats each)."""
+    a = P[P_REF_A]
+    if a == 0.0:
+        return x_d, x_d_next
+    if S[S_HAS_X_REF]:
+        r = (S[S_X_REF], S[S_X_REF + 1], S[S_X_REF + 2], S[S_X_REF + 3], S[S_X_REF + 4], S[S_X_REF + 5])
+    else:
+        r = x_d
+    r0, r1, r2, r3, r4, r5 = r
+    d0, d1, d2, d3, d4, d5 = x_d
+    new = (r0 + a * (d0 - r0), r1 + a * (d1 - r1), r2 + a * (d2 - r2),
+           r3 + a * (d3 - r3), r4 + a * (d4 - r4), r5 + a * (d5 - r5))
+    for k in range(6):
+        S[S_X_REF + k] = new[k]
+    S[S_HAS_X_REF] = 1.0
+    return r, new
+
+
+@kernel
+def dsmc_w(P, S, x, x_d, x_d_next, f, theta_hat):
+    """w with u = -M_o w (84), and the velocity the damping acts on."""
+    ref, ref_next = dsmc_reference(P, S, x_d, x_d_next)
+    x0, x1, x2, xd0, xd1, xd2 = x
+    va = P[P_VEL_A]
+    if va != 0.0:
+        # low-passed own velocity: the observer's velocity is the noisiest input
+        if S[S_HAS_V_F]:
+            vf0, vf1, vf2 = S[S_V_F], S[S_V_F + 1], S[S_V_F + 2]
+        else:
+            vf0, vf1, vf2 = xd0, xd1, xd2
+        xd0 = vf0 + va * (xd0 - vf0)
+        xd1 = vf1 + va * (xd1 - vf1)
+        xd2 = vf2 + va * (xd2 - vf2)
+        S[S_V_F], S[S_V_F + 1], S[S_V_F + 2] = xd0, xd1, xd2
+        S[S_HAS_V_F] = 1.0
+    # (54)
+    s0 = P[P_L1] * (x0 - ref[0]) + P[P_L2] * (xd0 - ref[3])
+    s1 = P[P_L1 + 1] * (x1 - ref[1]) + P[P_L2 + 1] * (xd1 - ref[4])
+    s2 = P[P_L1 + 2] * (x2 - ref[2]) + P[P_L2 + 2] * (xd2 - ref[5])
+    S[S_S], S[S_S + 1], S[S_S + 2] = s0, s1, s2
+    # reaching law (82)-(83)
+    delta, omd, nphi, gam, gain, dec = (P[P_DELTA], P[P_ONE_M_DELTA], P[P_NEG_PHI], P[P_GAMMA],
+                                        P[P_GAIN], P[P_DECAY])
+    p0 = delta + omd * exp(nphi * abs(s0) ** gam)
+    p1 = delta + omd * exp(nphi * abs(s1) ** gam)
+    p2 = delta + omd * exp(nphi * abs(s2) ** gam)
+    if P[P_SIGN]:
+        w0, w1, w2 = _sign(s0), _sign(s1), _sign(s2)
+    else:
+        sg = P[P_SIGMA]
+        w0, w1, w2 = tanh(s0 / sg), tanh(s1 / sg), tanh(s2 / sg)
+    t0 = dec * p0 * s0 - (gain / p0) * w0
+    t1 = dec * p1 * s1 - (gain / p1) * w1
+    t2 = dec * p2 * s2 - (gain / p2) * w2
+    S[S_S_TARGET], S[S_S_TARGET + 1], S[S_S_TARGET + 2] = t0, t1, t2
+    w0 = ((P[P_L1] * x0 + P[P_LA2] * xd0 + P[P_LB] * f[0]
+           - (P[P_L1] * ref_next[0] + P[P_L2] * ref_next[3]) - t0) / P[P_LB])
+    w1 = ((P[P_L1 + 1] * x1 + P[P_LA2 + 1] * xd1 + P[P_LB + 1] * f[1]
+           - (P[P_L1 + 1] * ref_next[1] + P[P_L2 + 1] * ref_next[4]) - t1) / P[P_LB + 1])
+    w2 = ((P[P_L1 + 2] * x2 + P[P_LA2 + 2] * xd2 + P[P_LB + 2] * f[2]
+           - (P[P_L1 + 2] * ref_next[2] + P[P_L2 + 2] * ref_next[5]) - t2) / P[P_LB + 2])
+    if P[P_COMPENSATE]:
+        th0, th1, th2 = theta_hat
+        da = P[P_DIST_A]
+        if da != 0.0:
+            if S[S_HAS_THETA_COMP]:
+                c0, c1, c2 = S[S_THETA_COMP], S[S_THETA_COMP + 1], S[S_THETA_COMP + 2]
+                th0 = c0 + da * (th0 - c0)
+                th1 = c1 + da * (th1 - c1)
+                th2 = c2 + da * (th2 - c2)
+            S[S_THETA_COMP], S[S_THETA_COMP + 1], S[S_THETA_COMP + 2] = th0, th1, th2
+            S[S_HAS_THETA_COMP] = 1.0
+        w0, w1, w2 = w0 + th0, w1 + th1, w2 + th2
+    return w0, w1, w2, xd0, xd1, xd2
+
+
+@kernel
+def dsmc_force(P, S, x, x_d, x_d_next, J_inv, M, f, theta_hat):
+    """The law (84) as task force u (3 floats). M_o = J^-T M J^-1 is applied as
+    J^-T (M (J^-1 w)), never formed; J^-1 and the joint-space M row-major (9)."""
+    w0, w1, w2, xd0, xd1, xd2 = dsmc_w(P, S, x, x_d, x_d_next, f, theta_hat)
+    a, b, c, d, e, g, h, i, k = J_inv
+    # r = J^-1 w
+    r0 = a * w0 + b * w1 + c * w2
+    r1 = d * w0 + e * w1 + g * w2
+    r2 = h * w0 + i * w1 + k * w2
+    # p = M r
+    m0, m1, m2, m3, m4, m5, m6, m7, m8 = M
+    p0 = m0 * r0 + m1 * r1 + m2 * r2
+    p1 = m3 * r0 + m4 * r1 + m5 * r2
+    p2 = m6 * r0 + m7 * r1 + m8 * r2
+    # u = -J^-T p - damping chi_dot
+    u0 = -(a * p0 + d * p1 + h * p2)
+    u1 = -(b * p0 + e * p1 + i * p2)
+    u2 = -(c * p0 + g * p1 + k * p2)
+    if P[P_HAS_DAMP]:
+        u0 = u0 - P[P_DAMP] * xd0
+        u1 = u1 - P[P_DAMP + 1] * xd1
+        u2 = u2 - P[P_DAMP + 2] * xd2
+    return u0, u1, u2
+
+
 def _floats(v) -> tuple:
-    return tuple(np.asarray(v, dtype=float).tolist())
+    return tuple(np.asarray(v, dtype=float).ravel().tolist())
 
 
 def switching_band(cfg: DSMCConfig, varsigma: np.ndarray, phi: np.ndarray | float = 1.0,

@@ -1,0 +1,68 @@
+"""The compiled step kernels (common.jit) give the same numbers as the same code run
+as plain Python, bit for bit, through every branch a side step has: DSMC and PD,
+tanh and sign, the filters, the safe state, a measured and a lumped operator force,
+a wall."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from common.config import load_scenario
+from common.sim import simulate
+
+ROOT = Path(__file__).resolve().parent.parent
+REFERENCE = str(ROOT / "tests" / "data" / "reference_scenario.toml")
+
+CASES = {
+    # 60 % loss on m2s with a 5 ms watchdog: the slave enters and leaves its safe state
+    "dsmc_safe_state": ["sim.duration_s=0.6", "network.m2s.loss_pct=60", "link.watchdog_timeout_ms=5",
+                        "link.playout_delay_ms=0", "network.m2s.delay_ms=2", "network.s2m.delay_ms=2"],
+    "pd": ["sim.duration_s=0.4", "controller.kind=pd"],
+    "sign_filters_lumped_wall": ["sim.duration_s=0.4", "controller.master.reaching=sign",
+                                 "controller.slave.velocity_cutoff_hz=20", "operator.force_input=lumped",
+                                 "environment.kind=wall", "environment.wall_x_m=2.0", "sim.noise_std_m=0"],
+}
+
+
+def _traces() -> dict:
+    out = {}
+    for name, sets in CASES.items():
+        for k, v in simulate(load_scenario(REFERENCE, sets)).trace.items():
+            out[f"{name}/{k}"] = v
+    return out
+
+
+def _dump(path: str) -> None:
+    np.savez(path, **_traces())
+
+
+def test_compiled_kernels_match_plain_python(tmp_path):
+    from common import jit
+    from common.side import side_control
+
+    assert jit.JIT_ENABLED
+    plain = tmp_path / "plain.npz"
+    env = dict(os.environ, BILATERAL_NO_JIT="1")
+    subprocess.run([sys.executable, "-c", "import sys; from tests.test_jit import _dump; _dump(sys.argv[1])",
+                    str(plain)], cwd=ROOT, env=env, check=True, timeout=300)
+    compiled = _traces()
+    assert side_control.signatures, "the side kernel did not compile"
+    ref = np.load(plain)
+    assert sorted(ref.files) == sorted(compiled)
+    # the cases reach what they are there for
+    assert compiled["dsmc_safe_state/safe_s"].any() and not compiled["dsmc_safe_state/safe_s"].all()
+    assert np.any(compiled["sign_filters_lumped_wall/force_ext_s"][:, 0] < 0)  # in the wall
+    for key in ref.files:
+        np.testing.assert_array_equal(compiled[key], ref[key], err_msg=key)
+
+
+def test_plain_python_mode_is_really_plain(tmp_path):
+    """BILATERAL_NO_JIT=1 leaves the kernels as Python functions (for a debugger or profiler)."""
+    code = ("import common.jit as j, common.side as s, inspect; "
+            "print(j.JIT_ENABLED, inspect.isfunction(s.side_control))")
+    env = dict(os.environ, BILATERAL_NO_JIT="1")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, check=True, capture_output=True,
+                         text=True, timeout=60).stdout.split()
+    assert out == ["False", "True"]
