@@ -419,7 +419,7 @@ class SideLoop:
         if not early:
             self._publish(j, now, rec.x_hat_tuple, safe)
             self._first_step = False
-        if not (np.abs(rec.u).max() <= self._u_bound and np.isfinite(rec.chi).all()):
+        if not rec.within(self._u_bound):  # the lockstep's rule
             self._diverged(rec)
         self.safe = safe
         self.last_record = rec

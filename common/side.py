@@ -27,7 +27,8 @@ ROW_LAYOUT = (("chi", 0, 3), ("chi_dot", 3, 3), ("chi_hat", 6, 3), ("chi_dot_hat
 ROW_WIDTH = 36
 R_CHI, R_CHI_DOT, R_X_HAT, R_THETA_HAT, R_THETA_TRUE, R_S, R_U, R_TAU, R_FORCE_EXT, R_X_D, R_Y = (
     0, 3, 6, 12, 15, 18, 21, 24, 27, 30, 36)
-RECORD_SIZE = 39
+R_U_ABS_MAX = 39  # max |u_k|, NaN when u or chi is not finite (the divergence check's input)
+RECORD_SIZE = 40
 _SLICES = {"chi": (R_CHI, 3), "chi_dot": (R_CHI_DOT, 3), "y": (R_Y, 3), "x_hat": (R_X_HAT, 6),
            "x_d": (R_X_D, 6), "theta_hat": (R_THETA_HAT, 3), "theta_true": (R_THETA_TRUE, 3), "s": (R_S, 3),
            "u": (R_U, 3), "tau": (R_TAU, 3), "force_ext": (R_FORCE_EXT, 3)}
@@ -63,6 +64,8 @@ class StepRecord:
         for name, v in zip(_FIELDS, (chi, chi_dot, y, x_hat, x_d, theta_hat, theta_true, s, u, tau, force_ext)):
             start, width = _SLICES[name]
             data[start:start + width] = v
+        u, c = data[R_U:R_U + 3], data[R_CHI:R_CHI + 3]
+        data[R_U_ABS_MAX] = np.abs(u).max() if np.isfinite(u).all() and np.isfinite(c).all() else np.nan
         return cls(data)
 
     chi = _field("chi")
@@ -94,11 +97,7 @@ class StepRecord:
 
     def within(self, bound: float) -> bool:
         """|u_k| <= bound for all k (False for NaN) and chi finite: the divergence check."""
-        d = self.data
-        u0, u1, u2 = d[R_U:R_U + 3].tolist()
-        c0, c1, c2 = d[R_CHI:R_CHI + 3].tolist()
-        return (abs(u0) <= bound and abs(u1) <= bound and abs(u2) <= bound
-                and c0 * 0.0 + c1 * 0.0 + c2 * 0.0 == 0.0)
+        return bool(self.data[R_U_ABS_MAX] <= bound)
 
     def __repr__(self) -> str:
         return "StepRecord(" + ", ".join(f"{f}={getattr(self, f)!r}" for f in _FIELDS) + ")"
@@ -307,6 +306,8 @@ def side_control(q, dq, M_joint, Cdq_joint, g_joint, noise, noise_row, x_d, x_d_
     rec[R_U], rec[R_U + 1], rec[R_U + 2] = u0, u1, u2
     rec[R_TAU], rec[R_TAU + 1], rec[R_TAU + 2] = tau0, tau1, tau2
     rec[R_Y], rec[R_Y + 1], rec[R_Y + 2] = y0, y1, y2
+    finite = u0 * 0.0 + u1 * 0.0 + u2 * 0.0 + chi[0] * 0.0 + chi[1] * 0.0 + chi[2] * 0.0 == 0.0
+    rec[R_U_ABS_MAX] = max(abs(u0), abs(u1), abs(u2)) if finite else np.nan
 
 
 @kernel

@@ -60,6 +60,8 @@ class Lockstep:
         self._initial_m = tuple(self.initial[Side.MASTER].tolist())
         self._initial_s = tuple(self.initial[Side.SLAVE].tolist())
         self._environment = sc.environment.force
+        self._free_space = sc.environment.kind == "free"  # F_e = 0 without reading the slave's state
+        self._no_force = np.zeros(3)
         self._operator = sc.operator.force
         self._h_s = sc.h_s
         self._slave_arm = self.slave.arm
@@ -83,8 +85,11 @@ class Lockstep:
         xd_s, xdn_s, safe_s = link_s.hold(self._initial_s, now)
         f_h = self._operator(j * self._h_s)
         rec_m = self.master.step(xd_m, xdn_m, f_h, safe_m)
-        kin = self._slave_arm.kinematics()
-        f_e = self._environment(kin[2], kin[3])
+        if self._free_space:
+            f_e = self._no_force
+        else:
+            kin = self._slave_arm.kinematics()
+            f_e = self._environment(kin[2], kin[3])
         rec_s = self.slave.step(xd_s, xdn_s, f_e, safe_s)
         send = self._send  # an instance attribute may replace it (tests hook it)
         send(Side.MASTER, self.m2s, rec_m.x_hat_tuple, safe_m, now)
