@@ -292,12 +292,18 @@ def bench_lockstep(scenario_name: str, duration_s: float) -> dict:
 
 
 # where a lockstep step's time goes: cProfile's own time per function, by part
+def _is_kernel(f: str, fn: str) -> bool:
+    from common.jit import KERNELS
+
+    return (f, fn) in KERNELS
+
+
 _PROFILE_PARTS = (
     ("DART calls (dartpy)", lambda f, fn: "dartpy" in fn or "dartpy" in f),
-    ("arm: kinematics, nominal model, torque (common/arm.py)", lambda f, fn: f.endswith("common/arm.py")),
-    ("observer (common/observer.py)", lambda f, fn: f.endswith("common/observer.py")),
-    ("controller (common/sliding_mode.py, pd.py)",
-     lambda f, fn: f.endswith("common/sliding_mode.py") or f.endswith("common/pd.py")),
+    ("compiled step kernels (numba: kinematics, model, controller, observer)", _is_kernel),
+    ("arm: DART state and step calls (common/arm.py)", lambda f, fn: f.endswith("common/arm.py")),
+    ("observer, controller: Python side (common/observer.py, sliding_mode.py, pd.py)",
+     lambda f, fn: f.endswith(("common/observer.py", "common/sliding_mode.py", "common/pd.py"))),
     ("side step glue (common/side.py)", lambda f, fn: f.endswith("common/side.py")),
     ("link (common/link.py)", lambda f, fn: f.endswith("common/link.py")),
     ("packets (common/packet.py)", lambda f, fn: f.endswith("common/packet.py")),

@@ -24,6 +24,11 @@ import numba  # noqa: E402
 JIT_ENABLED = not numba.config.DISABLE_JIT
 
 
+# (source file with "/" separators, name) of every kernel, for the bench's profile
+KERNELS: set[tuple[str, str]] = set()
+
+
 def kernel(fn):
     """A step kernel: compiled with numba (cached on disk), or plain Python when JIT is off."""
+    KERNELS.add((fn.__code__.co_filename.replace("\\", "/"), fn.__name__))
     return numba.njit(cache=True)(fn)

@@ -282,7 +282,7 @@ class SideLoop:
                  force_source=None, nonce: int | None = None, realtime: bool = False,
                  record_trace: bool = False, on_state_packet: Callable | None = None,
                  on_telemetry: Callable | None = None):
-        from common.side import SideCore
+        from common.side import SideCore, compile_kernels
         from common.sliding_mode import switching_band
 
         if side not in ("master", "slave"):
@@ -295,6 +295,7 @@ class SideLoop:
         self.h_ns = sc.h_ns
         noise_m, noise_s, _, _ = derive_seeds(sc.sim.seed, 4)   # the lockstep's noise streams
         self.core = SideCore(sc, side, np.random.default_rng(noise_m if side == "master" else noise_s))
+        self.kernel_load_s = compile_kernels(sc)  # before the loop, not in its first step
         self.key = key_from_env_or_config(sc.realtime.key or None)
         self.link = Link(sc.link, sc.h_s, self.peer, self.key)
         # a random nonce per process start: the peer's Link tells our restart from a replay
@@ -673,6 +674,8 @@ def run_side(args: argparse.Namespace, side: str) -> int:
     # before zenoh starts its threads, so they inherit it (otherwise a normal-priority zenoh
     # thread holding the GIL is preempted by the other side's FIFO loop: priority inversion).
     node = SideLoop(sc, side, realtime=rt.realtime_priority, record_trace=bool(args.out))
+    if node.kernel_load_s > 0.5:
+        log(side, f"compiled the step kernels in {node.kernel_load_s:.1f} s (cached for later runs)")
     if node.loop.realtime_ok:
         # a thread waiting for the GIL gets it within 0.2 ms (default 5 ms): zenoh callbacks
         # and the liveliness poller never hold up the loop for long, nor it them. Only under

@@ -213,6 +213,19 @@ class SideCore:
         return StepRecord(rec)
 
 
+def compile_kernels(scenario: Scenario) -> float:
+    """Compile the step kernels (or load them from numba's disk cache) by stepping a
+    throwaway side once; returns the seconds it took. The shells call it before their
+    loops, so that no real step pays for a compile (seconds, the first time on a machine)."""
+    import time
+
+    t0 = time.perf_counter()
+    core = SideCore(scenario, "master", np.random.default_rng(0))
+    x0 = core.own_state_estimate_tuple()
+    core.step(x0, x0, np.zeros(3), False)
+    return time.perf_counter() - t0
+
+
 @kernel
 def side_control(q, dq, M_joint, Cdq_joint, g_joint, noise, noise_row, x_d, x_d_next, F, safe, t_s,
                  disturbance_params, has_disturbance, P, S, z, gain_rows, obs_j, obs_consts,

@@ -18,7 +18,7 @@ from common.link import Link
 from common.metrics import compute
 from common.node import StateSender, derive_seeds as _seeds, hold_reference
 from common.packet import Codec, Side, key_from_env_or_config
-from common.side import RECORD_SIZE, ROW_LAYOUT, SideCore
+from common.side import RECORD_SIZE, ROW_LAYOUT, SideCore, compile_kernels
 from common.sliding_mode import switching_band
 from netem.core import Emulator
 from netem.timeline import ScheduledEmulator
@@ -66,6 +66,7 @@ class Lockstep:
         self._h_s = sc.h_s
         self._slave_arm = self.slave.arm
         self.j = 0
+        compile_kernels(sc)  # not in the first step's (or the run's measured) time
 
     def _reference(self, link: Link, own: Side, now_ns: int):
         return hold_reference(link, self.initial[own], now_ns)  # start pose until the first packet

@@ -87,6 +87,7 @@ def test_quick_bench_writes_json_and_markdown(tmp_path):
     prof = r["lockstep"]["profile"]
     assert sum(prof["share"].values()) == pytest.approx(1.0)
     assert prof["share"]["DART calls (dartpy)"] > 0.02 and prof["share"]["link (common/link.py)"] > 0.02
+    assert any(k.startswith("compiled step kernels") and v > 0 for k, v in prof["share"].items())
     assert 50 < prof["calls_per_step"] < 1000
     pp = r["packet_path"]
     assert pp["packet_path"]["n"] > 1000 and pp["bare_zenoh_200B"]["n"] > 1000
