@@ -116,7 +116,7 @@ class AESO:
         self._started = False
 
     def reset(self) -> None:
-        self._z = np.zeros(9)
+        self._z[:] = 0.0  # in place: a side's step kernel holds this array
         self.j = 0
         self._started = False
 
@@ -145,7 +145,7 @@ class AESO:
     def initialise(self, y) -> None:
         """(14): Z^_1(0) = Y(0), the rest 0."""
         y0, y1, y2 = (float(x) for x in y)
-        self._z = np.array([y0, y1, y2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+        self._z[:] = (y0, y1, y2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self._started = True
 
     def step(self, y, v) -> None:

@@ -27,7 +27,7 @@ class DelayedPD:
         return self.state.copy()
 
     def reset(self) -> None:
-        self.state = np.zeros(3)
+        self.state[:] = 0.0
 
     def step(self, x: np.ndarray, x_d: np.ndarray, gravity_task: np.ndarray) -> np.ndarray:
         return np.array(self.step_scalar(x, x_d, gravity_task))

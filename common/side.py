@@ -150,6 +150,10 @@ class SideCore:
         self.state = np.zeros(S_SIZE)
         self._torque = np.zeros(3)
         self._zeros3 = np.zeros(3)
+        # side_control's arguments that are the same arrays every step (states change in place)
+        self._held = (self.arm.disturbance_params, self.arm.has_disturbance, P, self.state, self.observer._z,
+                      self.observer._gain_rows, self.observer._consts, self.controller.params,
+                      self.controller.state, self._torque)
         self.j = 0
 
     def reset(self) -> None:
@@ -201,13 +205,10 @@ class SideCore:
             force_ext = np.asarray(force_ext, dtype=float)
         sk = arm.skel
         rec = np.empty(RECORD_SIZE)
-        torque = self._torque
         side_control(q, dq, sk.getMassMatrix(), sk.getCoriolisForces(),
                      sk.getGravityForces() if self._pd else self._zeros3, self._noise_buf, i,
-                     x_d, x_d_next, force_ext, bool(safe), arm.t_s, arm.disturbance_params, arm.has_disturbance,
-                     self.params, self.state, obs._z, obs._gain_rows, obs.j, obs._consts,
-                     self.controller.params, self.controller.state, torque, rec)
-        side_truth(arm.advance(torque), self.state, rec)
+                     x_d, x_d_next, force_ext, bool(safe), arm.t_s, obs.j, rec, *self._held)
+        side_truth(arm.advance(self._torque), self.state, rec)
         obs.j += 1
         self.j += 1
         return StepRecord(rec)
@@ -227,9 +228,9 @@ def compile_kernels(scenario: Scenario) -> float:
 
 
 @kernel
-def side_control(q, dq, M_joint, Cdq_joint, g_joint, noise, noise_row, x_d, x_d_next, F, safe, t_s,
-                 disturbance_params, has_disturbance, P, S, z, gain_rows, obs_j, obs_consts,
-                 ctrl_params, ctrl_state, torque, rec):
+def side_control(q, dq, M_joint, Cdq_joint, g_joint, noise, noise_row, x_d, x_d_next, F, safe, t_s, obs_j, rec,
+                 disturbance_params, has_disturbance, P, S, z, gain_rows, obs_consts, ctrl_params, ctrl_state,
+                 torque):
     """Measure, observe, control: everything of a step before DART's. Writes the joint
     torque to apply into ``torque`` and the record's fields but theta_true into ``rec``;
     updates the observer's Z^ and the controller's state in place."""

@@ -81,11 +81,11 @@ class DSMC:
         P[P_COMPENSATE] = bool(cfg.compensate_disturbance)
         P[P_HAS_DAMP] = bool(self.damping.any())
         self.params = P
-        self.reset()
+        # filter states, s and s*(j+1) (S_* index them); reset in place, a side's kernel holds it
+        self.state = np.zeros(S_SIZE)
 
     def reset(self) -> None:
-        # filter states, s and s*(j+1) (S_* index them)
-        self.state = np.zeros(S_SIZE)
+        self.state[:] = 0.0
 
     def _filter(self, start: int, flag: int, n: int):
         return self.state[start:start + n].copy() if self.state[flag] else None
@@ -260,7 +260,8 @@ def dsmc_force(P, S, x, x_d, x_d_next, J_inv, M, f, theta_hat):
 
 
 def _floats(v) -> tuple:
-    return tuple(np.asarray(v, dtype=float).ravel().tolist())
+    """v as a tuple of floats (the kernels' argument type); a tuple is taken as it is."""
+    return v if type(v) is tuple else tuple(np.asarray(v, dtype=float).ravel().tolist())
 
 
 def switching_band(cfg: DSMCConfig, varsigma: np.ndarray, phi: np.ndarray | float = 1.0,
