@@ -56,3 +56,19 @@ def test_kernel_record_matches_its_fields():
     np.testing.assert_array_equal(recs[-1].force_ext, f_h)
     assert not np.shares_memory(recs[-1].data, recs[-2].data)
     assert not np.array_equal(recs[-1].chi_dot, recs[-2].chi_dot)
+
+
+def test_reset_starts_the_side_over():
+    """reset() clears what the step kernel holds (observer, controller, safe hold, arm):
+    the same inputs give the same records again (no noise, so no random stream to replay)."""
+    sc = load_scenario("paper", ["sim.noise_std_m=0"])
+    core = SideCore(sc, "slave", np.random.default_rng(0))
+    x0 = core.own_state_estimate_tuple()
+    x1 = tuple(v + 0.05 for v in x0[:3]) + (0.0, 0.0, 0.0)
+
+    def run():
+        return np.array([core.step(x1, x1, np.zeros(3), 100 <= j < 150).data for j in range(300)])
+
+    first = run()
+    core.reset()
+    np.testing.assert_array_equal(run(), first)
