@@ -225,12 +225,16 @@ def combined_trace(master: dict, slave: dict, h_s: float) -> dict:
     up; their sample times (one monotonic clock) do. The grid starts at the master's
     first step (t_s = 0 is where its operator script starts, as in the lockstep) and
     covers the time both sides ran, at h; each vector is linearly interpolated,
-    ``safe`` taken from the nearest step."""
-    t0 = int(master["sample_ns"][0])
-    tm = (master["sample_ns"] - t0) / 1e9
-    ts = (slave["sample_ns"] - t0) / 1e9
-    lo, hi = max(tm[0], ts[0], 0.0), min(tm[-1], ts[-1])
-    n = max(int(math.floor((hi - lo) / h_s)) + 1, 0) if hi > lo else 0
+    ``safe`` taken from the nearest step. Empty when either side recorded no step (a
+    process that failed to start)."""
+    if len(master["sample_ns"]) == 0 or len(slave["sample_ns"]) == 0:
+        t0, tm, ts, n, lo = 0, np.zeros(0), np.zeros(0), 0, 0.0
+    else:
+        t0 = int(master["sample_ns"][0])
+        tm = (master["sample_ns"] - t0) / 1e9
+        ts = (slave["sample_ns"] - t0) / 1e9
+        lo, hi = max(tm[0], ts[0], 0.0), min(tm[-1], ts[-1])
+        n = max(int(math.floor((hi - lo) / h_s)) + 1, 0) if hi > lo else 0
     grid = lo + np.arange(n) * h_s
     out = {"t_s": grid}
     for side, tr, t in (("m", master, tm), ("s", slave, ts)):

@@ -184,6 +184,11 @@ def test_combined_trace_aligns_by_sample_time():
     c = combined_trace(side(1_000_000_000), side(1_010_000_000), h)
     assert c["t_s"][0] == pytest.approx(0.010) and len(c["t_s"]) == 90
     assert np.allclose(c["chi_m"][:, 0], c["chi_s"][:, 0])
+    # a side that recorded nothing (its process failed to start): an empty trace, not an IndexError
+    empty = {k: v[:0] for k, v in side(0).items()}
+    for a, b in ((empty, side(0)), (side(0), empty), (empty, empty)):
+        c = combined_trace(a, b, h)
+        assert len(c["t_s"]) == 0 and c["chi_m"].shape == (0, 3) and c["safe_s"].shape == (0,)
 
 
 def test_hold_reference_before_first_packet():
