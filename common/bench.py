@@ -143,6 +143,11 @@ def machine_info() -> dict:
     except Exception:
         zenoh_version = "unknown"
     try:
+        import numba
+        numba_version = f"{numba.__version__}" + ("" if not numba.config.DISABLE_JIT else " (JIT disabled)")
+    except Exception:
+        numba_version = "unknown"
+    try:
         load = list(os.getloadavg())
     except OSError:
         load = [float("nan")] * 3
@@ -153,6 +158,7 @@ def machine_info() -> dict:
         "numpy": np.__version__,
         "dartpy": dart_version,
         "zenoh": zenoh_version,
+        "numba": numba_version,
         "kernel": platform.release(),
         "loadavg_start": load,
         "root": hasattr(os, "geteuid") and os.geteuid() == 0,
@@ -733,6 +739,7 @@ def render_markdown(r: dict) -> str:
              "| machine | |", "|---|---|",
              f"| CPU | {m['cpu']} |", f"| cores | {m['cores']} |", f"| Python | {m['python']} |",
              f"| numpy | {m['numpy']} |", f"| dartpy | {m['dartpy']} |", f"| eclipse-zenoh | {m['zenoh']} |",
+             f"| numba | {m.get('numba', 'unknown')} |",
              f"| load average at start | {' / '.join(_fmt(x, 2) for x in m['loadavg_start'])} |", ""]
     ps = r.get("per_step_us")
     if ps:
