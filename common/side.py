@@ -4,6 +4,10 @@
 force, steps the DART arm by one sampling period and returns what the side
 publishes (its estimated state X^) and records (u, s, estimates, ground truth).
 The same object runs in the lockstep simulator and in the real-time process.
+
+The step's arithmetic is two compiled kernels (``common.jit``) around DART's step:
+``side_control`` (kinematics, nominal model, controller, observer; the joint torque
+to apply) and ``side_truth`` (the ground-truth disturbance from DART's q'').
 """
 from __future__ import annotations
 
