@@ -180,8 +180,12 @@ def test_soak_demo(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     report: dict = {"duration_s": SOAK_S}
     # memory: RSS at 60 s (after warm-up) vs the last sample, net of the trace buffer (--out)
+    # The late sample is the last one while the loops still ran: after SOAK_S the demo stops
+    # its children, and each side then concatenates its whole trace for --out (briefly twice
+    # the trace: 180 MB after 10 min), which is the write-out, not growth.
     early = next(s for s in samples if s[0] >= min(60.0, SOAK_S / 4))
-    late = [s for s in samples if all(v for v in s[1].values())][-1]
+    late = [s for s in samples if s[0] <= SOAK_S - 5 and all(v for v in s[1].values())][-1]
+    report["rss_sample_s"] = {"early": round(early[0], 1), "late": round(late[0], 1)}
     report["rss_kb"] = {}
     for name in ("master", "slave", "netem"):
         r0, r1 = early[1].get(name), late[1].get(name)
