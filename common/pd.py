@@ -17,7 +17,7 @@ class DelayedPD:
         self.kp = np.asarray(cfg.kp, dtype=float)
         self.kd = np.asarray(cfg.kd, dtype=float)
         self.damping = np.asarray(cfg.damping, dtype=float)
-        # the law's constants for the kernel: Kp, Kd, damping (3 each), gravity compensation
+        # the law's constants for the kernel (P_* index them)
         self.params = np.concatenate([self.kp, self.kd, self.damping, [float(bool(cfg.gravity_compensation))]])
         self.state = np.zeros(3)  # the position error, reported in place of a sliding variable
         self.s_target = np.zeros(3)
@@ -38,15 +38,19 @@ class DelayedPD:
         return pd_force(self.params, self.state, f(x), f(x_d), f(gravity_task))
 
 
+# DelayedPD.params: Kp, Kd, damping B (3 each), gravity compensation on
+P_KP, P_KD, P_DAMP, P_GRAVITY = 0, 3, 6, 9
+
+
 @kernel
 def pd_force(P, S, x, x_d, gravity_task):
-    """u = -Kp e_p - Kd e_v - B chi_dot (+ g_task), e = X - X_d."""
+    """u = -Kp e_p - Kd e_v - B chi_dot (+ g_task), e = X - X_d; S: e_p (reported as s)."""
     e0, e1, e2, e3, e4, e5 = (x[0] - x_d[0], x[1] - x_d[1], x[2] - x_d[2],
                               x[3] - x_d[3], x[4] - x_d[4], x[5] - x_d[5])
     S[0], S[1], S[2] = e0, e1, e2
-    u0 = -P[0] * e0 - P[3] * e3 - P[6] * x[3]
-    u1 = -P[1] * e1 - P[4] * e4 - P[7] * x[4]
-    u2 = -P[2] * e2 - P[5] * e5 - P[8] * x[5]
-    if P[9]:
+    u0 = -P[P_KP] * e0 - P[P_KD] * e3 - P[P_DAMP] * x[3]
+    u1 = -P[P_KP + 1] * e1 - P[P_KD + 1] * e4 - P[P_DAMP + 1] * x[4]
+    u2 = -P[P_KP + 2] * e2 - P[P_KD + 2] * e5 - P[P_DAMP + 2] * x[5]
+    if P[P_GRAVITY]:
         u0, u1, u2 = u0 + gravity_task[0], u1 + gravity_task[1], u2 + gravity_task[2]
     return u0, u1, u2
