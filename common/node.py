@@ -635,6 +635,20 @@ def close_quietly(session, recorder=None) -> None:
         recorder.close()
 
 
+def exit_process(code: int) -> None:
+    """End a process shell (``python -m master|slave|netem``) once it has closed its session
+    and written its outputs: flush stdout and stderr, then leave without interpreter
+    finalization. Zenoh's native threads may still be finishing a callback; at finalization
+    one that asks for the GIL is ended by CPython with pthread_exit, which can abort the
+    process after a clean stop (CPython issue 87135)."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:
+            pass
+    os._exit(int(code or 0))
+
+
 def log(name: str, text: str, err: bool = False) -> None:
     print(f"bilateral {name}: {text}", file=sys.stderr if err else sys.stdout, flush=True)
 
@@ -673,7 +687,7 @@ def run_side(args: argparse.Namespace, side: str) -> int:
         recorder = Recorder(args.record)
 
     stop = StopFlag().install()
-    session = None
+    session = poller = None
     # The loop object first: with --realtime-priority it puts this thread in SCHED_FIFO
     # before zenoh starts its threads, so they inherit it (otherwise a normal-priority zenoh
     # thread holding the GIL is preempted by the other side's FIFO loop: priority inversion).
@@ -785,6 +799,13 @@ def run_side(args: argparse.Namespace, side: str) -> int:
         return 0
     finally:
         stop.restore()
+        # The liveliness poller ends before the session closes and the interpreter exits: a
+        # daemon thread still inside a zenoh call at exit tries to take the GIL back during
+        # finalization, and CPython's pthread_exit then unwinds through native frames (seen
+        # once: "FATAL: exception not rethrown", SIGABRT after a clean stop).
+        stop.event.set()
+        if poller is not None:
+            poller.join(timeout=2.0)
         if args.out:
             node.write_out(args.out)
         close_quietly(session, recorder)

@@ -2,5 +2,6 @@
 import sys
 
 from common.cli import main
+from common.node import exit_process
 
-sys.exit(main(["master", *sys.argv[1:]]))
+exit_process(main(["master", *sys.argv[1:]]))

@@ -60,7 +60,11 @@ def test_slave_follows_master_through_relay(trio):
     assert moved > 0.1, "the operator script should move the master"
     assert np.sqrt(np.mean(lag_err ** 2)) < 0.01 and lag_err.max() < 0.03
     assert not tr["safe_m"][1000:].any() and not tr["safe_s"][1000:].any()
-    assert netem["m2s"]["delivered"] > 0.9 * RUN_S * 1000 and netem["config_errors"] == 0
+    # the relay released everything that came in but the last delay's worth, and the master
+    # ran most of the relay's 8 s (it starts last, after importing and loading its kernels)
+    m2s = netem["m2s"]
+    assert m2s["delivered"] + m2s["in_flight"] == m2s["sent"] and m2s["in_flight"] <= DELAY_MS + 20, m2s
+    assert m2s["sent"] > 0.8 * RUN_S * 1000 and netem["config_errors"] == 0, m2s
 
 
 def test_receiver_measured_delay_matches_configured(trio):
