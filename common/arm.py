@@ -113,17 +113,15 @@ class Arm:
                                                         for m in cfg.link_masses_kg))
         self.nominal_skel = build_skeleton(nominal_cfg, name + "_nominal")
         self.nominal_skel.setGravity(np.array([0.0, -cfg.gravity_mps2, 0.0]))
-        self._nominal_k = float(cfg.nominal_mass_factor)
+        self.nominal_k = float(cfg.nominal_mass_factor)
         self._tau_buf = np.zeros(3)
-        self._l = tuple(float(x) for x in cfg.link_lengths_m)
+        self.link_lengths = tuple(float(x) for x in cfg.link_lengths_m)
         self._dist_a = np.asarray(cfg.disturbance_amplitude_nm, dtype=float)
         self._dist_w = np.asarray(cfg.disturbance_freq_radps, dtype=float)
         self._dist_p = np.asarray(cfg.disturbance_phase_rad, dtype=float)
         # (amplitude, frequency, phase) per joint, for the kernel
         self.disturbance_params = np.column_stack([self._dist_a, self._dist_w, self._dist_p]).ravel()
         self.has_disturbance = bool(self._dist_a.any())
-        self.link_lengths = self._l
-        self.nominal_k = self._nominal_k
         self._state: ArmState | None = None
         self._kin: tuple | None = None
         self.reset()
@@ -152,7 +150,7 @@ class Arm:
             qa, dqa = self.joint_state()
             q = qa.tolist()
             dq = dqa.tolist()
-            k = self._kin = (q, dq) + planar3_kinematics_scalar(self._l, *q, *dq) + (qa, dqa)
+            k = self._kin = (q, dq) + planar3_kinematics_scalar(self.link_lengths, *q, *dq) + (qa, dqa)
         return k
 
     def joint_state(self) -> tuple:
@@ -184,7 +182,7 @@ class Arm:
         and rigid-body dynamics are linear in those: M, C dq and g are k times the
         plant's, read from the plant's skeleton at no set-state cost."""
         sk = self.skel
-        k = self._nominal_k
+        k = self.nominal_k
         (m0, m1, m2), (m3, m4, m5), (m6, m7, m8) = sk.getMassMatrix().tolist()
         c0, c1, c2 = sk.getCoriolisForces().tolist()
         M = (k * m0, k * m1, k * m2, k * m3, k * m4, k * m5, k * m6, k * m7, k * m8)

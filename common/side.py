@@ -116,6 +116,7 @@ P_SIZE = 9
 S_HOLD, S_HOLDING, S_J, S_JD, S_V = 0, 6, 7, 16, 19
 S_SIZE = 22
 
+
 class SideCore:
     """One arm with its observer and controller, stepped at h."""
 
@@ -218,16 +219,24 @@ class SideCore:
         return StepRecord(rec)
 
 
+_kernels_ready = False
+
+
 def compile_kernels(scenario: Scenario) -> float:
     """Compile the step kernels (or load them from numba's disk cache) by stepping a
-    throwaway side once; returns the seconds it took. The shells call it before their
+    throwaway side once; returns the seconds it took, 0 once done in this process (every
+    scenario gives the kernels the same argument types). The shells call it before their
     loops, so that no real step pays for a compile (seconds, the first time on a machine)."""
+    global _kernels_ready
+    if _kernels_ready:
+        return 0.0
     import time
 
     t0 = time.perf_counter()
     core = SideCore(scenario, "master", np.random.default_rng(0))
     x0 = core.own_state_estimate_tuple()
     core.step(x0, x0, np.zeros(3), False)
+    _kernels_ready = True
     return time.perf_counter() - t0
 
 

@@ -66,3 +66,15 @@ def test_plain_python_mode_is_really_plain(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, check=True, capture_output=True,
                          text=True, timeout=60).stdout.split()
     assert out == ["False", "True"]
+
+
+def test_compile_kernels_compiles_once_per_process():
+    """The shells call it before their loops: afterwards the step kernel is compiled for the
+    types a step gives it, and a second call (another scenario) costs nothing."""
+    code = ("from common.config import load_scenario; from common.side import compile_kernels, side_control; "
+            "first = compile_kernels(load_scenario('paper')); n = len(side_control.signatures); "
+            "again = compile_kernels(load_scenario('paper', ['controller.kind=pd'])); "
+            "print(first > 0, n, again, len(side_control.signatures))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, capture_output=True, text=True,
+                         timeout=120).stdout.split()
+    assert out == ["True", "1", "0.0", "1"]

@@ -139,10 +139,11 @@ class FakePeers:
         from common.side import StepRecord
 
         # StepRecord fields: chi, chi_dot, y, x_hat, x_d, theta_hat, theta_true, s, u, tau, force_ext
-        rec = StepRecord.from_fields(chi, np.zeros(3), chi, np.concatenate([chi + 0.002 * math.sin(5 * t), np.zeros(3)]),
-                         np.asarray(x_d, dtype=float), theta_true + 0.05 * math.sin(3 * t), theta_true,
-                         0.01 * np.array([math.sin(2 * t), math.cos(2 * t), 0.5 * math.sin(t)]),
-                         20.0 * np.array([math.sin(t), math.cos(t), 0.1]), np.zeros(3), np.zeros(3))
+        rec = StepRecord.from_fields(
+            chi, np.zeros(3), chi, np.concatenate([chi + 0.002 * math.sin(5 * t), np.zeros(3)]),
+            np.asarray(x_d, dtype=float), theta_true + 0.05 * math.sin(3 * t), theta_true,
+            0.01 * np.array([math.sin(2 * t), math.cos(2 * t), 0.5 * math.sin(t)]),
+            20.0 * np.array([math.sin(t), math.cos(t), 0.1]), np.zeros(3), np.zeros(3))
         delay = self.impairment["m2s" if side == "slave" else "s2m"]["delay_ms"]
         link = {"received": j, "accepted": j, "dropped": {"bad_crc": j // 500}, "lost": j // 100,
                 "reordered": 0, "duplicates": 0, "safe_state_entries": 0, "delay_p50_ms": delay + 0.2,
