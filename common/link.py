@@ -90,6 +90,9 @@ class LinkConfig:
     playout_auto: bool = True
     playout_margin_ms: float = 2.0
     playout_slew_ms_per_s: float = 20.0
+    # after the receiver's own stall, arrivals up to this long after it ends are its backlog:
+    # used, but their delay does not feed D or the delay statistics (Link.receiver_stalled)
+    stall_guard_ms: float = 20.0
     # no accepted packet for this long -> stale (the side enters its safe state)
     watchdog_timeout_ms: float = 500.0
     # sample time > now + this -> "from_future" (clock offset between the hosts)
@@ -111,6 +114,7 @@ class LinkConfig:
         _check_ms("playout_delay_ms", self.playout_delay_ms, allow_zero=True)
         _check_ms("playout_margin_ms", self.playout_margin_ms, allow_zero=True)
         _check_ms("playout_slew_ms_per_s", self.playout_slew_ms_per_s, allow_zero=True)
+        _check_ms("stall_guard_ms", self.stall_guard_ms, allow_zero=True)
         _check_ms("watchdog_timeout_ms", self.watchdog_timeout_ms, allow_zero=False)
         _check_ms("max_clock_skew_ms", self.max_clock_skew_ms, allow_zero=True)
         _check_ms("max_age_ms", self.max_age_ms, allow_zero=False)
@@ -257,6 +261,11 @@ class Link:
         self._delays = array("q", bytes(8 * config.delay_window))
         self._delay_i = 0
         self._delay_n = 0
+        # arrivals stamped in [from, to] are the receiver's stall backlog (receiver_stalled)
+        self._stall_from_ns = 0
+        self._stall_to_ns = -1
+        self._stall_guard_ns = round(config.stall_guard_ms * 1e6)
+        self.delay_unmeasured = 0
 
         # reference() cache: arrays rebuilt only when (cur, next) change
         self._cache_cur: tuple | None = None
@@ -318,13 +327,16 @@ class Link:
                 # (_track_seq: ext == high + 1, nothing lost) and newer than the newest
                 ext = self._seq_high = self._seq_high + 1
                 self._seq_ring[ext % self._seq_w] = ext
-                delays = self._delays
-                i = self._delay_i
-                delays[i] = delay
-                i += 1
-                self._delay_i = i if i < len(delays) else 0
-                if self._delay_n < len(delays):
-                    self._delay_n += 1
+                if self._stall_from_ns <= now_ns <= self._stall_to_ns:  # as in _note_delay
+                    self.delay_unmeasured += 1
+                else:
+                    delays = self._delays
+                    i = self._delay_i
+                    delays[i] = delay
+                    i += 1
+                    self._delay_i = i if i < len(delays) else 0
+                    if self._delay_n < len(delays):
+                        self._delay_n += 1
                 entry = (t, j, x, flags, self._epoch)
                 if self._playout:
                     floor = self._late_floor_t
@@ -364,7 +376,7 @@ class Link:
                 reason = self._track_seq(seq)
                 if reason is not None:
                     return reason
-                self._note_delay(delay)
+                self._note_delay(delay, now_ns)
                 if self._playout:
                     floor = self._late_floor_t
                     if floor is not None and t <= floor:
@@ -390,10 +402,14 @@ class Link:
         self._fresh(now_ns)
         return None
 
-    def _note_delay(self, delay: int) -> None:
+    def _note_delay(self, delay: int, now_ns: int) -> None:
         """Only packets of the stream (taken, or dropped as late / buffer_full) measure the
         delay that playout D follows: replays, duplicates and stale packets must not drag D
-        towards max_age_ms."""
+        towards max_age_ms. Arrivals stamped in the receiver's own stall do not measure it
+        either (``receiver_stalled``)."""
+        if self._stall_from_ns <= now_ns <= self._stall_to_ns:
+            self.delay_unmeasured += 1
+            return
         self._delays[self._delay_i] = delay
         self._delay_i = (self._delay_i + 1) % len(self._delays)
         if self._delay_n < len(self._delays):
@@ -401,7 +417,7 @@ class Link:
 
     def _new_session(self, now_ns: int, restart: bool, seq: int, j: int, t: int, x: tuple, flags: int,
                      session: int) -> None:
-        self._note_delay(now_ns - t)
+        self._note_delay(now_ns - t, now_ns)
         if restart:
             self.peer_restarts += 1
         self._have_peer = True
@@ -508,6 +524,16 @@ class Link:
         self.next_sources[self._cache[2]] += 1
         return stale, cur
 
+    def receiver_stalled(self, from_ns: int, to_ns: int) -> None:
+        """The receiver itself did not run from ``from_ns`` to ``to_ns`` (its loop missed
+        deadlines). Packets that reached it meanwhile are stamped when it runs again, the
+        backlog within a few ms of ``to_ns`` (a 300 ms SIGSTOP on loopback: all of it within
+        5 ms), so their measured delay is the stall, not the network's: packets stamped up to
+        ``stall_guard_ms`` after ``to_ns`` are used but do not move playout D (one stall
+        would otherwise raise D for the whole delay window and the slew after it)."""
+        self._stall_from_ns = min(from_ns, self._stall_from_ns) if self._stall_to_ns >= from_ns else from_ns
+        self._stall_to_ns = to_ns + self._stall_guard_ns
+
     def reference(self, now_ns: int) -> Reference:
         """X_d(j), X_d(j+1) and link health at ``now_ns``."""
         stale, cur = self._advance(now_ns)
@@ -596,6 +622,7 @@ class Link:
             "delay_p50_ms": None if p50 is None else p50 / 1e6,
             "delay_p99_ms": None if p99 is None else p99 / 1e6,
             "delay_samples": self._delay_n,
+            "delay_unmeasured": self.delay_unmeasured,
             "buffered": len(self._pending),
             "next_sources": dict(self.next_sources),
             "mode": self.config.mode,

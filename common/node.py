@@ -407,6 +407,8 @@ class SideLoop:
             self.t0_ns = now
         else:
             self.period_errors_ns.append(timing.period_ns - self.h_ns)
+            if timing.missed:  # this side stalled since its last wake (Link.receiver_stalled)
+                self.link.receiver_stalled(now - timing.period_ns, now)
         self._drain()
         core = self.core
         j = core.j
@@ -523,7 +525,8 @@ class SideLoop:
                      "bad": {k: v for k, v in ls["dropped"].items() if v},
                      "safe_state_entries": ls["safe_state_entries"], "peer_restarts": ls["peer_restarts"],
                      "delay_p50_ms": ls["delay_p50_ms"], "delay_p99_ms": ls["delay_p99_ms"],
-                     "delay_samples": ls["delay_samples"], "stale": ls["stale"]},
+                     "delay_samples": ls["delay_samples"], "delay_unmeasured": ls["delay_unmeasured"],
+                     "playout_delay_ms": ls["playout_delay_ms"], "stale": ls["stale"]},
             "state_sent": self.state_sent, "telemetry_sent": self.telemetry_sent,
             "telemetry_deferred_steps": self.telemetry_deferred,
             "publish_errors": self.publish_errors, "resets": self.resets, "divergences": self.divergences,

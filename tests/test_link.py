@@ -361,7 +361,8 @@ def test_config_validation_and_toml_loading():
     for kw, field in [({"mode": "newest"}, "mode"), ({"watchdog_timeout_ms": 0.0}, "watchdog_timeout_ms"),
                       ({"playout_delay_ms": -1.0}, "playout_delay_ms"),
                       ({"max_clock_skew_ms": math.inf}, "max_clock_skew_ms"),
-                      ({"playout_buffer_size": 0}, "playout_buffer_size"), ({"seq_window": 1}, "seq_window")]:
+                      ({"playout_buffer_size": 0}, "playout_buffer_size"), ({"seq_window": 1}, "seq_window"),
+                      ({"stall_guard_ms": -1.0}, "stall_guard_ms")]:
         with pytest.raises(ConfigError) as info:
             LinkConfig(**kw)
         assert info.value.field == field
@@ -482,3 +483,56 @@ def test_auto_playout_delay_falls_slowly():
     _stream(lk, 1500, lambda j: 400_000_000 if j < 500 else 100_000_000)
     d_before = lk.playout_delay_ns
     assert d_before > 300_000_000  # p99 still remembers the 400 ms samples
+
+
+def _stalled_stream(lk: Link, n: int, stall: tuple[int, int], tell: bool, delay_ns: int = 80 * MS):
+    """Samples 0..n-1 at a constant delay to a receiver that does not run in steps
+    [stall[0], stall[1]): what arrives meanwhile is stamped when it runs again (the backlog
+    a few us apart, as a whole-process stall on loopback gives). ``tell``: the receiver
+    reports the stall to the link, as the side does when its loop missed deadlines."""
+    a, b = stall
+    out, j = {}, 0
+    for step in range(n):
+        if a <= step < b:
+            continue
+        now = step * H_NS
+        if step == b and tell:
+            lk.receiver_stalled((a - 1) * H_NS, now)
+        backlog = 0
+        while j < n and j * H_NS + delay_ns <= now:
+            lk.receive(raw(j), max(now + backlog * 10_000, j * H_NS + delay_ns))
+            backlog += 1
+            j += 1
+        out[step] = lk.reference(now)
+    return out
+
+
+def test_receiver_stall_backlog_does_not_raise_playout_delay():
+    """A 300 ms stall of the receiver itself stamps its backlog up to 380 ms late. Untold, the
+    link takes that for network delay and D jumps past 300 ms, for the delay window and the
+    slew after it; told, D stays at the network's 80 ms + margin, every packet is still used
+    and the reference is back at age D at once."""
+    untold = Link(LinkConfig(mode="playout"), H_S, Side.MASTER)
+    _stalled_stream(untold, 5000, (2000, 2300), tell=False)
+    assert untold.playout_delay_ns > 300 * MS
+
+    lk = Link(LinkConfig(mode="playout"), H_S, Side.MASTER)
+    refs = _stalled_stream(lk, 5000, (2000, 2300), tell=True)
+    assert lk.playout_delay_ns == 82 * MS
+    assert lk.received == 5000 - 80 and lk.accepted == lk.received  # the last 80 ms are in flight
+    assert 220 <= lk.delay_unmeasured <= 300 + 20 + 1  # the backlog and the guard's 20 ms
+    assert lk.stats()["delay_p99_ms"] == pytest.approx(80.0)
+    assert refs[2300].age_ns == 82 * MS and refs[2300].sample_index == 2300 - 82
+    check_counts(lk)
+
+
+def test_receiver_stall_window_ends_after_the_guard():
+    lk = link("playout", stall_guard_ms=5.0)
+    lk.receive(raw(0), 20 * MS)
+    lk.receiver_stalled(10 * MS, 30 * MS)
+    lk.receive(raw(1), 35 * MS)        # in the window (stamped within the guard): unmeasured
+    lk.receive(raw(2), 35 * MS + 1)    # just after it: measured
+    assert lk.delay_unmeasured == 1 and lk.accepted == 3
+    assert lk.stats()["delay_samples"] == 2
+    lk.receiver_stalled(32 * MS, 40 * MS)  # overlapping stalls merge
+    assert (lk._stall_from_ns, lk._stall_to_ns) == (10 * MS, 45 * MS)

@@ -79,6 +79,39 @@ def test_slow_step_counts_missed_deadlines_and_physics_steps_h():
     assert node.core.j == 3  # the physics advanced 3 h, not by the stall
 
 
+def test_own_stall_does_not_raise_the_playout_delay():
+    """A side that stalls 300 ms (missed deadlines) gets the peer's backlog stamped when it
+    runs again. It tells its link, so D stays at the network's 50 ms + margin (without, the
+    link would take the backlog's up-to-350 ms for network delay: tests/test_link.py)."""
+    sc, node, states, _ = _loop(side="slave")
+    peer = StateSender(Side.MASTER, Codec(None), 7)
+    x = (3.0, 3.2, 1.0, 0.0, 0.0, 0.0)
+    h, delay = 1_000_000, 50_000_000
+    sent = 0
+
+    def deliver(until_ns: int, stamp=None):
+        nonlocal sent
+        while sent * h + delay <= until_ns:
+            t = sent * h
+            node.inbox.append((stamp if stamp is not None else t + delay, peer.encode(sent, t, x, False)))
+            sent += 1
+
+    for _ in range(1500):
+        deliver(node.clock.now_ns())
+        node.step()
+    assert node.link.playout_delay_ns == 52_000_000
+    node.clock.inject_stall(300_000_000)
+    wake = node.loop.timing.deadline_ns + h + 300_000_000
+    deliver(wake, stamp=wake)  # the backlog, stamped as the side runs again
+    node.step()
+    assert node.loop.timing.missed >= 299 and abs(node.clock.now_ns() - wake) < h
+    for _ in range(100):
+        deliver(node.clock.now_ns())
+        node.step()
+    assert node.link.playout_delay_ns == 52_000_000 and node.link.delay_unmeasured >= 300
+    assert node.summary()["link"]["playout_delay_ms"] == pytest.approx(52.0)
+
+
 def test_hold_start_pose_then_follow_then_safe_when_stale():
     sc, node, states, _ = _loop(side="slave", overrides=["link.mode=latest"])
     peer = StateSender(Side.MASTER, Codec(None), 7)

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import signal
 import threading
 import time
 
@@ -29,10 +31,13 @@ def _ports():
     return {n: free_tcp_port() for n in ("master", "slave", "netem")}
 
 
-@pytest.fixture(scope="module")
-def trio(tmp_path_factory):
-    out = tmp_path_factory.mktemp("trio")
+def _run_trio(out, stall: tuple[str, float, float] | None = None):
+    """Slave, relay and master for RUN_S at DELAY_MS; ``stall``: (process, at_s, for_ms)
+    SIGSTOPs that process for ``for_ms`` at ``at_s`` after the master started, as a host
+    that does not schedule it would. Returns (scenario, side summaries, combined trace, relay
+    summary, the stall's start on the trace's time axis or None)."""
     ports = _ports()
+    stop_ns = None
     procs = Procs(out / "logs")
     common = ["--duration-s", str(RUN_S), "--out", str(out)]
     try:
@@ -40,15 +45,43 @@ def trio(tmp_path_factory):
         procs.start("netem", ["-m", "netem", *endpoints(ports, "netem"), *common, "--delay-ms", str(DELAY_MS),
                               "--spin-us", "50", "--realtime-priority"])
         procs.start("master", ["-m", "master", *endpoints(ports, "master"), *common, *RT])
+        if stall is not None:
+            who, at_s, for_ms = stall
+            time.sleep(at_s)
+            pid = procs.procs[who].pid
+            stop_ns = time.monotonic_ns()  # the clock the sides stamp their samples with
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(for_ms / 1e3)
+            os.kill(pid, signal.SIGCONT)
         for name in ("master", "slave", "netem"):
             assert procs.wait(name, RUN_S + 30) == 0, procs.log(name)
     finally:
         procs.stop_all()
     sc = load_scenario("paper", [f'network.m2s="delay {DELAY_MS}ms"', f'network.s2m="delay {DELAY_MS}ms"'])
     parts = {s: json.loads((out / f"{s}.json").read_text()) for s in ("master", "slave")}
-    trace = node.combined_trace(node.load_side_trace(out / "master.npz"), node.load_side_trace(out / "slave.npz"),
-                                sc.h_s)
-    return sc, parts, trace, json.loads((out / "netem.json").read_text())
+    master = node.load_side_trace(out / "master.npz")
+    trace = node.combined_trace(master, node.load_side_trace(out / "slave.npz"), sc.h_s)
+    stall_t_s = None if stop_ns is None else (stop_ns - int(master["sample_ns"][0])) / 1e9
+    return sc, parts, trace, json.loads((out / "netem.json").read_text()), stall_t_s
+
+
+@pytest.fixture(scope="module")
+def trio(tmp_path_factory):
+    return _run_trio(tmp_path_factory.mktemp("trio"))[:4]
+
+
+def _stall_s(parts, netem) -> float:
+    """The longest stall any of the three processes measured in its own loop (s)."""
+    return max(netem["release_error_us"]["max"], parts["master"]["loop"]["period_error_max_us"],
+               parts["slave"]["loop"]["period_error_max_us"]) / 1e6
+
+
+def _stall_allowance_m(tr, parts, netem) -> float:
+    """How far a stall S can put the slave off the delayed master: the master moves up to
+    v_max S meanwhile (the slave's own stall freezes it; a relay stall is network delay that
+    playout D then covers, so the slave tracks S later until D comes down again)."""
+    v_max = np.linalg.norm(tr["chi_dot_m"][:, :2], axis=1).max()
+    return v_max * _stall_s(parts, netem)
 
 
 def test_slave_follows_master_through_relay(trio):
@@ -58,7 +91,10 @@ def test_slave_follows_master_through_relay(trio):
     moved = np.linalg.norm(pm - pm[0], axis=1).max()
     lag_err = np.linalg.norm(ps[d:] - pm[:-d], axis=1)
     assert moved > 0.1, "the operator script should move the master"
-    assert np.sqrt(np.mean(lag_err ** 2)) < 0.01 and lag_err.max() < 0.03
+    # 3 cm, and what a stall the processes measured in this run explains (a CI run had the
+    # slave 3.4 cm off at the end; test_own_stall_does_not_raise_playout_delay)
+    allow = _stall_allowance_m(tr, parts, netem)
+    assert np.sqrt(np.mean(lag_err ** 2)) < 0.01 + allow and lag_err.max() < 0.03 + allow, (lag_err.max(), allow)
     assert not tr["safe_m"][1000:].any() and not tr["safe_s"][1000:].any()
     # the relay released everything that came in but the last delay's worth, and the master
     # ran most of the relay's 8 s (it starts last, after importing and loading its kernels)
@@ -69,18 +105,18 @@ def test_slave_follows_master_through_relay(trio):
 
 def test_receiver_measured_delay_matches_configured(trio):
     sc, parts, tr, netem = trio
-    for side, peer in (("master", "slave"), ("slave", "master")):
+    for side in ("master", "slave"):
         link = parts[side]["link"]
         assert abs(link["delay_p50_ms"] - DELAY_MS) < 2.0, link
         # The p99 (goal: within 2 ms) is a timing figure of the host as much as of the code:
         # `bilateral bench` reports it (received delay beyond configured; 1.5-3.9 ms in 60 s
         # runs here), and 8 s runs give 1.3-1.8 ms. Here it only has to catch gross errors (a
         # release a period late, a queue that grows): within 10 ms, or no more than a stall
-        # the processes saw in the same run explains. A host stall of S ms delays the packets
-        # in flight by up to S ms: one of ~100 ms (seen here) puts 1 % of an 8 s run 24 ms late.
+        # the processes saw in the same run explains. A relay stall of S ms delays the packets
+        # in flight by up to S ms: one of ~100 ms puts 1 % of an 8 s run 24 ms late. (A side's
+        # own stall does not count: Link.receiver_stalled.)
         excess_ms = link["delay_p99_ms"] - DELAY_MS
-        stall_ms = max(netem["release_error_us"]["max"], parts[side]["loop"]["period_error_max_us"],
-                       parts[peer]["loop"]["period_error_max_us"]) / 1e3
+        stall_ms = _stall_s(parts, netem) * 1e3
         assert excess_ms > -2.0 and (excess_ms < 10.0 or excess_ms < stall_ms + 2.0), (link, stall_ms)
         assert link["lost"] == 0 and not link["bad"]
 
@@ -90,7 +126,8 @@ def test_lockstep_and_realtime_agree(trio):
     sample times jitter by the period error, every missed deadline shifts that side's sim
     clock 1 ms behind the wall clock the traces are aligned on, and the slave starts a
     fraction of a second away from the master. At the master's ~0.1 m/s that is a few mm;
-    we allow 1.5 cm (< 5 % of the 0.3 m the hand moves) and 30 % on the sync-error RMS."""
+    we allow 1.5 cm (< 5 % of the 0.3 m the hand moves), plus what a stall measured in the
+    run explains, and 30 % on the sync-error RMS."""
     sc, parts, tr, netem = trio
     from common.metrics import compute
     from common.sim import simulate
@@ -100,10 +137,36 @@ def test_lockstep_and_realtime_agree(trio):
     for k in ("chi_m", "chi_s"):
         rt = np.column_stack([np.interp(ls.trace["t_s"], tr["t_s"], tr[k][:, c]) for c in range(3)])
         err = np.linalg.norm(rt[:, :2] - ls.trace[k][:, :2], axis=1)
-        assert err.max() < 0.015, (k, err.max())
+        assert err.max() < 0.015 + _stall_allowance_m(tr, parts, netem), (k, err.max())
     m_rt = compute(tr, sc.h_s, DELAY_MS / 1e3, sc.operator.release_s)
     assert m_rt["status"] == ls.metrics["status"] == "ok"
     assert m_rt["sync_error_rms_m"] == pytest.approx(ls.metrics["sync_error_rms_m"], rel=0.3)
+
+
+STALL_AT_S, STALL_MS = 4.5, 300.0  # at_s: after starting the master, which then imports for ~1 s
+
+
+def test_own_stall_does_not_raise_playout_delay(tmp_path):
+    """The slave's whole process stopped for 300 ms (SIGSTOP), as an unscheduled host does.
+    Its backlog arrives stamped up to 400 ms after it was sent; that is the slave's stall, not
+    the network's delay, so playout D stays at 100 ms + margin and the slave goes on tracking
+    the master at the lag it had before. (Before the fix D rose to about 400 ms, and the slave
+    followed 170 ms later for the rest of the run: 2 cm off at the master's speed.)"""
+    sc, parts, tr, netem, stall_t_s = _run_trio(tmp_path, stall=("slave", STALL_AT_S, STALL_MS))
+    link = parts["slave"]["link"]
+    assert parts["slave"]["loop"]["missed_deadlines"] >= 0.9 * STALL_MS, parts["slave"]["loop"]
+    assert link["delay_unmeasured"] >= 0.5 * STALL_MS, link
+    # the relay must not have stalled itself (that is network delay, and raises D rightly)
+    assert netem["release_error_us"]["max"] < 20_000, netem["release_error_us"]
+    assert link["playout_delay_ms"] < DELAY_MS + 10.0 and link["delay_p99_ms"] < DELAY_MS + 10.0, link
+    assert 1.5 < stall_t_s < RUN_S - 3.0, stall_t_s
+    # a second after the stall the slave is back on the master delayed by 100 ms: here 2.2 mm
+    # RMS, 5.3 mm max, as before the stall (3.8 / 6 mm); it was 9.5 / 20 mm with D at 400 ms
+    d = int(DELAY_MS / 1e3 / sc.h_s)
+    lag_err = np.linalg.norm(tr["chi_s"][d:, :2] - tr["chi_m"][:-d, :2], axis=1)
+    after = lag_err[tr["t_s"][d:] >= stall_t_s + 1.0]
+    assert np.sqrt(np.mean(after ** 2)) < 0.006 and after.max() < 0.012, (np.sqrt(np.mean(after ** 2)), after.max())
+    assert not link["lost"] and not link["bad"]
 
 
 class Telemetry:
