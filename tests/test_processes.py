@@ -126,8 +126,8 @@ def test_lockstep_and_realtime_agree(trio):
     sample times jitter by the period error, every missed deadline shifts that side's sim
     clock 1 ms behind the wall clock the traces are aligned on, and the slave starts a
     fraction of a second away from the master. At the master's ~0.1 m/s that is a few mm;
-    we allow 1.5 cm (< 5 % of the 0.3 m the hand moves), plus what a stall measured in the
-    run explains, and 30 % on the sync-error RMS."""
+    we allow 1.5 cm (< 5 % of the 0.3 m the hand moves) and 30 % on the sync-error RMS, each
+    plus what a stall measured in the run explains (``_stall_allowance_m``)."""
     sc, parts, tr, netem = trio
     from common.metrics import compute
     from common.sim import simulate
@@ -140,7 +140,9 @@ def test_lockstep_and_realtime_agree(trio):
         assert err.max() < 0.015 + _stall_allowance_m(tr, parts, netem), (k, err.max())
     m_rt = compute(tr, sc.h_s, DELAY_MS / 1e3, sc.operator.release_s)
     assert m_rt["status"] == ls.metrics["status"] == "ok"
-    assert m_rt["sync_error_rms_m"] == pytest.approx(ls.metrics["sync_error_rms_m"], rel=0.3)
+    # 300 ms stalls took it to 1.36x (slave), 1.65x (relay: D covers the stall) and 0.96x (master)
+    assert m_rt["sync_error_rms_m"] == pytest.approx(ls.metrics["sync_error_rms_m"], rel=0.3,
+                                                     abs=_stall_allowance_m(tr, parts, netem))
 
 
 STALL_AT_S, STALL_MS = 4.5, 300.0  # at_s: after starting the master, which then imports for ~1 s
