@@ -529,10 +529,11 @@ class Link:
         deadlines). Packets that reached it meanwhile are stamped when it runs again, the
         backlog within a few ms of ``to_ns`` (a 300 ms SIGSTOP on loopback: all of it within
         5 ms), so their measured delay is the stall, not the network's: packets stamped up to
-        ``stall_guard_ms`` after ``to_ns`` are used but do not move playout D (one stall
-        would otherwise raise D for the whole delay window and the slew after it)."""
+        ``stall_guard_ms`` after ``to_ns`` (no longer than the stall itself: a 2 ms miss has a
+        backlog of two) are used but do not move playout D (one stall would otherwise raise D
+        for the whole delay window and the slew after it)."""
         self._stall_from_ns = min(from_ns, self._stall_from_ns) if self._stall_to_ns >= from_ns else from_ns
-        self._stall_to_ns = to_ns + self._stall_guard_ns
+        self._stall_to_ns = to_ns + min(self._stall_guard_ns, max(0, to_ns - from_ns))
 
     def reference(self, now_ns: int) -> Reference:
         """X_d(j), X_d(j+1) and link health at ``now_ns``."""

@@ -536,3 +536,5 @@ def test_receiver_stall_window_ends_after_the_guard():
     assert lk.stats()["delay_samples"] == 2
     lk.receiver_stalled(32 * MS, 40 * MS)  # overlapping stalls merge
     assert (lk._stall_from_ns, lk._stall_to_ns) == (10 * MS, 45 * MS)
+    lk.receiver_stalled(100 * MS, 102 * MS)  # a short stall: the guard is no longer than it
+    assert (lk._stall_from_ns, lk._stall_to_ns) == (100 * MS, 104 * MS)
