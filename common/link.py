@@ -45,6 +45,10 @@ max_clock_skew_ms), ``too_old`` (now - sample time > max_age_ms),
 the newest, or inconsistent with it), ``late`` (playout: a newer sample was
 already released), ``buffer_full`` (playout), ``internal_error`` (a bug; 0).
 
+Receiver stalls: ``receiver_stalled(from_ns, to_ns)`` (the side calls it when its loop
+missed deadlines) keeps the backlog stamped at the end of the stall out of the delay
+estimate: it is the receiver's stall, not the network's delay (``delay_unmeasured``).
+
 Watchdog: stale when ``now - last accepted arrival > watchdog_timeout_ms`` (and
 before the first packet); fresh again on the next accepted packet. The side, not
 the link, applies the safe state.
