@@ -148,12 +148,17 @@ def test_derive_row_missing_side_and_nulls_give_nan():
     assert row[dm.COL["theta_true_m_y"]] == 1.0
 
 
-def test_tracking_delay_prefers_the_slave_links_measurement_then_the_relay():
+def test_tracking_delay_is_the_slaves_reference_delay_then_the_relay():
     netem = {"m2s": {"impairment": {"delay_ms": 120.0}}}
     slave = _tel("slave", [0, 0, 0], link={"delay_p50_ms": 101.5})
     assert dm.tracking_delay_s(slave, netem) == pytest.approx(0.1015)
     assert dm.tracking_delay_s(_tel("slave", [0, 0, 0], link={"delay_p50_ms": None}), netem) == pytest.approx(0.12)
     assert dm.tracking_delay_s(None, None) == 0.0
+    # playout mode: the reference is D old, not p50 (jitter: D covers the p99)
+    playout = _tel("slave", [0, 0, 0], link={"delay_p50_ms": 101.5, "playout_delay_ms": 142.0})
+    assert dm.tracking_delay_s(playout, netem) == pytest.approx(0.142)
+    latest = _tel("slave", [0, 0, 0], link={"delay_p50_ms": 101.5, "playout_delay_ms": None})
+    assert dm.tracking_delay_s(latest, netem) == pytest.approx(0.1015)
 
 
 def test_model_delayed_tracking_error_uses_master_history():
@@ -228,7 +233,8 @@ def test_fill_gaps_and_plot_data():
 def test_link_health_and_status_text():
     mdl = dm.DashboardModel()
     link = {"delay_p50_ms": 100.25, "delay_p99_ms": 130.0, "lost": 7, "reordered": 2, "duplicates": 3,
-            "dropped": {"bad_crc": 4, "stale": 0}, "safe_state_entries": 1}
+            "dropped": {"bad_crc": 4, "stale": 0}, "safe_state_entries": 1, "playout_delay_ms": 132.0,
+            "delay_unmeasured": 310}
     mdl.ingest("slave", telemetry.encode(_tel("slave", [0, 0, 0], link=link, safe=True,
                                                 loop={"period_error_p99_us": 55.5, "missed_deadlines": 9})), 1.0)
     mdl.ingest("netem", json.dumps({"m2s": {"netem": "delay 100ms", "sent": 1000, "dropped_loss": 12,
@@ -237,7 +243,8 @@ def test_link_health_and_status_text():
                                     "config_errors": 1, "last_config_error": "bad field"}).encode(), 1.0)
     text = dm.link_health_markdown(mdl)
     for piece in ("`delay 100ms`", "100.2 / 130.0 ms", "1.20 %", "(12 of 1000)", "bad_crc 4", "**SAFE**",
-                  "55.5 us", "| missed deadlines | – | 9 |", "last: bad field"):
+                  "55.5 us", "| missed deadlines | – | 9 |", "last: bad field",
+                  "| playout D (receiver) | 132.0 ms, 310 not measured (own stalls) | – |"):
         assert piece in text, piece
     assert "stale 0" not in text                                       # zero counts are not listed
     status = dm.status_markdown(mdl, 1.5, tick_ms=2.5)

@@ -14,8 +14,8 @@ sampled at the render rate (sample-and-hold of the newest message of each side).
 Metrics follow ALGORITHM.md 'Metrics' (the same definitions as ``common.metrics``):
 - sync error ``|chi_m(t) - chi_s(t)|`` over (x, y);
 - delayed tracking error ``|chi_s(t) - chi_m(t - T_m)|`` over (x, y), with T_m the
-  master->slave delay the slave's link measures (p50), else the relay's configured
-  delay, else 0;
+  delay of the slave's reference: its link's playout D, else the m->s delay it measures
+  (p50, latest mode), else the relay's configured delay, else 0;
 - position estimation error ``|chi - chi_hat|`` over (x, y), per side.
 """
 from __future__ import annotations
@@ -219,12 +219,15 @@ def position_error(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def tracking_delay_s(slave: Mapping[str, Any] | None, netem: Mapping[str, Any] | None) -> float:
-    """T_m for the delayed tracking error: the slave link's measured m->s delay p50,
-    else the relay's configured m2s delay, else 0."""
+    """T_m for the delayed tracking error: the delay the slave's reference has, i.e. its
+    link's playout D (playout mode: X_d,s(t) = chi_m(t - D), whatever the jitter), else its
+    measured m->s delay p50 (latest mode), else the relay's configured m2s delay, else 0."""
     if slave is not None:
-        d = (slave.get("link") or {}).get("delay_p50_ms")
-        if isinstance(d, (int, float)) and math.isfinite(d):
-            return max(0.0, float(d) / 1e3)
+        link = slave.get("link") or {}
+        for key in ("playout_delay_ms", "delay_p50_ms"):
+            d = link.get(key)
+            if isinstance(d, (int, float)) and not isinstance(d, bool) and math.isfinite(d):
+                return max(0.0, float(d) / 1e3)
     if netem is not None:
         imp = ((netem.get("m2s") or {}).get("impairment") or {})
         d = imp.get("delay_ms")
@@ -538,6 +541,11 @@ def link_health_markdown(model: DashboardModel) -> str:
         r = rows[d]
         r["netem"] = f"`{em['netem']}`" if em.get("netem") else "–"
         r["delay p50 / p99 (link)"] = f"{_fmt(link.get('delay_p50_ms'))} / {_fmt(link.get('delay_p99_ms'), ' ms')}"
+        d_ms = link.get("playout_delay_ms")
+        r["playout D (receiver)"] = _fmt(d_ms, " ms") if d_ms is not None else (
+            f"– ({link['mode']} mode)" if link.get("mode") else "–")
+        if link.get("delay_unmeasured"):
+            r["playout D (receiver)"] += f", {link['delay_unmeasured']} not measured (own stalls)"
         r["delay p50 / p99 (relay)"] = f"{_fmt(em.get('delay_ms_p50'))} / {_fmt(em.get('delay_ms_p99'), ' ms')}"
         sent = em.get("sent")
         r["loss (relay)"] = (f"{_fmt(100.0 * em.get('loss_rate', 0.0), ' %', 2)} "
