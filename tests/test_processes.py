@@ -152,7 +152,7 @@ def test_own_stall_does_not_raise_playout_delay(tmp_path):
     """The slave's whole process stopped for 300 ms (SIGSTOP), as an unscheduled host does.
     Its backlog arrives stamped up to 400 ms after it was sent; that is the slave's stall, not
     the network's delay, so playout D stays at 100 ms + margin and the slave goes on tracking
-    the master at the lag it had before. (Before the fix D rose to about 400 ms, and the slave
+    the master at the lag it had before. (Before the fix D rose to about 360 ms, and the slave
     followed 170 ms later for the rest of the run: 2 cm off at the master's speed.)"""
     sc, parts, tr, netem, stall_t_s = _run_trio(tmp_path, stall=("slave", STALL_AT_S, STALL_MS))
     link = parts["slave"]["link"]
@@ -163,7 +163,7 @@ def test_own_stall_does_not_raise_playout_delay(tmp_path):
     assert link["playout_delay_ms"] < DELAY_MS + 10.0 and link["delay_p99_ms"] < DELAY_MS + 10.0, link
     assert 1.5 < stall_t_s < RUN_S - 3.0, stall_t_s
     # a second after the stall the slave is back on the master delayed by 100 ms: here 2.2 mm
-    # RMS, 5.3 mm max, as before the stall (3.8 / 6 mm); it was 9.5 / 20 mm with D at 400 ms
+    # RMS, 5.3 mm max, as before the stall (3.8 / 6 mm); it was 9.5 / 20 mm with D at ~360 ms
     d = int(DELAY_MS / 1e3 / sc.h_s)
     lag_err = np.linalg.norm(tr["chi_s"][d:, :2] - tr["chi_m"][:-d, :2], axis=1)
     after = lag_err[tr["t_s"][d:] >= stall_t_s + 1.0]
