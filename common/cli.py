@@ -14,15 +14,15 @@ from common.errors import UserError
 
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "sim": ("common.sim_cli", "lockstep closed-loop simulation on a virtual clock"),
+    "sim": ("common.tools.sim_cli", "lockstep closed-loop simulation on a virtual clock"),
     "master": ("master.process", "run the master arm in real time"),
     "slave": ("slave.process", "run the slave arm in real time"),
     "netem": ("netem.relay", "network emulator relay between the two sides"),
-    "router": ("common.router", "a Zenoh router for multi-host setups"),
+    "router": ("common.runtime.router", "a Zenoh router for multi-host setups"),
     "dashboard": ("common.dashboard.app", "Viser web dashboard of both sides"),
-    "demo": ("common.demo", "start master, slave, netem and dashboard together"),
+    "demo": ("common.tools.demo", "start master, slave, netem and dashboard together"),
     "stress": ("netem.stress", "sweep network conditions x controllers in lockstep"),
-    "bench": ("common.bench", "benchmarks: per-step cost, lockstep speed, real time"),
+    "bench": ("common.tools.bench.cli", "benchmarks: per-step cost, lockstep speed, real time"),
 }
 
 

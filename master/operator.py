@@ -1,6 +1,6 @@
 """Operator force sources F_h on the master's end effector.
 
-- ``script``: the scenario's profile ``scenario.operator.force(t)`` on the script's
+- ``script``: the scenario's profile ``scripted_force(scenario.operator, t)`` on the script's
   own clock (t = n h over the steps spent in script mode, so it matches the lockstep
   run exactly when nothing else is commanded);
 - ``pause``: F_h = 0 and the script's clock frozen (``script`` resumes where it was);
@@ -23,6 +23,16 @@ import numpy as np
 MODES = ("script", "pause", "drag")
 # phi rows of the spring and damper: K/100, D/100
 PHI_SCALE = 0.01
+
+
+def scripted_force(cfg, t_s: float) -> np.ndarray:
+    """F_h(t) of the scenario's profile (``[operator]``): a sin(w t) for 0 <= t < release_s, then 0."""
+    if cfg.profile == "none" or t_s >= cfg.release_s:
+        return np.zeros(3)
+    # math.sin on the 3 components (numpy's per-call overhead dominates at size 3;
+    # same values as np.sin)
+    a, w = cfg.amplitude_n, cfg.freq_radps
+    return np.array([a[0] * math.sin(w[0] * t_s), a[1] * math.sin(w[1] * t_s), a[2] * math.sin(w[2] * t_s)])
 
 
 class OperatorSource:
@@ -52,7 +62,7 @@ class OperatorSource:
     def force(self, arm) -> np.ndarray:
         """F_h for this step (advances the script clock in script mode)."""
         if self.mode == "script":
-            f = self.cfg.force(self.script_steps * self.h_s)
+            f = scripted_force(self.cfg, self.script_steps * self.h_s)
             self.script_steps += 1
             return f
         if self.mode == "pause":

@@ -26,9 +26,11 @@ import threading
 import time
 from array import array
 
-from common import node
-from common.dataclass_io import from_dict, merge, to_dict
+from common.dataclass_io import from_dict, json_safe, merge, to_dict
 from common.errors import ConfigError, UserError
+from common.runtime.endpoints import zenoh_config_for
+from common.runtime.shell import add_common_arguments, close_quietly, load_from_args
+from common.seeds import derive_seeds
 from netem.core import Emulator, Impairment, delay_percentiles_ms, ring_quantiles
 
 DIRECTIONS = ("m2s", "s2m")
@@ -104,7 +106,7 @@ class Relay:
 
     def __init__(self, network, publish, spin_us: float = 200.0, clock_ns=time.monotonic_ns,
                  on_release=None, realtime: bool = False):
-        seed_m2s, seed_s2m = node.derive_seeds(network.seed, 2)   # as the lockstep
+        seed_m2s, seed_s2m = derive_seeds(network.seed, 2)   # as the lockstep
         self.emulators = {"m2s": Emulator(network.m2s, seed_m2s), "s2m": Emulator(network.s2m, seed_s2m)}
         self.publish = publish
         self.on_release = on_release
@@ -157,7 +159,7 @@ class Relay:
 
     def run_release(self) -> None:
         if self.realtime:
-            from common.loop import set_realtime_priority
+            from common.runtime.loop import set_realtime_priority
             _, self.realtime_message = set_realtime_priority()
         clock = self.clock_ns
         while not self._stop:
@@ -220,7 +222,7 @@ class Relay:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    node.add_common_arguments(parser)
+    add_common_arguments(parser)
     parser.add_argument("--m2s", default=None, metavar="TEXT", help='master->slave impairment, tc-netem '
                         'text, e.g. "delay 100ms 10ms loss 1%%" (default: the scenario\'s network.m2s)')
     parser.add_argument("--s2m", default=None, metavar="TEXT", help="slave->master impairment (as --m2s)")
@@ -254,29 +256,30 @@ def network_from_args(args: argparse.Namespace, network):
 
 
 def run(args: argparse.Namespace) -> int:
-    from common.node import STATE_JSON_SCHEMA, StopFlag, log, packet_json  # noqa: F401
-    from common.packet import Codec, PacketError, key_from_env_or_config
-    from common.transport import Keys, declare_alive, open_session
+    from common.runtime.recording import STATE_JSON_SCHEMA
+    from common.runtime.shell import StopFlag, log
+    from common.runtime.transport import Keys, declare_alive, open_session
+    from common.wire.packet import Codec, PacketError, key_from_env_or_config
 
-    sc = node.load_from_args(args)
+    sc = load_from_args(args)
     network = network_from_args(args, sc.network)
     if not args.spin_us >= 0:
         raise UserError("--spin-us must be >= 0")
-    zcfg = node.zenoh_config_for("netem", args, sc.zenoh)
+    zcfg = zenoh_config_for("netem", args, sc.zenoh)
     keys = Keys.for_config(zcfg)
     out_keys = {"m2s": keys.net_master_state, "s2m": keys.net_slave_state}
     recorder = None
     if args.record:
-        from common.recording import Recorder
+        from common.runtime.recording import Recorder
         recorder = Recorder(args.record)
     stop = StopFlag().install()
     session = relay = None
     rt_message = None
     if sc.realtime.realtime_priority:
-        # before zenoh starts its threads, so they inherit SCHED_FIFO (see common.node)
+        # before zenoh starts its threads, so they inherit SCHED_FIFO (see common.runtime.shell)
         import sys
 
-        from common.loop import set_realtime_priority
+        from common.runtime.loop import set_realtime_priority
         ok, rt_message = set_realtime_priority()
         if ok:
             sys.setswitchinterval(2e-4)  # arrivals and releases wait < 0.2 ms for the GIL
@@ -302,7 +305,7 @@ def run(args: argparse.Namespace) -> int:
         subs = [session.declare_subscriber(keys.master_state, lambda s: relay.arrive("m2s", s.payload.to_bytes())),
                 session.declare_subscriber(keys.slave_state, lambda s: relay.arrive("s2m", s.payload.to_bytes())),
                 session.declare_subscriber(keys.netem_config, lambda s: relay.configure(s.payload.to_bytes()))]
-        gc.collect()   # start-up's objects out of the collector's sight (see common.node)
+        gc.collect()   # start-up's objects out of the collector's sight (see common.runtime.shell)
         gc.freeze()
         relay.start()
         log("netem", f"zenoh {zcfg.describe()}")
@@ -323,7 +326,7 @@ def run(args: argparse.Namespace) -> int:
                 break
             if now >= next_t:
                 next_t += period
-                data = json.dumps(node._json_safe(relay.stats()), separators=(",", ":")).encode()
+                data = json.dumps(json_safe(relay.stats()), separators=(",", ":")).encode()
                 try:
                     pub_stats.put(data)
                 except Exception:
@@ -346,5 +349,5 @@ def run(args: argparse.Namespace) -> int:
                 from pathlib import Path
                 out = Path(args.out)
                 out.mkdir(parents=True, exist_ok=True)
-                (out / "netem.json").write_text(json.dumps(node._json_safe(relay.stats()), indent=2) + "\n")
-        node.close_quietly(session, recorder)
+                (out / "netem.json").write_text(json.dumps(json_safe(relay.stats()), indent=2) + "\n")
+        close_quietly(session, recorder)

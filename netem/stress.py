@@ -14,7 +14,7 @@ base scenario, the run length, the controllers and the network conditions:
 * ``controllers``: names from :data:`CONTROLLERS` (the variants of
   ``bilateral sim --compare``) or ``[variant.NAME]`` tables defined in the grid.
 
-Every (controller, condition, seed) is one lockstep run (:func:`common.sim.simulate`,
+Every (controller, condition, seed) is one lockstep run (:func:`common.tools.sim.simulate`,
 the one metrics definition of :mod:`common.metrics`), run in parallel over
 ``--jobs`` processes. Outputs in ``--out``: ``results.csv`` (one row per run),
 ``report.md`` (a table per controller), ``heatmap_*.png`` and ``stability.png``.
@@ -44,7 +44,7 @@ from common.errors import ConfigError, UserError
 GRID_DIR = Path(__file__).with_name("grids")
 IMPAIRMENT_FIELDS = None  # filled lazily (netem.core import is cheap, but keep module import light)
 
-# short name -> label of a variant in common.sim_cli.COMPARE_VARIANTS (one definition)
+# short name -> label of a variant in common.tools.sim_cli.COMPARE_VARIANTS (one definition)
 CONTROLLERS: dict[str, str] = {
     "default": "default (sound)",
     "printed": "as printed (observer, gains, lumped F_h)",
@@ -200,7 +200,7 @@ def _check_impairment(imp: dict[str, Any], where: str) -> dict[str, Any]:
 
 
 def resolve_controller(name: str, spec: GridSpec) -> Controller:
-    from common.sim_cli import COMPARE_VARIANTS
+    from common.tools.sim_cli import COMPARE_VARIANTS
 
     if name in spec.variant:
         v = spec.variant[name]
@@ -212,7 +212,7 @@ def resolve_controller(name: str, spec: GridSpec) -> Controller:
     for lab, scen, ov in COMPARE_VARIANTS:
         if lab == label:
             return Controller(name, lab, scen, list(ov))
-    raise RuntimeError(f"controller '{name}': no variant labelled '{label}' in common.sim_cli.COMPARE_VARIANTS")
+    raise RuntimeError(f"controller '{name}': no variant labelled '{label}' in common.tools.sim_cli.COMPARE_VARIANTS")
 
 
 def parse_grid(data: dict, name: str = "grid") -> Grid:
@@ -302,7 +302,7 @@ def _scenario_extra(cond: Condition, duration_s: float, release_s: float, seed: 
 
 
 def build_scenario(job: dict):
-    from common.config import load_scenario
+    from common.scenario import load_scenario
 
     extra = _scenario_extra(job["condition"], job["duration_s"], job["release_s"], job["seed"])
     return load_scenario(job["scenario"], job["overrides"], extra)
@@ -328,7 +328,7 @@ def _flat_stats(result) -> dict:
 
 def run_one(job: dict) -> dict:
     """Worker: one lockstep run -> one results.csv row (a flat dict)."""
-    from common.sim import simulate
+    from common.tools.sim import simulate
 
     t0 = time.perf_counter()
     cond: Condition = job["condition"]
@@ -650,9 +650,9 @@ COMPARE_KEYS = ["status", "sync_error_rms_m", "sync_error_after_release_max_m", 
 
 def _demo_module():
     try:
-        return importlib.import_module("common.demo")
+        return importlib.import_module("common.tools.demo")
     except ModuleNotFoundError as exc:
-        if exc.name == "common.demo":
+        if exc.name == "common.tools.demo":
             raise UserError("--realtime needs `bilateral demo` (common/demo.py), which is not in this "
                             "build yet; run the stress grid without --realtime") from None
         raise

@@ -2,6 +2,6 @@
 import sys
 
 from common.cli import main
-from common.node import exit_process
+from common.runtime.shell import exit_process
 
 exit_process(main(["slave", *sys.argv[1:]]))

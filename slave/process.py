@@ -3,12 +3,13 @@ from __future__ import annotations
 
 import argparse
 
-from common import node
+from common.runtime import shell
+from slave.parts import PARTS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    node.add_arguments(parser)
+    shell.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    return node.run_side(args, "slave")
+    return shell.run_side(args, PARTS)

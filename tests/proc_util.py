@@ -68,7 +68,12 @@ def endpoints(ports: dict[str, int], name: str, host: str = "127.0.0.1") -> list
 def loopback_session_pair(prefix: str):
     """Two Zenoh peers on loopback, the first listening and the second dialling it, in a
     session of their own: (listener, dialler, Keys)."""
-    from common.transport import Keys, ZenohConfig, loopback_endpoint, open_session
+    from common.runtime.transport import (
+        Keys,
+        ZenohConfig,
+        loopback_endpoint,
+        open_session,
+    )
 
     session = f"{prefix}{os.getpid()}"
     ep = loopback_endpoint()

@@ -2,7 +2,7 @@
 
 (a) shared HMAC key: the rogue's untagged and wrongly tagged packets reach the master,
     are dropped and counted (missing_tag / bad_tag), and never become its reference;
-(b) router with user/password and the sample ACL (common/acl_example.json5): a client
+(b) router with user/password and the sample ACL (common/runtime/acl_example.json5): a client
     with a wrong password cannot join, and an authenticated client without publish
     rights cannot get a single sample onto the state keys.
 """
@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from common.packet import Codec, Side, StatePacket
-from common.transport import Keys, ZenohConfig, free_tcp_port, open_session
+from common.runtime.transport import Keys, ZenohConfig, free_tcp_port, open_session
+from common.wire.packet import Codec, Side, StatePacket
 from tests.proc_util import ROOT, Procs, endpoints
 from tests.test_faults import Watch
 
@@ -91,7 +91,7 @@ def test_router_acl_unauthorised_client_cannot_publish_state(tmp_path):
     try:
         procs.start("router", ["-m", "common.cli", "router", "--listen", ep, "--users-file", str(users),
                                "--user", "master", "--password", "pw-master",
-                               "--acl", str(ROOT / "common" / "acl_example.json5"), "--duration-s", "40"])
+                               "--acl", str(ROOT / "common" / "runtime" / "acl_example.json5"), "--duration-s", "40"])
         time.sleep(1.5)
         procs.start("slave", ["-m", "slave", *common, "--user", "slave", "--password", "pw-slave"])
         procs.start("master", ["-m", "master", *common, "--user", "master", "--password", "pw-master"])

@@ -9,7 +9,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import bench
+from common.tools.bench.realtime import _side_loop, bench_realtime_floor
+from common.tools.bench.report import flat_results
+from common.tools.bench.stats import (
+    TARGETS,
+    check_target,
+    latency_stats,
+    missed_fraction,
+    quantile,
+    ratio,
+    step_stats,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -18,36 +28,36 @@ def test_quantile_matches_numpy():
     rng = np.random.default_rng(0)
     v = rng.integers(0, 10**6, 1001).tolist()
     for q in (0.0, 0.01, 0.5, 0.99, 1.0):
-        assert bench.quantile(v, q) == pytest.approx(float(np.quantile(v, q)))
-    assert bench.quantile([5], 0.99) == 5
-    assert math.isnan(bench.quantile([], 0.5))
+        assert quantile(v, q) == pytest.approx(float(np.quantile(v, q)))
+    assert quantile([5], 0.99) == 5
+    assert math.isnan(quantile([], 0.5))
     with pytest.raises(ValueError):
-        bench.quantile([1, 2], 1.5)
+        quantile([1, 2], 1.5)
 
 
 def test_latency_stats_in_us_with_warmup_dropped():
     ns = [10_000_000] * 5 + [1000, 2000, 3000, 4000, 5000]  # warm-up outliers first
-    s = bench.latency_stats(ns, discard=5)
+    s = latency_stats(ns, discard=5)
     assert s["n"] == 5
     assert s["p50_us"] == pytest.approx(3.0)
     assert s["max_us"] == pytest.approx(5.0)
     assert s["mean_us"] == pytest.approx(3.0)
     assert s["p99_us"] == pytest.approx(float(np.quantile([1, 2, 3, 4, 5], 0.99)))
-    assert bench.latency_stats([])["p50_us"] is None
-    st = bench.step_stats([1000, 3000, 2000])
+    assert latency_stats([])["p50_us"] is None
+    st = step_stats([1000, 3000, 2000])
     assert st == {"median_us": pytest.approx(2.0), "p99_us": pytest.approx(2.98), "n": 3}
 
 
 def test_ratio_missed_fraction_and_targets():
-    assert bench.ratio(3.0, 2.0) == 1.5
-    assert bench.ratio(1.0, 0.0) is None
-    assert bench.ratio(None, 2.0) is None
-    assert bench.ratio(float("nan"), 2.0) is None
-    assert bench.missed_fraction(1, 999) == pytest.approx(0.001)
-    assert bench.missed_fraction(0, 0) == 0.0
-    assert bench.check_target(20.0, ">=", 20.0) is True
-    assert bench.check_target(7.0, "<=", 6.0) is False
-    assert bench.check_target(None, "<=", 6.0) is None
+    assert ratio(3.0, 2.0) == 1.5
+    assert ratio(1.0, 0.0) is None
+    assert ratio(None, 2.0) is None
+    assert ratio(float("nan"), 2.0) is None
+    assert missed_fraction(1, 999) == pytest.approx(0.001)
+    assert missed_fraction(0, 0) == 0.0
+    assert check_target(20.0, ">=", 20.0) is True
+    assert check_target(7.0, "<=", 6.0) is False
+    assert check_target(None, "<=", 6.0) is None
 
 
 def _numbers(tree):
@@ -92,7 +102,7 @@ def test_quick_bench_writes_json_and_markdown(tmp_path):
     pp = r["packet_path"]
     assert pp["packet_path"]["n"] > 1000 and pp["bare_zenoh_200B"]["n"] > 1000
     assert all(math.isfinite(x) for x in _numbers(r))
-    assert {t["key"] for t in r["targets"]} == {t[0] for t in bench.TARGETS}
+    assert {t["key"] for t in r["targets"]} == {t[0] for t in TARGETS}
     md = (out / "bench.md").read_text()
     assert "side step / DART step" in md and "| CPU |" in md and "target" in md
     assert "where a lockstep step goes" in md
@@ -100,7 +110,7 @@ def test_quick_bench_writes_json_and_markdown(tmp_path):
 
 
 def test_realtime_floor_runs_bare_loops_in_child_processes():
-    res = bench.bench_realtime_floor(0.3, fifo=False, n_loops=2)
+    res = bench_realtime_floor(0.3, fifo=False, n_loops=2)
     assert len(res["loops"]) == 2
     for x in res["loops"]:
         # every deadline of 0.3 s of wall time at 1 kHz (the last wait may skip some past the end)
@@ -108,7 +118,7 @@ def test_realtime_floor_runs_bare_loops_in_child_processes():
         assert x["period_us"] == 1000.0 and x["realtime"] is False
     assert res["missed_deadlines"] == sum(x["missed_deadlines"] for x in res["loops"])
     assert res["period_error_p99_us"] == max(x["period_error_p99_us"] for x in res["loops"])
-    flat = bench.flat_results({"realtime": {"floor_normal": res}})
+    flat = flat_results({"realtime": {"floor_normal": res}})
     assert flat["realtime_floor_normal_missed_deadlines"] == res["missed_deadlines"]
     assert flat["realtime_floor_fifo_missed_deadlines"] is None
 
@@ -119,7 +129,7 @@ def test_receiver_delay_beyond_configured_per_side():
                                                                                 "delay_p99_ms": 122.0}},
                "slave": {"loop": {"steps": 10, "missed_deadlines": 1}, "link": {"delay_p50_ms": 300.25,
                                                                                "delay_p99_ms": None}}}
-    m, s = bench._side_loop(summary, "master"), bench._side_loop(summary, "slave")
+    m, s = _side_loop(summary, "master"), _side_loop(summary, "slave")
     assert m["receiver_delay_excess_p50_ms"] == pytest.approx(0.5)     # the master receives s2m
     assert m["receiver_delay_excess_p99_ms"] == pytest.approx(2.0)
     assert s["receiver_delay_excess_p50_ms"] == pytest.approx(0.25)    # the slave receives m2s

@@ -127,7 +127,7 @@ def fake_system():
     pytest.importorskip("zenoh")
     from common.dashboard.app import Dashboard
     from common.dashboard.fake import FakePeers
-    from common.transport import free_tcp_port
+    from common.runtime.transport import free_tcp_port
     from tests.proc_util import loopback_session_pair
 
     a, b, keys = loopback_session_pair("browser")
@@ -317,10 +317,11 @@ def test_end_to_end_with_real_relay_and_master(chromium, tmp_path):
     if not (_importable("netem.relay") and _importable("master.process")):
         pytest.skip("netem.relay or master.process is not importable yet (the real processes are not built)")
     pytest.importorskip("viser")
-    from common.dashboard.app import Dashboard
-    from common.node import zenoh_config_for
-    from common.transport import Keys, free_tcp_port, open_session
     import argparse
+
+    from common.dashboard.app import Dashboard
+    from common.runtime.endpoints import zenoh_config_for
+    from common.runtime.transport import Keys, free_tcp_port, open_session
 
     base = free_tcp_port()
     while base > 65000:

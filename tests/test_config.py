@@ -4,9 +4,9 @@ import sys
 
 import pytest
 
-from common.config import Scenario, load_scenario
 from common.dataclass_io import to_dict
 from common.errors import ConfigError
+from common.scenario import Scenario, load_scenario
 
 
 @pytest.mark.parametrize("override,field,reason", [
@@ -48,7 +48,7 @@ def test_netem_text_and_table_forms():
 
 
 def test_printed_scenario_is_the_paper_as_printed():
-    from common.config import DSMCConfig
+    from common.control.config import DSMCConfig
     sc = load_scenario("printed")
     assert sc.controller.master == DSMCConfig() == sc.controller.slave
     assert sc.observer.form == "printed" and sc.operator.force_input == "lumped"

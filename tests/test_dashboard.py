@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import telemetry
 from common.dashboard import model as dm
+from common.runtime import telemetry
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -313,7 +313,7 @@ def _wait(cond, timeout_s=10.0):
 def test_dashboard_consumes_fake_telemetry_and_posts_settings(peers):
     from common.dashboard.app import Dashboard
     from common.dashboard.fake import FakePeers
-    from common.transport import free_tcp_port
+    from common.runtime.transport import free_tcp_port
 
     a, b, keys = peers
     dash = Dashboard(a, keys, port=free_tcp_port())
@@ -346,7 +346,7 @@ def test_dashboard_consumes_fake_telemetry_and_posts_settings(peers):
 def test_cli_dashboard_prints_url_and_runs(tmp_path):
     pytest.importorskip("zenoh")
     pytest.importorskip("viser")
-    from common.transport import free_tcp_port, loopback_endpoint
+    from common.runtime.transport import free_tcp_port, loopback_endpoint
 
     port = free_tcp_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT))

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from common.observer import extended_matrices
+from common.control.observer import extended_matrices
 
 
 def zoh(A, B, h):
@@ -39,8 +39,8 @@ def test_bar_matrices_of_8_are_exact_zoh(h):
     np.testing.assert_allclose(Ad, A_bar, atol=1e-15)
     np.testing.assert_allclose(Bd, B_bar, atol=1e-15)
     # and the DSMC's diagonal Lambda B-bar uses exactly these blocks
-    from common.config import DSMCConfig
-    from common.sliding_mode import DSMC
+    from common.control.config import DSMCConfig
+    from common.control.sliding_mode import DSMC
     c = DSMCConfig()
     ctrl = DSMC(c, h)
     Lam = np.hstack([np.diag(c.lambda1), np.diag(c.lambda2)])

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from common.arm import Arm, planar3_kinematics
-from common.config import ArmConfig
-from common.dynamics import PlanarArmModel
+from common.plant.arm import Arm, planar3_kinematics
+from common.plant.config import ArmConfig
+from common.plant.dynamics import PlanarArmModel
 
 RNG = np.random.default_rng(7)
 CONFIGS = [(RNG.uniform(-np.pi, np.pi, 3), RNG.uniform(-2, 2, 3)) for _ in range(8)]

@@ -3,7 +3,7 @@ outages, delay steps and loss bursts, and a soak.
 
 Integration tests start real processes on loopback on free ports (``tests.proc_util``),
 bounded in time and always cleaned up. The network faults are measured in lockstep
-(``common.sim`` with netem timelines): deterministic, and fast.
+(``common.tools.sim`` with netem timelines): deterministic, and fast.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.transport import Keys, ZenohConfig, free_tcp_port, open_session
+from common.runtime.transport import Keys, ZenohConfig, free_tcp_port, open_session
 from tests.proc_util import Procs, endpoints
 
 WATCHDOG_S = 0.5
@@ -128,7 +128,7 @@ def _trace_bytes(steps: int) -> int:
     """Bytes the side's TraceBuffer has allocated after ``steps`` steps (``--out`` keeps the
     whole run's per-step trace for the metrics, by design; bounded at 1 h), and the
     whole run's period errors (8 bytes a step, for the summary's percentiles)."""
-    from common.node import TRACE_FIELDS, TraceBuffer
+    from common.runtime.trace import TRACE_FIELDS, TraceBuffer
 
     row = sum(TRACE_FIELDS.values()) * 8 + 1 + 8 + 8
     chunks = steps // TraceBuffer.CHUNK + 1
@@ -413,8 +413,8 @@ NET_RESULTS: dict = {}
 
 
 def _lockstep(timeline: str | None, duration_s: float = 12.0):
-    from common.config import load_scenario
-    from common.sim import simulate
+    from common.scenario import load_scenario
+    from common.tools.sim import simulate
 
     over = [f"sim.duration_s={duration_s}", 'network.m2s="delay 50ms"', 'network.s2m="delay 50ms"']
     if timeline:

@@ -1,4 +1,4 @@
-"""Hostile input on the receive path: common.fuzz, link resynchronisation properties, and
+"""Hostile input on the receive path: common.tools.fuzz, link resynchronisation properties, and
 the closed loop (lockstep) with hostile packets interleaved with the valid stream.
 
 tests/test_packet.py and tests/test_link.py already hold the per-reason and the
@@ -15,9 +15,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import fuzz
-from common.link import Link, LinkConfig
-from common.packet import DECODE_REASONS, Codec, Side, StatePacket
+from common.tools import fuzz
+from common.wire.link import Link, LinkConfig
+from common.wire.packet import DECODE_REASONS, Codec, Side, StatePacket
 
 H = 1_000_000
 
@@ -113,8 +113,8 @@ def _lockstep_under_attack(key: str | None, attack: bool, seed: int = 0, duratio
                            per_step: int = 3):
     """Lockstep run (paper scenario, 20 ms delay) where each step also delivers ``per_step``
     hostile inputs to each side's link, built from the real stream; max |u| per side."""
-    from common.config import load_scenario
-    from common.sim import Lockstep
+    from common.scenario import load_scenario
+    from common.tools.sim import Lockstep
 
     over = [f"sim.duration_s={duration_s}", 'network.m2s="delay 20ms"', 'network.s2m="delay 20ms"']
     if key:

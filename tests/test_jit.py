@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import load_scenario
-from common.sim import simulate
+from common.scenario import load_scenario
+from common.tools.sim import simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 REFERENCE = str(ROOT / "tests" / "data" / "reference_scenario.toml")
@@ -40,7 +40,7 @@ def _dump(path: str) -> None:
 
 def test_compiled_kernels_match_plain_python(tmp_path):
     from common import jit
-    from common.side import side_control
+    from common.control.side import side_control
 
     assert jit.JIT_ENABLED
     plain = tmp_path / "plain.npz"
@@ -60,7 +60,7 @@ def test_compiled_kernels_match_plain_python(tmp_path):
 
 def test_plain_python_mode_is_really_plain(tmp_path):
     """BILATERAL_NO_JIT=1 leaves the kernels as Python functions (for a debugger or profiler)."""
-    code = ("import common.jit as j, common.side as s, inspect; "
+    code = ("import common.jit as j, common.control.side as s, inspect; "
             "print(j.JIT_ENABLED, inspect.isfunction(s.side_control))")
     env = dict(os.environ, BILATERAL_NO_JIT="1")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, check=True, capture_output=True,
@@ -71,7 +71,7 @@ def test_plain_python_mode_is_really_plain(tmp_path):
 def test_compile_kernels_compiles_once_per_process():
     """The shells call it before their loops: afterwards the step kernel is compiled for the
     types a step gives it, and a second call (another scenario) costs nothing."""
-    code = ("from common.config import load_scenario; from common.side import compile_kernels, side_control; "
+    code = ("from common.scenario import load_scenario; from common.control.side import compile_kernels, side_control; "
             "first = compile_kernels(load_scenario('paper')); n = len(side_control.signatures); "
             "again = compile_kernels(load_scenario('paper', ['controller.kind=pd'])); "
             "print(first > 0, n, again, len(side_control.signatures))")

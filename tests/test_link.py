@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 
 from common.dataclass_io import from_dict
 from common.errors import ConfigError
-from common.link import Link, LinkConfig
-from common.packet import FLAG_SAFE_STATE, REASONS, Side, StatePacket, encode
+from common.wire.link import Link, LinkConfig
+from common.wire.packet import FLAG_SAFE_STATE, REASONS, Side, StatePacket, encode
 
 H_S = 0.001
 H_NS = 1_000_000

@@ -5,7 +5,13 @@ import os
 
 import pytest
 
-from common.loop import FakeClock, MonotonicClock, RateLoop, StepTiming, set_realtime_priority
+from common.runtime.loop import (
+    FakeClock,
+    MonotonicClock,
+    RateLoop,
+    StepTiming,
+    set_realtime_priority,
+)
 
 P = 1_000_000  # 1 kHz period in ns
 
@@ -218,7 +224,7 @@ def test_fair_slice_request_is_reported_and_never_raises():
     import platform
     import sys
 
-    from common.loop import set_fair_slice
+    from common.runtime.loop import set_fair_slice
 
     ok, msg = set_fair_slice(50.0)   # below the kernel's 100 us floor
     assert not ok and "[100, 100000]" in msg

@@ -5,7 +5,8 @@ import dataclasses
 import tomllib
 
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.dataclass_io import from_dict, to_dict
 from common.errors import ConfigError

@@ -5,20 +5,24 @@ import json
 import numpy as np
 import pytest
 
-from common.config import load_scenario
-from common.loop import FakeClock
-from common.node import SideLoop, StateSender, combined_trace, hold_reference
-from common.packet import Codec, Side, decode
-from master.operator import OperatorSource
+from common.errors import ConfigError
+from common.parts import side_parts
+from common.runtime.loop import FakeClock
+from common.runtime.side_loop import SideLoop
+from common.runtime.trace import combined_trace
+from common.scenario import load_scenario
+from common.wire.link import hold_reference
+from common.wire.packet import Codec, Side, decode
+from common.wire.sender import StateSender
+from master.operator import OperatorSource, scripted_force
 from netem.core import Impairment
 from netem.relay import Relay, parse_config_message
-from common.errors import ConfigError
 
 
 def _loop(side="master", overrides=(), **kw):
     sc = load_scenario("paper", list(overrides))
     states, tels = [], []
-    node = SideLoop(sc, side, clock=FakeClock(), publish_state=states.append, publish_telemetry=tels.append, **kw)
+    node = SideLoop(sc, side_parts(side), clock=FakeClock(), publish_state=states.append, publish_telemetry=tels.append, **kw)
     return sc, node, states, tels
 
 
@@ -155,14 +159,14 @@ def test_operator_script_pause_drag():
 
     arm = Arm()
     f = [op.force(arm) for _ in range(3)]
-    assert np.allclose(f[2], sc.operator.force(2 * sc.h_s))
+    assert np.allclose(f[2], scripted_force(sc.operator, 2 * sc.h_s))
     assert op.handle(b'{"mode": "pause"}')
     assert np.all(op.force(arm) == 0) and op.script_steps == 3   # script clock frozen
     assert op.handle(json.dumps({"mode": "drag", "target": [1.5, 2.0, 0.5], "stiffness_npm": 100,
                                  "damping_nspm": 10}).encode())
     assert np.allclose(op.force(arm), [100 * 0.5 - 10 * 0.1, 0.0, -0.01 * 10 * 0.2])
     assert op.handle(b'{"mode": "script"}')
-    assert np.allclose(op.force(arm), sc.operator.force(3 * sc.h_s))
+    assert np.allclose(op.force(arm), scripted_force(sc.operator, 3 * sc.h_s))
     for bad in (b"", b"[]", b'{"mode": "fly"}', b'{"mode": "drag"}', b'{"mode": "drag", "target": [1, 2]}',
                 b'{"mode": "drag", "target": [1, 2, NaN]}', b'{"mode": "pause", "stiffness_npm": -1}',
                 b'{"mode": "pause", "extra": 1}', b"\xff\xfe"):
@@ -225,7 +229,7 @@ def test_combined_trace_aligns_by_sample_time():
 
 
 def test_hold_reference_before_first_packet():
-    from common.link import Link, LinkConfig
+    from common.wire.link import Link, LinkConfig
     link = Link(LinkConfig(), 0.001, Side.SLAVE)
     x0 = np.arange(6.0)
     xd, xdn, safe = hold_reference(link, x0, 0)
@@ -233,7 +237,7 @@ def test_hold_reference_before_first_packet():
 
 
 def test_telemetry_encode_nonfinite_to_null_numpy_to_lists():
-    from common import telemetry
+    from common.runtime import telemetry
 
     plain = {"v": 1, "u": [1.5, -2.0, 0.25], "link": {"delay_p50_ms": 300.5, "mode": "playout"}}
     assert json.loads(telemetry.encode(plain)) == plain

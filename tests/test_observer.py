@@ -4,10 +4,17 @@ import numpy as np
 import pytest
 import scipy.linalg as sl
 
-from common.config import ObserverConfig
+from common.control.config import ObserverConfig
+from common.control.observer import (
+    AESO,
+    adaptive_theta,
+    error_dynamics,
+    extended_matrices,
+    gain_schedule,
+    process_noise,
+    spectral_radius,
+)
 from common.errors import ConfigError
-from common.observer import (AESO, adaptive_theta, error_dynamics, extended_matrices, gain_schedule,
-                             process_noise, spectral_radius)
 
 H = 1e-3
 

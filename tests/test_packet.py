@@ -12,11 +12,22 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import packet as P
 from common.errors import ConfigError
-from common.packet import (
-    DECODE_REASONS, FLAG_SAFE_STATE, FLAG_TAG, PACKET_SIZE, REASONS, TAGGED_PACKET_SIZE, Codec,
-    PacketError, Side, StatePacket, decode, encode, key_from_env_or_config,
+from common.wire import packet as P
+from common.wire.packet import (
+    DECODE_REASONS,
+    FLAG_SAFE_STATE,
+    FLAG_TAG,
+    PACKET_SIZE,
+    REASONS,
+    TAGGED_PACKET_SIZE,
+    Codec,
+    PacketError,
+    Side,
+    StatePacket,
+    decode,
+    encode,
+    key_from_env_or_config,
 )
 
 KEY = b"0123456789abcdef0123456789abcdef"

@@ -15,9 +15,9 @@ import time
 import numpy as np
 import pytest
 
-from common import node
-from common.config import load_scenario
-from common.transport import ZenohConfig, free_tcp_port, open_session, Keys
+from common.runtime.trace import combined_trace, load_side_trace
+from common.runtime.transport import Keys, ZenohConfig, free_tcp_port, open_session
+from common.scenario import load_scenario
 from tests.proc_util import Procs, endpoints
 
 pytestmark = pytest.mark.integration
@@ -59,8 +59,8 @@ def _run_trio(out, stall: tuple[str, float, float] | None = None):
         procs.stop_all()
     sc = load_scenario("paper", [f'network.m2s="delay {DELAY_MS}ms"', f'network.s2m="delay {DELAY_MS}ms"'])
     parts = {s: json.loads((out / f"{s}.json").read_text()) for s in ("master", "slave")}
-    master = node.load_side_trace(out / "master.npz")
-    trace = node.combined_trace(master, node.load_side_trace(out / "slave.npz"), sc.h_s)
+    master = load_side_trace(out / "master.npz")
+    trace = combined_trace(master, load_side_trace(out / "slave.npz"), sc.h_s)
     stall_t_s = None if stop_ns is None else (stop_ns - int(master["sample_ns"][0])) / 1e9
     return sc, parts, trace, json.loads((out / "netem.json").read_text()), stall_t_s
 
@@ -130,7 +130,7 @@ def test_lockstep_and_realtime_agree(trio):
     plus what a stall measured in the run explains (``_stall_allowance_m``)."""
     sc, parts, tr, netem = trio
     from common.metrics import compute
-    from common.sim import simulate
+    from common.tools.sim import simulate
 
     T = float(np.floor(tr["t_s"][-1]))
     ls = simulate(dataclasses.replace(sc, sim=dataclasses.replace(sc.sim, duration_s=T)))

@@ -4,8 +4,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.config import DSMCConfig
-from common.sliding_mode import ReachingLaw, switching_band
+from common.control.config import DSMCConfig
+from common.control.sliding_mode import ReachingLaw, switching_band
 
 H = 1e-3
 PAPER = DSMCConfig()

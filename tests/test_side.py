@@ -5,8 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from common.config import load_scenario
-from common.side import RECORD_SIZE, ROW_LAYOUT, SideCore, StepRecord
+from common.control.side import RECORD_SIZE, ROW_LAYOUT, SideCore, StepRecord
+from common.scenario import load_scenario
+from master.operator import scripted_force
 
 FIELDS = dict(chi=[1.0, 2.0, 0.3], chi_dot=[0.1, 0.2, 0.3], y=[1.001, 2.0, 0.3], x_hat=[1, 2, 0.3, 0, 0, 0],
               x_d=[1.5, 2, 0.3, 0.1, 0, 0], theta_hat=[0.5, -1, 0], theta_true=[0.4, -1, 0.1],
@@ -44,7 +45,7 @@ def test_kernel_record_matches_its_fields():
     sc = load_scenario("paper")
     core = SideCore(sc, "master", np.random.default_rng(0))
     x0 = core.own_state_estimate_tuple()
-    f_h = sc.operator.force(1.0)
+    f_h = scripted_force(sc.operator, 1.0)
     recs = [core.step(x0, x0, f_h, False)]  # the first step starts the observer at Y(0) (14)
     for _ in range(50):
         before = core.observer.estimate()[0]

@@ -4,8 +4,8 @@ README's numbers from `bilateral sim --compare`)."""
 import numpy as np
 import pytest
 
-from common.config import load_scenario
-from common.sim import simulate
+from common.scenario import load_scenario
+from common.tools.sim import simulate
 
 # short version of the paper scenario: F_h for 6 s, then 6 s released
 SHORT = ["sim.duration_s=12", "operator.release_s=6"]

@@ -157,8 +157,8 @@ def test_realtime_without_demo_is_a_clear_user_error(tmp_path, monkeypatch):
     real = importlib.import_module
 
     def fake(name, *a, **k):
-        if name == "common.demo":
-            raise ModuleNotFoundError("No module named 'common.demo'", name="common.demo")
+        if name == "common.tools.demo":
+            raise ModuleNotFoundError("No module named 'common.tools.demo'", name="common.tools.demo")
         return real(name, *a, **k)
 
     monkeypatch.setattr(stress.importlib, "import_module", fake)

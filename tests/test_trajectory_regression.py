@@ -4,8 +4,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import load_scenario
-from common.sim import simulate
+from common.scenario import load_scenario
+from common.tools.sim import simulate
 
 DATA = Path(__file__).parent / "data"
 

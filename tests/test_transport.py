@@ -13,8 +13,8 @@ import pytest
 
 from common.dataclass_io import from_dict
 from common.errors import ConfigError, UserError
-from common.router import load_acl, open_router
-from common.transport import (
+from common.runtime.router import load_acl, open_router
+from common.runtime.transport import (
     PASSWORD_ENV,
     Keys,
     ZenohConfig,

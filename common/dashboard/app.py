@@ -26,7 +26,12 @@ import numpy as np
 
 from common.dashboard import model as dm
 from common.errors import UserError
-from common.transport import Keys, add_zenoh_arguments, declare_alive, open_session
+from common.runtime.transport import (
+    Keys,
+    add_zenoh_arguments,
+    declare_alive,
+    open_session,
+)
 
 # Scene: the arm plane is x-y (gravity -y); +y is up in the viewer.
 BASE_OFFSET = {"master": (-3.5, 0.0, 0.0), "slave": (3.5, 0.0, 0.0)}
@@ -39,7 +44,7 @@ SLIDER_SYNC_HOLD_S = 2.0    # a slider the user touched is not overwritten from 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from common.node import add_endpoint_defaults_argument
+    from common.runtime.endpoints import add_endpoint_defaults_argument
 
     add_zenoh_arguments(parser)
     add_endpoint_defaults_argument(parser)
@@ -466,9 +471,9 @@ class Dashboard:
 
 
 def run(args: argparse.Namespace) -> int:
-    # The processes' default loopback scheme (common.node): the dashboard listens on
+    # The processes' default loopback scheme (common.runtime.endpoints): the dashboard listens on
     # base+3 and dials master, slave and netem, so all four find each other with no flags.
-    from common.node import zenoh_config_for
+    from common.runtime.endpoints import zenoh_config_for
 
     cfg = zenoh_config_for("dashboard", args, None)
     keys = Keys.for_config(cfg)

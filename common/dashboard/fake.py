@@ -5,7 +5,7 @@ simulation of the method: the fake master's tip moves along a script, holds (pau
 or follows a first-order spring toward the operator's drag target; the fake slave
 follows the master's tip delayed by the fake relay's m2s delay. The fake relay keeps
 an impairment per direction, merges ``netem/config`` onto it and publishes
-``netem/stats`` in the relay's format. Messages use ``common.telemetry``.
+``netem/stats`` in the relay's format. Messages use ``common.runtime.telemetry``.
 """
 from __future__ import annotations
 
@@ -17,9 +17,9 @@ import time
 
 import numpy as np
 
-from common import telemetry
 from common.dashboard.model import DEFAULT_LINK_LENGTHS_M, IMPAIRMENT_FIELDS
-from common.transport import Keys
+from common.runtime import telemetry
+from common.runtime.transport import Keys
 
 
 def inverse_kinematics(chi, link_lengths_m=DEFAULT_LINK_LENGTHS_M, elbow: float = 1.0) -> np.ndarray:
@@ -136,7 +136,7 @@ class FakePeers:
         chi = np.asarray(chi, dtype=float)
         q = inverse_kinematics(chi)
         theta_true = np.array([0.3 * math.sin(1.3 * t), -0.5 + 0.1 * math.cos(0.7 * t), 0.05])
-        from common.side import StepRecord
+        from common.control.side import StepRecord
 
         # StepRecord fields: chi, chi_dot, y, x_hat, x_d, theta_hat, theta_true, s, u, tau, force_ext
         rec = StepRecord.from_fields(
@@ -213,7 +213,11 @@ class FakePeers:
 def main() -> None:  # python -m common.dashboard.fake: fake peers on the default session
     import argparse
 
-    from common.transport import add_zenoh_arguments, open_session, zenoh_config_from_args
+    from common.runtime.transport import (
+        add_zenoh_arguments,
+        open_session,
+        zenoh_config_from_args,
+    )
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_zenoh_arguments(p)

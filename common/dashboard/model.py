@@ -29,7 +29,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from common import telemetry
+from common.runtime import telemetry
 
 SIDES = ("master", "slave")
 SHORT = {"master": "m", "slave": "s"}
@@ -68,7 +68,7 @@ def joint_positions(q: Sequence[float], link_lengths_m: Sequence[float] = DEFAUL
 
 
 def end_effector_pose(q: Sequence[float], link_lengths_m: Sequence[float] = DEFAULT_LINK_LENGTHS_M) -> np.ndarray:
-    """(x, y, phi) of the tip: the task coordinates chi of ``common.arm``."""
+    """(x, y, phi) of the tip: the task coordinates chi of ``common.plant.arm``."""
     p = joint_positions(q, link_lengths_m)
     return np.array([p[-1, 0], p[-1, 1], float(np.sum(q))])
 

@@ -2,7 +2,7 @@
 
 Joint-space plant (1)/(100): M q'' + C q' + g + f(q') + B_q(t) = tau + J^T F,
 with tau = J^T u (u: task force). Kinematics (101) and the nominal model come
-from the closed form in ``common.dynamics`` (checked against DART in tests).
+from the closed form in ``common.plant.dynamics`` (checked against DART in tests).
 """
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ from math import cos, sin
 import dartpy as dart
 import numpy as np
 
-from common.config import ArmConfig
-from common.dynamics import PlanarArmModel
 from common.jit import kernel
+from common.plant.config import ArmConfig
+from common.plant.dynamics import PlanarArmModel
 
 
 @dataclass(slots=True)

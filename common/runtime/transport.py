@@ -302,6 +302,17 @@ class Keys:
         self.control = f"{p}/control"
         self.alive_prefix = f"{p}/alive"
 
+    def state(self, side: str) -> str:
+        """``<side>/state``: what ``side`` publishes every step."""
+        return getattr(self, f"{side}_state")
+
+    def net_state(self, side: str) -> str:
+        """``net/<side>/state``: ``side``'s state after the emulator."""
+        return getattr(self, f"net_{side}_state")
+
+    def telemetry(self, side: str) -> str:
+        return getattr(self, f"{side}_telemetry")
+
     @classmethod
     def for_config(cls, cfg: ZenohConfig) -> "Keys":
         return cls(cfg.session)

@@ -5,7 +5,7 @@ from math import exp, tanh
 
 import numpy as np
 
-from common.config import DSMCConfig
+from common.control.config import DSMCConfig
 from common.jit import kernel
 
 

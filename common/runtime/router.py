@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from common.errors import UserError
-from common.transport import (
+from common.runtime.transport import (
     DEFAULT_ROUTER_ENDPOINT,
     ZenohConfig,
     _short,

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import ObserverConfig
+from common.control.config import ObserverConfig
 from common.errors import ConfigError
 from common.jit import kernel
 

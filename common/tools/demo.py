@@ -3,7 +3,7 @@
 One consistent configuration: the resolved scenario (``--scenario``, ``--set``,
 ``--delay-ms``) is written to ``<out or temp dir>/scenario.toml`` and every child gets
 that file, so they cannot disagree. Children run ``sys.executable -m <module>`` on the
-default loopback ports (``--base-port``, see ``common.node``), die with the demo (Linux
+default loopback ports (``--base-port``, see ``common.runtime.endpoints``), die with the demo (Linux
 PR_SET_PDEATHSIG), and are stopped on Ctrl-C/SIGTERM or after ``--duration-s``:
 SIGINT, wait, SIGTERM, wait, SIGKILL. The Zenoh password is passed to the children
 through the environment (``BILATERAL_ZENOH_PASSWORD``), never written to the file.
@@ -11,7 +11,7 @@ through the environment (``BILATERAL_ZENOH_PASSWORD``), never written to the fil
 ``--out DIR``: each child writes its part (``master.json/.npz``, ``slave.json/.npz``,
 ``netem.json``) and the demo writes ``summary.json``: per side the loop stats and link
 counters, the relay's stats, and the run's metrics (``common.metrics.compute``) on the
-two sides' per-step traces put on one time grid by sample time (``common.node.combined_trace``;
+two sides' per-step traces put on one time grid by sample time (``common.runtime.trace.combined_trace``;
 the full-rate traces, not the 50 Hz telemetry, so chattering and tracking errors mean what
 they mean in the lockstep).
 """
@@ -31,9 +31,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import node
+from common.dataclass_io import json_safe
 from common.errors import ConfigError, UserError
-
+from common.runtime.endpoints import add_endpoint_defaults_argument, default_endpoints
+from common.runtime.shell import StopFlag
+from common.runtime.trace import combined_trace, load_side_trace
 
 # ---------------------------------------------------------------------------- TOML out
 
@@ -103,7 +105,7 @@ def summarize(out_dir: Path, sc) -> dict:
     summary["netem"] = json.loads(p.read_text()) if p.exists() else None
     pm, ps = out_dir / "master.npz", out_dir / "slave.npz"
     if pm.exists() and ps.exists():
-        trace = node.combined_trace(node.load_side_trace(pm), node.load_side_trace(ps), sc.h_s)
+        trace = combined_trace(load_side_trace(pm), load_side_trace(ps), sc.h_s)
         if len(trace["t_s"]) > 10:
             release = sc.operator.release_s if sc.operator.profile != "none" else 0.0
             delay = sc.network.m2s.delay_ms / 1e3 if sc.realtime.use_netem else 0.0
@@ -111,7 +113,7 @@ def summarize(out_dir: Path, sc) -> dict:
             summary["metrics"]["trace_grid"] = "master sample time - master start, h steps"
         else:
             summary["metrics"] = None
-    return node._json_safe(summary)
+    return json_safe(summary)
 
 
 # ---------------------------------------------------------------------------- children
@@ -156,12 +158,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime-priority", action=argparse.BooleanOptionalAction, default=None,
                         help="SCHED_FIFO for the arms and the relay (needs root or CAP_SYS_NICE)")
     parser.add_argument("--record", default=None, metavar="DIR", help="each process records DIR/<process>.mcap")
-    node.add_endpoint_defaults_argument(parser)
+    add_endpoint_defaults_argument(parser)
     parser.add_argument("--session", default=None, help="zenoh key prefix bilateral/NAME/ (default: default)")
 
 
 def run(args: argparse.Namespace) -> int:
-    from common.config import load_scenario
+    from common.scenario import load_scenario
 
     sc = load_scenario(args.scenario, args.overrides)
     if args.delay_ms is not None:
@@ -178,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
         sc = dataclasses.replace(sc, zenoh=dataclasses.replace(sc.zenoh, session=args.session))
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise ConfigError("--duration-s", f"must be > 0, got {args.duration_s}")
-    from common.packet import key_from_env_or_config
+    from common.wire.packet import key_from_env_or_config
     key_from_env_or_config(sc.realtime.key or None)  # fail here, not in the children (ConfigError)
     if sc.zenoh.mode != "peer":
         raise UserError("bilateral demo runs everything in peer mode on loopback; for a router setup start "
@@ -206,10 +208,10 @@ def run(args: argparse.Namespace) -> int:
     root = str(Path(__file__).resolve().parent.parent)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     procs: dict[str, subprocess.Popen] = {}
-    stop = node.StopFlag().install()
+    stop = StopFlag().install()
     try:
         for name, cmd in children.items():
-            listen, connect = node.default_endpoints(name, args.base_port)
+            listen, connect = default_endpoints(name, args.base_port)
             cmd = cmd + ["--listen", listen[0], "--session", sc.zenoh.session]
             for ep in connect:
                 cmd += ["--connect", ep]

@@ -38,7 +38,7 @@ Exact copies within the last ``seq_window`` sequence numbers are ``duplicate``;
 copies older than that are ``stale`` or, past ``max_age_ms``, ``too_old``. If the
 watchdog has expired, a new session nonce is taken even with an older clock.
 
-Drop reasons (``dropped``): every decode reason of ``common.packet``, and
+Drop reasons (``dropped``): every decode reason of ``common.wire.packet``, and
 ``wrong_side`` (not from ``peer``), ``from_future`` (sample time > now +
 max_clock_skew_ms), ``too_old`` (now - sample time > max_age_ms),
 ``out_of_range`` (|value| > max_abs_state), ``duplicate``, ``stale`` (older than
@@ -64,7 +64,7 @@ from typing import Literal
 import numpy as np
 
 from common.errors import ConfigError
-from common.packet import FLAG_SAFE_STATE, REASONS, Codec, PacketError, Side
+from common.wire.packet import FLAG_SAFE_STATE, REASONS, Codec, PacketError, Side
 
 NextSource = Literal["buffer", "interpolated", "extrapolated", "none"]
 
@@ -550,7 +550,7 @@ class Link:
                          bool(cur[_F] & FLAG_SAFE_STATE), self.peer_restarts)
 
     def hold(self, x0: tuple, now_ns: int) -> tuple:
-        """``common.node.hold_reference`` on tuples, without a Reference: (x_d, x_d_next,
+        """``common.wire.link.hold_reference`` on tuples, without a Reference: (x_d, x_d_next,
         safe) at ``now_ns``; the start pose ``x0`` until the first sample. Same counters
         and state changes as ``reference``."""
         stale, cur = self._advance(now_ns)
@@ -633,3 +633,12 @@ class Link:
             "mode": self.config.mode,
             "playout_delay_ms": self._d_ns / 1e6 if self._playout else None,
         }
+
+
+def hold_reference(link: Link, x0: np.ndarray, now_ns: int):
+    """(x_d, x_d_next, safe) at ``now_ns``: the start pose ``x0`` until the first sample
+    (not safe: nothing was lost yet); then the link's reference, safe when it is stale."""
+    ref = link.reference(now_ns)
+    if not ref.valid:
+        return x0, x0, False
+    return ref.x_d, ref.x_d_next, ref.stale

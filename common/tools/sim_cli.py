@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import Scenario, builtin_scenarios, load_scenario
 from common.dataclass_io import to_dict
+from common.scenario import Scenario, builtin_scenarios, load_scenario
 
 # --compare: (label, overrides on top of the chosen scenario). "as printed" swaps the
 # whole scenario for printed.toml; the rest ablate one choice of the default each.
@@ -127,7 +127,7 @@ def _progress(j: int, n: int) -> None:
 
 
 def write_outputs(result, out: Path, plots: bool = True) -> None:
-    from common.plots import write_all
+    from common.tools.plots import write_all
 
     out.mkdir(parents=True, exist_ok=True)
     metrics = dict(result.metrics)
@@ -156,7 +156,7 @@ def json_safe(v):
 
 
 def _run_variant(job):
-    from common.sim import simulate
+    from common.tools.sim import simulate
 
     label, scenario, overrides = job
     sc = _resolve(scenario, overrides)
@@ -205,7 +205,7 @@ def compare_markdown(results) -> str:
 def run(args) -> int:
     if args.compare:
         return compare(args)
-    from common.sim import simulate
+    from common.tools.sim import simulate
 
     sc = _resolve(args.scenario, _flag_overrides(args) + list(args.overrides))
     if sc.observer.form in ("printed", "symmetric") and sc.observer.allow_unstable:

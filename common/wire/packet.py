@@ -29,7 +29,7 @@ exact length for the TAG flag (``short``/``long``), CRC (``bad_crc``), side
 (``bad_side``), tag (``missing_tag`` with a key and no tag, ``unexpected_tag``
 with a tag and no key, ``bad_tag``), all six values finite (``non_finite``).
 The CRC catches every single-bit error; the HMAC guards against forgery
-(the CRC alone does not). Replays are the link layer's job (``common.link``).
+(the CRC alone does not). Replays are the link layer's job (``common.wire.link``).
 """
 from __future__ import annotations
 
@@ -63,7 +63,7 @@ DECODE_REASONS = (
     "not_bytes", "short", "long", "bad_magic", "bad_version", "bad_crc", "bad_side",
     "missing_tag", "unexpected_tag", "bad_tag", "non_finite",
 )
-# Reasons the link layer drops a well-formed packet for (see common.link).
+# Reasons the link layer drops a well-formed packet for (see common.wire.link).
 LINK_REASONS = (
     "wrong_side", "from_future", "too_old", "out_of_range", "duplicate", "stale",
     "late", "buffer_full", "internal_error",
@@ -74,6 +74,10 @@ REASONS = DECODE_REASONS + LINK_REASONS
 class Side(enum.IntEnum):
     MASTER = 1
     SLAVE = 2
+
+    @property
+    def peer(self) -> "Side":
+        return Side.SLAVE if self is Side.MASTER else Side.MASTER
 
 
 _SIDES = {1: Side.MASTER, 2: Side.SLAVE}

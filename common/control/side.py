@@ -11,16 +11,20 @@ to apply) and ``side_truth`` (the ground-truth disturbance from DART's q'').
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from common.arm import Arm, applied_torque, inv3_scalar, planar3_kinematics_scalar
-from common.config import Scenario
+from common.control.observer import AESO, aeso_update
+from common.control.pd import DelayedPD, pd_force
+from common.control.sliding_mode import DSMC, dsmc_force
+from common.control.sliding_mode import S_S as DSMC_S
 from common.errors import ConfigError
 from common.jit import kernel
-from common.observer import AESO, aeso_update
-from common.pd import DelayedPD, pd_force
-from common.sliding_mode import DSMC, S_S as DSMC_S, dsmc_force
+from common.plant.arm import Arm, applied_torque, inv3_scalar, planar3_kinematics_scalar
 
+if TYPE_CHECKING:
+    from common.scenario import Scenario
 
 _FIELDS = ("chi", "chi_dot", "y", "x_hat", "x_d", "theta_hat", "theta_true", "s", "u", "tau", "force_ext")
 
@@ -131,7 +135,7 @@ class SideCore:
         ctrl = scenario.controller
         self.kind = ctrl.kind
         if self.kind == "dsmc":
-            self.controller = DSMC(ctrl.master if side == "master" else ctrl.slave, h_s)
+            self.controller = DSMC(getattr(ctrl, side), h_s)
         else:
             self.controller = DelayedPD(ctrl.pd, h_s)
         for part in (self.observer, self.controller):

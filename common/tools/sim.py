@@ -13,13 +13,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import Scenario
-from common.link import Link
+from common.control.side import RECORD_SIZE, ROW_LAYOUT, SideCore, compile_kernels
+from common.control.sliding_mode import switching_band
 from common.metrics import compute
-from common.node import StateSender, derive_seeds as _seeds, hold_reference
-from common.packet import Codec, Side, key_from_env_or_config
-from common.side import RECORD_SIZE, ROW_LAYOUT, SideCore, compile_kernels
-from common.sliding_mode import switching_band
+from common.parts import ForceSource, side_parts
+from common.scenario import Scenario
+from common.seeds import derive_seeds as _seeds
+from common.wire.link import Link, hold_reference
+from common.wire.packet import Codec, Side, key_from_env_or_config
+from common.wire.sender import StateSender
 from netem.core import Emulator
 from netem.timeline import ScheduledEmulator
 
@@ -37,7 +39,13 @@ class SimResult:
 
 
 class Lockstep:
-    def __init__(self, scenario: Scenario):
+    """Both sides, their links and both emulator directions, stepped on one virtual clock.
+
+    ``master_force``/``slave_force``: the sides' force sources (F_h, F_e); by default the
+    registered sides' own (``common.parts.side_parts``), as the real-time processes use."""
+
+    def __init__(self, scenario: Scenario, master_force: ForceSource | None = None,
+                 slave_force: ForceSource | None = None):
         self.scenario = sc = scenario
         self.h_ns = sc.h_ns
         noise_m, noise_s, nonce_m, nonce_s = _seeds(sc.sim.seed, 4)
@@ -51,7 +59,7 @@ class Lockstep:
         self.s2m = ScheduledEmulator(tl_s2m, em_s2m) if tl_s2m else Emulator(sc.network.s2m, em_s2m)
         self.link_m = Link(sc.link, sc.h_s, Side.SLAVE, key)   # the master receives the slave
         self.link_s = Link(sc.link, sc.h_s, Side.MASTER, key)
-        # the real-time processes use the same helpers (common.node)
+        # the real-time processes use the same helpers (common.runtime.side_loop)
         self._senders = {Side.MASTER: StateSender(Side.MASTER, self.codec, nonce_m),
                          Side.SLAVE: StateSender(Side.SLAVE, self.codec, nonce_s)}
         self.initial = {side: core.own_state_estimate() for side, core in
@@ -59,11 +67,9 @@ class Lockstep:
         # as 6-float tuples for Link.hold (hold_reference without the Reference object)
         self._initial_m = tuple(self.initial[Side.MASTER].tolist())
         self._initial_s = tuple(self.initial[Side.SLAVE].tolist())
-        self._environment = sc.environment.force
-        self._free_space = sc.environment.kind == "free"  # F_e = 0 without reading the slave's state
-        self._no_force = np.zeros(3)
-        self._operator = sc.operator.force
-        self._h_s = sc.h_s
+        self.master_force = master_force or side_parts("master").force_source(sc)
+        self.slave_force = slave_force or side_parts("slave").force_source(sc)
+        self._master_arm = self.master.arm
         self._slave_arm = self.slave.arm
         self.j = 0
         compile_kernels(sc)  # not in the first step's (or the run's measured) time
@@ -84,14 +90,8 @@ class Lockstep:
             link_m.receive(data, now)
         xd_m, xdn_m, safe_m = link_m.hold(self._initial_m, now)
         xd_s, xdn_s, safe_s = link_s.hold(self._initial_s, now)
-        f_h = self._operator(j * self._h_s)
-        rec_m = self.master.step(xd_m, xdn_m, f_h, safe_m)
-        if self._free_space:
-            f_e = self._no_force
-        else:
-            kin = self._slave_arm.kinematics()
-            f_e = self._environment(kin[2], kin[3])
-        rec_s = self.slave.step(xd_s, xdn_s, f_e, safe_s)
+        rec_m = self.master.step(xd_m, xdn_m, self.master_force.force(self._master_arm), safe_m)
+        rec_s = self.slave.step(xd_s, xdn_s, self.slave_force.force(self._slave_arm), safe_s)
         send = self._send  # an instance attribute may replace it (tests hook it)
         send(Side.MASTER, self.m2s, rec_m.x_hat_tuple, safe_m, now)
         send(Side.SLAVE, self.s2m, rec_s.x_hat_tuple, safe_s, now)

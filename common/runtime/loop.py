@@ -22,7 +22,43 @@ import os
 import sys
 import time
 from array import array
+from dataclasses import dataclass
 from typing import Protocol
+
+from common.errors import ConfigError, positive
+
+
+@dataclass
+class RealtimeConfig:
+    """Pacing and publication of the real-time processes."""
+    telemetry_rate_hz: float = 50.0
+    # SCHED_FIFO when permitted (root or CAP_SYS_NICE)
+    realtime_priority: bool = False
+    spin_us: float = 200.0
+    # without SCHED_FIFO, ask the fair scheduler for this time slice (us; 0 = the kernel's
+    # default, 1.4 ms here): a waking loop then waits less behind other tasks
+    fair_slice_us: float = 100.0
+    # telemetry is built on the loop thread only when this much time is left before the
+    # loop starts to spin for the next deadline (else a later step sends it)
+    telemetry_slack_us: float = 500.0
+    # wait this long for the peer's liveliness token before saying it is unreachable
+    peer_timeout_s: float = 5.0
+    # run for this long and exit (0 = until Ctrl-C)
+    duration_s: float = 0.0
+    # emulator on: the sides read net/<peer>/state; off: <peer>/state directly
+    use_netem: bool = True
+    # shared HMAC key for state packets (or env BILATERAL_KEY); empty = no tag
+    key: str = ""
+
+    def __post_init__(self):
+        positive("telemetry_rate_hz", self.telemetry_rate_hz)
+        positive("spin_us", self.spin_us, allow_zero=True)
+        positive("telemetry_slack_us", self.telemetry_slack_us, allow_zero=True)
+        if not (self.fair_slice_us == 0 or 100.0 <= self.fair_slice_us <= 100_000.0):
+            raise ConfigError("fair_slice_us", f"must be 0 (kernel default) or in [100, 100000] us, "
+                                               f"got {self.fair_slice_us}")
+        positive("peer_timeout_s", self.peer_timeout_s)
+        positive("duration_s", self.duration_s, allow_zero=True)
 
 
 class Clock(Protocol):

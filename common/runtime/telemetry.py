@@ -20,9 +20,9 @@ Fields (SI units; vectors are lists of 3 floats, task order x, y, phi):
   u, tau, force_ext  task force (N, N, N m), joint torque, external force
   safe               side is in its safe state (watchdog)
   controller, observer  kinds
-  link               link counters and delay stats (common.link.Link.stats())
-  loop               loop timing (common.loop.RateLoop.stats())
-Added by the real-time sides (common.node.SideLoop), beyond ``build``:
+  link               link counters and delay stats (common.wire.link.Link.stats())
+  loop               loop timing (common.runtime.loop.RateLoop.stats())
+Added by the real-time sides (common.runtime.side_loop.SideLoop), beyond ``build``:
   sample_time_ns     monotonic sample time of step j (what the state packet carries)
   peer_alive         the peer's liveliness token is visible
   resets, divergences, invalid_control   run-level counters
@@ -92,7 +92,7 @@ def _plain(v):
 def build(side: str, j: int, t_s: float, wall_ns: int, record, q, link_lengths_m, band,
           safe: bool, controller: str, observer: str, link: dict | None = None,
           loop: dict | None = None) -> dict:
-    """A telemetry message from a ``common.side.StepRecord``."""
+    """A telemetry message from a ``common.control.side.StepRecord``."""
     chi, chi_dot, _, x_hat, x_d, theta_hat, theta_true, s, u, tau, force_ext = map(_plain, record.values)
     return {
         "v": SCHEMA_VERSION, "side": side, "j": int(j), "t_s": float(t_s), "wall_ns": int(wall_ns),

@@ -2,7 +2,7 @@
 
 Every message is JSON with a JSON schema (``jsonschema`` encoding), so Foxglove and
 the ``mcap`` CLI open the files: state packets decoded to ``{seq, j, sample_time_ns,
-x, flags, side, session}`` (``common.node.STATE_JSON_SCHEMA``), telemetry and netem
+x, flags, side, session}`` (``common.runtime.recording.STATE_JSON_SCHEMA``), telemetry and netem
 stats as they are published. Topics are the Zenoh key expressions.
 
 The control loop only appends to a queue; a writer thread serialises and writes, so
@@ -22,6 +22,7 @@ from collections import deque
 from pathlib import Path
 
 from common.errors import UserError
+from common.wire.packet import StatePacket
 
 CHUNK_SIZE = 64 * 1024
 
@@ -79,7 +80,6 @@ class Recorder:
 
     def _encode(self, message, kind: str) -> bytes:
         if kind == "packet":
-            from common.node import packet_json
             message = packet_json(message)
         if isinstance(message, (bytes, bytearray, memoryview)):
             return bytes(message)
@@ -116,3 +116,19 @@ class Recorder:
         with self._lock:
             self._writer.finish()
         self._fh.close()
+
+
+def packet_json(pkt: StatePacket) -> dict:
+    """A state packet as the JSON that recordings carry."""
+    return {"seq": pkt.seq, "j": pkt.sample_index, "sample_time_ns": pkt.sample_time_ns,
+            "x": list(pkt.x), "flags": pkt.flags, "side": pkt.side.name.lower(), "session": pkt.session}
+
+
+STATE_JSON_SCHEMA = {
+    "type": "object",
+    "properties": {"seq": {"type": "integer"}, "j": {"type": "integer"},
+                   "sample_time_ns": {"type": "integer"},
+                   "x": {"type": "array", "items": {"type": "number"}},
+                   "flags": {"type": "integer"}, "side": {"type": "string"},
+                   "session": {"type": "integer"}, "error": {"type": "string"}},
+}

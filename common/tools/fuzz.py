@@ -1,4 +1,4 @@
-"""Fuzzing the receive path: ``common.packet`` decoding and ``common.link.Link``.
+"""Fuzzing the receive path: ``common.wire.packet`` decoding and ``common.wire.link.Link``.
 
 ``run(n, seed)`` feeds ``n`` inputs to three links (``latest`` without a key,
 ``playout`` without a key, ``playout`` with an HMAC key), round robin. Each link has
@@ -22,7 +22,7 @@ links; every input ends in exactly one), plus ``exceptions`` (anything raised ou
 ``Link.receive`` or ``Link.reference``: a bug) and ``non_finite_reference`` (a NaN or
 inf in X_d or X_d(j+1): a bug). Pure and deterministic for a seed, apart from the rate.
 
-    python -m common.fuzz --n 1000000 [--seed 0] [--json]
+    python -m common.tools.fuzz --n 1000000 [--seed 0] [--json]
 """
 from __future__ import annotations
 
@@ -35,8 +35,15 @@ import sys
 import time
 import zlib
 
-from common.link import Link, LinkConfig
-from common.packet import (CRC_OFFSET, PACKET_SIZE, REASONS, Codec, Side, StatePacket)
+from common.wire.link import Link, LinkConfig
+from common.wire.packet import (
+    CRC_OFFSET,
+    PACKET_SIZE,
+    REASONS,
+    Codec,
+    Side,
+    StatePacket,
+)
 
 H_NS = 1_000_000
 KEY = b"fuzz-shared-key-0123456789abcdef"
@@ -80,7 +87,7 @@ class Peer:
         self.plain = Codec(None)
         self.tagger = Codec(KEY)
         self.side = side
-        self.other = Side.SLAVE if side == Side.MASTER else Side.MASTER
+        self.other = side.peer
         self.session = rnd.getrandbits(32) or 1
         self.seq = (1 << 32) - rnd.randint(1, 3000)  # wraps during the run
         self.j = 0
@@ -285,7 +292,7 @@ def run(n: int, seed: int = 0) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m common.fuzz", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m common.tools.fuzz", description=__doc__.split("\n\n")[0])
     p.add_argument("--n", type=int, default=100_000, help="inputs (default 100000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the result as JSON")

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import PDConfig
+from common.control.config import PDConfig
 from common.jit import kernel
 
 

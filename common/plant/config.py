@@ -1,0 +1,33 @@
+"""The ``[arm]`` section: the planar 3R arm of section 4 (both sides identical)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from common.errors import positive, positive_all
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass
+class ArmConfig:
+    """The planar 3R arm of section 4 (both sides identical)."""
+    link_lengths_m: Vec3 = (2.05, 2.05, 0.5)
+    # uniform rods
+    link_masses_kg: Vec3 = (1.0, 1.0, 0.3)
+    joint_damping_nms_per_rad: float = 0.5
+    gravity_mps2: float = 9.81
+    # well-conditioned start: hand at 4.31 m of 4.6 m reach, cond(J) = 12
+    q0_rad: Vec3 = (0.5, 0.6, 0.4)
+    # B_q(t) = a sin(w t + phase): 0.3 sin 1.5t, 0.2 cos 1.1t, 0.1 sin 2.3t N m
+    disturbance_amplitude_nm: Vec3 = (0.3, 0.2, 0.1)
+    disturbance_freq_radps: Vec3 = (1.5, 1.1, 2.3)
+    disturbance_phase_rad: Vec3 = (0.0, math.pi / 2, 0.0)
+    # the controller's model has these masses times this factor (model error)
+    nominal_mass_factor: float = 0.8
+
+    def __post_init__(self):
+        positive_all("link_lengths_m", self.link_lengths_m)
+        positive_all("link_masses_kg", self.link_masses_kg)
+        positive("joint_damping_nms_per_rad", self.joint_damping_nms_per_rad, allow_zero=True)
+        positive("nominal_mass_factor", self.nominal_mass_factor)

@@ -1,0 +1,305 @@
+"""One side's real-time step, shared by the master and the slave process.
+
+``SideLoop`` runs one side with an injected clock, injected outputs (``publish_state``,
+``publish_telemetry`` callables) and the side's own pieces (``common.parts.SideParts``:
+the force source and its command key). Per step, exactly as ``common.tools.sim.Lockstep``:
+drain what arrived into the Link, take the reference, compute the external force,
+``SideCore.step``, encode and publish X^(j). Telemetry every ``telemetry_every`` steps.
+No Zenoh: unit tests drive it with ``FakeClock``; ``common.runtime.shell`` is the process.
+
+Time: the sample time of step j is the monotonic clock when the step starts
+(CLOCK_MONOTONIC is shared by all processes of a host, also across network
+namespaces, so the receiver's ``now - sample_time`` is the one-way delay); the
+physics still advances exactly h per step. A slow step is counted as missed
+deadlines by ``RateLoop``; the loop never bursts to catch up, so a run with missed
+deadlines simulates less time than it took.
+"""
+from __future__ import annotations
+
+import json
+import secrets
+from array import array
+from collections import deque
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from common.dataclass_io import json_safe
+from common.parts import SideParts
+from common.runtime.loop import MonotonicClock, RateLoop
+from common.runtime.trace import TraceBuffer
+from common.seeds import noise_seed
+from common.wire.link import Link, hold_reference
+from common.wire.packet import Codec, key_from_env_or_config
+from common.wire.sender import StateSender
+
+
+def log(name: str, text: str, err: bool = False) -> None:
+    import sys
+
+    print(f"bilateral {name}: {text}", file=sys.stderr if err else sys.stdout, flush=True)
+
+
+class SideLoop:
+    """One side's real-time step (see the module docstring). No Zenoh: transport threads
+    append ``(arrival_ns, bytes)`` to ``inbox`` and raw command messages to ``commands``;
+    only the thread that calls ``step`` touches the Link, the core and the buffers."""
+
+    def __init__(self, scenario, parts: SideParts, *, clock=None,
+                 publish_state: Callable[[bytes], None] = lambda b: None,
+                 publish_telemetry: Callable[[bytes], None] = lambda b: None,
+                 force_source=None, nonce: int | None = None, realtime: bool = False,
+                 record_trace: bool = False, on_state_packet: Callable | None = None,
+                 on_telemetry: Callable | None = None):
+        from common.control.side import SideCore, compile_kernels
+        from common.control.sliding_mode import switching_band
+
+        self.scenario = sc = scenario
+        self.parts = parts
+        self.side_name = side = parts.name
+        self.side = parts.side
+        self.peer = parts.peer
+        self.h_s = sc.h_s
+        self.h_ns = sc.h_ns
+        self.core = SideCore(sc, side, np.random.default_rng(noise_seed(sc.sim.seed, side)))
+        self.kernel_load_s = compile_kernels(sc)  # before the loop, not in its first step
+        self.key = key_from_env_or_config(sc.realtime.key or None)
+        self.link = Link(sc.link, sc.h_s, self.peer, self.key)
+        # a random nonce per process start: the peer's Link tells our restart from a replay
+        self.sender = StateSender(self.side, Codec(self.key), nonce if nonce is not None
+                                  else (secrets.randbits(32) or 1))
+        self.x0 = self.core.own_state_estimate()
+        self.force_source = force_source if force_source is not None else parts.force_source(sc)
+        self.clock = clock if clock is not None else MonotonicClock()
+        # a short window keeps the live loop.stats() cheap (it sorts the window); the whole
+        # run's period errors are kept in period_errors_ns for summary()
+        self.loop = RateLoop(self.h_ns, self.clock, int(sc.realtime.spin_us * 1e3), realtime, window=2000,
+                             fair_slice_us=sc.realtime.fair_slice_us if clock is None else 0.0)
+        self.period_errors_ns = array("q")
+        self.telemetry_every = max(1, int(round(1.0 / (sc.h_s * sc.realtime.telemetry_rate_hz))))
+        self.publish_state = publish_state
+        self.publish_telemetry = publish_telemetry
+        self.on_state_packet = on_state_packet   # recording hook: (StatePacket) -> None
+        self.on_telemetry = on_telemetry         # recording hook: (encoded JSON bytes) -> None
+        self.inbox: deque = deque()
+        self.commands: deque = deque()
+        self.trace = TraceBuffer() if record_trace else None
+        self.steps = 0
+        self.telemetry_sent = 0
+        self.state_sent = 0
+        self.publish_errors = 0
+        self.invalid_control = 0
+        self.last_control_error: str | None = None
+        self.resets = 0
+        self.divergences = 0
+        self._u_bound = sc.sim.divergence_force_n
+        self._first_step = True
+        self.safe = False
+        self.peer_alive = False
+        self.t0_ns: int | None = None
+        self.last_record = None
+        self._controller = sc.controller.kind
+        self._observer = sc.observer.form
+        dsmc = getattr(sc.controller, side)
+        self._band = (switching_band(dsmc, 0.0) * np.ones(3)).tolist() if self._controller == "dsmc" \
+            else [float("nan")] * 3
+        self._lengths = list(sc.arm.link_lengths_m)
+        # Telemetry (~0.1 ms of Python back to back, several times that cold) runs on the
+        # loop thread in the slack after a step: only when at least telemetry_slack_ns
+        # remain before the loop starts to spin for the next deadline, else it waits for a
+        # later step (newest wins). A telemetry thread instead held the GIL while the loop
+        # woke: p99 period error 300 us with SCHED_FIFO, 6 us without telemetry.
+        self._tel_pending = None
+        self.telemetry_slack_ns = int(sc.realtime.telemetry_slack_us * 1e3)
+        self.telemetry_deferred = 0   # steps a due message waited for slack
+        self._tel_waited = 0
+
+    # -- control ---------------------------------------------------------------
+    def handle_control(self, data: bytes) -> bool:
+        """Apply one run-level control message; False (counted) if it is not valid."""
+        try:
+            msg = json.loads(bytes(data))
+            if not isinstance(msg, dict):
+                raise ValueError("must be a JSON object")
+            cmd = msg.get("command")
+            if cmd != "reset":
+                raise ValueError(f"unknown command {cmd!r} (known: 'reset')")
+        except (ValueError, TypeError, UnicodeDecodeError) as exc:
+            self.invalid_control += 1
+            self.last_control_error = str(exc)[:200]
+            return False
+        self.reset()
+        return True
+
+    def reset(self) -> None:
+        """Arm, observer, controller, link and force source back to the start."""
+        sc = self.scenario
+        self.core.reset()
+        self.link = Link(sc.link, sc.h_s, self.peer, self.key)
+        self.inbox.clear()
+        self.x0 = self.core.own_state_estimate()
+        self.force_source.reset()
+        self._first_step = True
+        self.resets += 1
+
+    def _drain(self) -> None:
+        inbox = self.inbox
+        receive = self.link.receive
+        while inbox:
+            arrival_ns, data = inbox.popleft()
+            receive(data, arrival_ns)
+        cmds = self.commands
+        while cmds:
+            kind, data = cmds.popleft()
+            if kind == "control":
+                self.handle_control(data)
+            else:  # the side's own command key (SideParts.command_key)
+                self.force_source.handle(data)
+
+    # -- one step ----------------------------------------------------------------
+    def step(self):
+        timing = self.loop.wait()
+        now = timing.wake_ns
+        if self.t0_ns is None:
+            self.t0_ns = now
+        else:
+            self.period_errors_ns.append(timing.period_ns - self.h_ns)
+            if timing.missed:  # this side stalled since its last wake (Link.receiver_stalled)
+                self.link.receiver_stalled(now - timing.period_ns, now)
+        self._drain()
+        core = self.core
+        j = core.j
+        x_d, x_d_next, safe = hold_reference(self.link, self.x0, now)
+        f = self.force_source.force(core.arm)
+        q = core.arm.skel.getPositions() if self.steps % self.telemetry_every == 0 else None
+        # X^(j) is the observer's estimate before this step's update, so once the observer
+        # runs it is known before the physics step: publish it first (the peer gets it a
+        # step's compute time sooner; the lockstep sends at the same virtual instant).
+        # The first step after a (re)start initialises the observer: publish after it.
+        early = not self._first_step
+        if early:
+            self._publish(j, now, core.own_state_estimate_tuple(), safe)
+        rec = core.step(x_d, x_d_next, f, safe)
+        if not early:
+            self._publish(j, now, rec.x_hat_tuple, safe)
+            self._first_step = False
+        if not rec.within(self._u_bound):  # the lockstep's rule
+            self._diverged(rec)
+        self.safe = safe
+        self.last_record = rec
+        if self.trace is not None:
+            self.trace.append(rec, j, now, safe)
+        if q is not None:
+            self._tel_pending = (j, now, rec, q, safe)   # newest wins
+        if self._tel_pending is not None:
+            # an overloaded loop (never that much slack) still sends at half the rate
+            if self.loop.slack_ns() >= self.telemetry_slack_ns or self._tel_waited >= self.telemetry_every:
+                item, self._tel_pending = self._tel_pending, None
+                self._tel_waited = 0
+                try:
+                    self._telemetry(*item)
+                except Exception:  # telemetry must never take the arm down
+                    self.publish_errors += 1
+            else:
+                self._tel_waited += 1
+                self.telemetry_deferred += 1
+        self.steps += 1
+        return rec
+
+    def _publish(self, j: int, now: int, x_hat, safe: bool) -> None:
+        sender = self.sender
+        pkt = None
+        if self.on_state_packet is None:
+            data = sender.encode(j, now, x_hat, safe)
+        else:
+            pkt = sender.packet(j, now, x_hat, safe)
+            data = sender.codec.encode(pkt)
+        try:
+            self.publish_state(data)
+            self.state_sent += 1
+        except Exception:  # a transport hiccup must not stop the arm
+            self.publish_errors += 1
+        if pkt is not None:
+            self.on_state_packet(pkt)
+
+    def _diverged(self, rec) -> None:
+        """|u| beyond sim.divergence_force_n or a non-finite state (the lockstep's rule):
+        say so and start the side over instead of stepping a blown-up arm."""
+        self.divergences += 1
+        u = float(np.nan_to_num(np.abs(rec.u), nan=np.inf).max())
+        log(self.side_name, f"diverged at t = {self.core.j * self.h_s:.3f} s (|u| = {u:.3g} N, bound "
+                            f"{self._u_bound:g} N): resetting this side", err=True)
+        self.reset()
+
+    def telemetry_message(self, j: int, now_ns: int, rec, q, safe: bool) -> dict:
+        from common.runtime import telemetry
+
+        msg = telemetry.build(self.side_name, j, j * self.h_s, self.clock.now_ns(), rec, q, self._lengths,
+                              self._band, safe, self._controller, self._observer,
+                              self.link.stats(), self.loop.stats())
+        # beyond telemetry.build (documented in common.runtime.telemetry)
+        msg["sample_time_ns"] = int(now_ns)
+        msg["peer_alive"] = bool(self.peer_alive)
+        msg["resets"] = self.resets
+        msg["divergences"] = self.divergences
+        msg["invalid_control"] = self.invalid_control
+        msg.update(self.force_source.telemetry())
+        return msg
+
+    def _telemetry(self, j, now, rec, q, safe) -> None:
+        from common.runtime import telemetry
+
+        data = telemetry.encode(self.telemetry_message(j, now, rec, q, safe))
+        try:
+            self.publish_telemetry(data)
+            self.telemetry_sent += 1
+        except Exception:
+            self.publish_errors += 1
+        if self.on_telemetry is not None:
+            self.on_telemetry(data)
+
+    # -- summaries -----------------------------------------------------------------
+    def loop_stats(self) -> dict:
+        """RateLoop's stats with the period-error percentiles over the whole run."""
+        loop = self.loop.stats()
+        out = {k: loop[k] for k in ("period_error_p50_us", "period_error_p99_us", "period_error_max_us",
+                                    "missed_deadlines", "late_steps", "steps", "realtime")}
+        if len(self.period_errors_ns):
+            e = np.frombuffer(self.period_errors_ns, dtype=np.int64)
+            p50, p99 = np.percentile(e, [50, 99])
+            out.update(period_error_p50_us=float(p50) / 1e3, period_error_p99_us=float(p99) / 1e3,
+                       period_error_max_us=float(e.max()) / 1e3)
+        return out
+
+    def summary(self) -> dict:
+        ls = self.link.stats()
+        return {
+            "side": self.side_name,
+            "loop": self.loop_stats(),
+            "loop_realtime_message": self.loop.realtime_message,
+            "link": {"received": ls["received"], "accepted": ls["accepted"], "lost": ls["lost"],
+                     "reordered": ls["reordered"], "duplicates": ls["duplicates"],
+                     "bad": {k: v for k, v in ls["dropped"].items() if v},
+                     "safe_state_entries": ls["safe_state_entries"], "peer_restarts": ls["peer_restarts"],
+                     "delay_p50_ms": ls["delay_p50_ms"], "delay_p99_ms": ls["delay_p99_ms"],
+                     "delay_samples": ls["delay_samples"], "delay_unmeasured": ls["delay_unmeasured"],
+                     "playout_delay_ms": ls["playout_delay_ms"], "stale": ls["stale"]},
+            "state_sent": self.state_sent, "telemetry_sent": self.telemetry_sent,
+            "telemetry_deferred_steps": self.telemetry_deferred,
+            "publish_errors": self.publish_errors, "resets": self.resets, "divergences": self.divergences,
+            "invalid_control": self.invalid_control, "last_control_error": self.last_control_error,
+            "safe_at_exit": bool(self.safe),
+            "sim_time_s": self.core.j * self.h_s,
+            **self.force_source.telemetry(),
+        }
+
+    def write_out(self, out_dir: str | Path, extra: dict | None = None) -> None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        data = self.summary()
+        if extra:
+            data.update(extra)
+        (out / f"{self.side_name}.json").write_text(json.dumps(json_safe(data), indent=2) + "\n")
+        if self.trace is not None:
+            np.savez(out / f"{self.side_name}.npz", **self.trace.arrays())

@@ -1,0 +1,125 @@
+"""A run as one typed tree: the scenario, assembled from the sections beside their code.
+
+A scenario TOML file mirrors ``Scenario`` (``[arm]``, ``[observer]``, ...); CLI ``--set
+section.key=value`` overrides are applied on top. Values are checked in ``__post_init__``
+and a bad one raises ``ConfigError`` naming the field. Each section lives beside the
+code it configures (``ArmConfig`` in ``common.plant.config``, ``LinkConfig`` in
+``common.wire.link``, ...); the operator's task and the environment are sections of
+the scenario itself (what the experiment is), turned into forces by ``master.operator``
+and ``slave.environment``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from common.control.config import ControllerConfig, ObserverConfig
+from common.errors import ConfigError, positive
+from common.plant.config import ArmConfig, Vec3
+from common.runtime.loop import RealtimeConfig
+from common.runtime.transport import ZenohConfig
+from common.wire.link import LinkConfig
+from netem.network import NetworkConfig
+
+
+@dataclass
+class OperatorConfig:
+    """Operator force F_h on the master's end effector (task space, N, N, N m)."""
+    profile: Literal["sine", "none"] = "sine"
+    # F_h = a sin(w t) for 0 <= t < release_s, then 0
+    amplitude_n: Vec3 = (5.0, 3.0, 0.0)
+    freq_radps: Vec3 = (0.5, 0.3, 0.0)
+    release_s: float = 20.0
+    # measured: a force sensor feeds F_h to the observer as a known input and the
+    # controller does not cancel it; lumped: as printed, F_h is part of Theta
+    force_input: Literal["measured", "lumped"] = "measured"
+
+    def __post_init__(self):
+        positive("release_s", self.release_s, allow_zero=True)
+
+
+@dataclass
+class EnvironmentConfig:
+    """Environment force F_e on the slave: free space, or a wall x <= wall_x_m."""
+    kind: Literal["free", "wall"] = "free"
+    wall_x_m: float = 3.0
+    stiffness_npm: float = 2000.0
+    damping_nspm: float = 20.0
+
+
+@dataclass
+class SimConfig:
+    h_s: float = 0.001
+    duration_s: float = 30.0
+    # white Gaussian noise on the task-position measurement Y = chi + n (9)
+    noise_std_m: float = 0.0002
+    seed: int = 0
+    # |u| above this is divergence (N)
+    divergence_force_n: float = 1e5
+
+    def __post_init__(self):
+        positive("h_s", self.h_s)
+        if self.h_s > 0.1:
+            raise ConfigError("h_s", f"must be <= 0.1 s, got {self.h_s}")
+        positive("duration_s", self.duration_s)
+        positive("noise_std_m", self.noise_std_m, allow_zero=True)
+        positive("divergence_force_n", self.divergence_force_n)
+
+
+@dataclass
+class Scenario:
+    """Everything a run needs; a TOML scenario file mirrors it section by section."""
+    name: str = "paper"
+    sim: SimConfig = field(default_factory=SimConfig)
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    observer: ObserverConfig = field(default_factory=ObserverConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
+    environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    link: LinkConfig = field(default_factory=LinkConfig)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+
+    @property
+    def h_s(self) -> float:
+        return self.sim.h_s
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.sim.duration_s / self.sim.h_s))
+
+    @property
+    def h_ns(self) -> int:
+        return int(round(self.sim.h_s * 1e9))
+
+
+SCENARIO_DIR = Path(__file__).with_name("scenarios")
+
+
+def builtin_scenarios() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def load_scenario(name_or_path: str | None = "paper", overrides: list[str] | None = None,
+                  extra: dict | None = None) -> Scenario:
+    """A built-in scenario name or a TOML path, then ``extra`` (a dict merged on
+    top, e.g. from CLI flags), then ``section.key=value`` overrides."""
+    from common.dataclass_io import apply_overrides, from_dict, load_toml, merge
+
+    data: dict = {}
+    if name_or_path:
+        path = Path(name_or_path)
+        if not path.suffix and (SCENARIO_DIR / f"{name_or_path}.toml").exists():
+            path = SCENARIO_DIR / f"{name_or_path}.toml"
+        elif not path.exists():
+            raise ConfigError("scenario", f"'{name_or_path}' is neither a file nor a built-in "
+                              f"scenario ({', '.join(builtin_scenarios())})")
+        data = load_toml(path)
+        data.setdefault("name", path.stem)
+    if extra:
+        data = merge(data, extra)
+    if overrides:
+        data = apply_overrides(data, overrides)
+    return from_dict(Scenario, data)

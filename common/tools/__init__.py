@@ -1,0 +1,4 @@
+"""Tools that run whole experiments: lockstep simulator, demo, bench, fuzz, plots.
+
+May import everything in ``common`` and ``netem``; a side's pieces come through ``common.parts``.
+"""

@@ -1,0 +1,25 @@
+"""`bilateral bench`: per-step cost, lockstep speed and real-time behaviour, in one run.
+
+Writes ``DIR/bench.json`` (every number) and ``DIR/bench.md`` (a markdown table for the
+README, with the machine it ran on). The machine is shared and noisy, so targets are
+checked on ratios measured in the same run where a ratio makes sense
+(``side_step_over_dart_step``, ``packet_path_latency_over_bare_zenoh``); absolute
+numbers are reported for reference.
+
+Sections (each can be skipped; skipped sections are ``null`` in bench.json):
+
+- ``per_step_us``: median and p99 of back-to-back calls (one ``perf_counter_ns`` pair
+  per call) of the DART step alone (world step plus reading q and dq), the observer
+  step, the controller step (both with the arguments ``SideCore.step`` passes them,
+  captured from a real step), packet encode and decode, the link (receive +
+  reference), and one whole ``SideCore.step``;
+- ``lockstep``: simulated seconds per wall second of the paper scenario in lockstep
+  (``common.tools.sim.simulate``), default controller and PD;
+- ``realtime``: ``bilateral demo`` (master, slave, relay, dashboard) at 1 kHz, with and
+  without SCHED_FIFO: period error p50/p99/max, missed deadlines, relay release error;
+- ``packet_path``: one-way latency, two processes on loopback at 1 kHz, of our packet
+  path (encode -> put -> subscriber -> decode -> ``Link.receive``) against a bare
+  zenoh-python pair with 200-byte payloads (no emulator); clocks: ``time.monotonic_ns``;
+- ``stress``: wall time of ``bilateral stress --grid quick``;
+- ``fuzz``: packets per second through ``common.tools.fuzz`` (if that module exists).
+"""

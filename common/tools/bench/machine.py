@@ -1,0 +1,86 @@
+"""The machine a bench ran on, its log line, and helpers for child processes and ports."""
+from __future__ import annotations
+
+import os
+import platform
+import random
+import socket
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+def machine_info() -> dict:
+    import numpy as np
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        import dartpy
+        dart_version = getattr(dartpy, "__version__", None)
+        if dart_version is None:
+            from importlib.metadata import version
+            dart_version = version("dartpy")
+    except Exception:
+        dart_version = "unknown"
+    try:
+        from importlib.metadata import version
+        zenoh_version = version("eclipse-zenoh")
+    except Exception:
+        zenoh_version = "unknown"
+    try:
+        import numba
+        numba_version = f"{numba.__version__}" + ("" if not numba.config.DISABLE_JIT else " (JIT disabled)")
+    except Exception:
+        numba_version = "unknown"
+    try:
+        load = list(os.getloadavg())
+    except OSError:
+        load = [float("nan")] * 3
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "dartpy": dart_version,
+        "zenoh": zenoh_version,
+        "numba": numba_version,
+        "kernel": platform.release(),
+        "loadavg_start": load,
+        "root": hasattr(os, "geteuid") and os.geteuid() == 0,
+    }
+
+
+def log(text: str) -> None:
+    print(f"bilateral bench: {text}", flush=True)
+
+
+def _port_free(port: int, host: str = "127.0.0.1") -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port_block(n: int, lo: int = 20000, hi: int = 40000, tries: int = 200) -> int:
+    """A base port P with P .. P+n-1 free a moment ago (other runs share this machine)."""
+    rng = random.Random()
+    for _ in range(tries):
+        p = rng.randrange(lo, hi - n)
+        if all(_port_free(p + i) for i in range(n)):
+            return p
+    raise RuntimeError("no free block of TCP ports found")
+
+
+def _child_env() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
