@@ -61,7 +61,13 @@ def _fmt(value, fmt: str) -> str:
     return fmt.format(value)
 
 
+# exit status of a single run whose closed loop diverged (2 is a bad configuration)
+EXIT_DIVERGED = 3
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.epilog = (f"exit status: 0 the run stayed stable, 2 bad configuration, {EXIT_DIVERGED} the run "
+                "diverged (--compare exits 0: its table has diverging rows on purpose)")
     p.add_argument("--scenario", default="paper",
                    help=f"built-in ({', '.join(builtin_scenarios())}) or a TOML file (default: paper)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
@@ -209,7 +215,7 @@ def run(args) -> int:
 
     sc = _resolve(args.scenario, _flag_overrides(args) + list(args.overrides))
     if sc.observer.form in ("printed", "symmetric") and sc.observer.allow_unstable:
-        print(f"warning: observer form '{sc.observer.form}' is unstable (ALGORITHM.md); "
+        print(f"warning: observer form '{sc.observer.form}' is unstable (common/ALGORITHM.md); "
               "expect divergence", file=sys.stderr)
     result = simulate(sc, _progress)
     if sys.stderr.isatty():
@@ -218,4 +224,4 @@ def run(args) -> int:
     if args.out:
         write_outputs(result, args.out, plots=not args.no_plots)
         print(f"wrote {args.out}/metrics.json, trace.npz" + ("" if args.no_plots else " and plots"))
-    return 0
+    return EXIT_DIVERGED if result.metrics["status"] == "diverged" else 0

@@ -71,7 +71,7 @@ def test_paper_noise_2mm_stays_sound():
 
 
 def test_printed_method_diverges():
-    """The observer as printed, (I+theta) P, diverges within a second (ALGORITHM.md: 20 ms)."""
+    """The observer as printed, (I+theta) P, diverges within a second (common/ALGORITHM.md: 21 ms)."""
     m = simulate(load_scenario("printed", ["sim.duration_s=2"])).metrics
     assert m["status"] == "diverged"
     assert m["diverged_at_s"] < 1.0
@@ -119,3 +119,25 @@ def test_sim_cli_writes_metrics_trace_and_plots(tmp_path):
     assert pngs == ["control_forces.png", "disturbance_estimation_error.png", "position_estimation_error.png",
                     "sliding_variables.png", "trajectories.png"]
     assert all((tmp_path / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+
+
+def test_sim_cli_exit_status_says_whether_the_run_diverged():
+    """A script can tell a diverged run from a stable one by the exit status alone."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from common.sim_cli import EXIT_DIVERGED
+
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    cmd = [sys.executable, "-m", "common.cli", "sim", "--duration-s", "0.5"]
+    diverged = subprocess.run(cmd + ["--scenario", "printed"], env=env, capture_output=True, text=True,
+                              timeout=120)
+    assert diverged.returncode == EXIT_DIVERGED == 3, diverged.stderr
+    assert "diverged" in diverged.stdout
+    stable = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert stable.returncode == 0, stable.stderr
+    assert "status                             ok" in stable.stdout
+    help_text = subprocess.run(cmd + ["--help"], env=env, capture_output=True, text=True, timeout=60).stdout
+    assert "3 the run diverged" in " ".join(help_text.split())
