@@ -107,7 +107,15 @@ def from_dict(cls: type[T], data: dict, prefix: str = "") -> T:
     for key in data:
         if key not in fields:
             known = ", ".join(sorted(fields))
-            raise ConfigError(f"{prefix}{key}", f"unknown key (known: {known})")
+            hint = ""
+            text_form = getattr(cls, "from_text", None) or getattr(cls, "from_netem", None)
+            if text_form is not None and isinstance(data[key], str) and "." in prefix.rstrip("."):
+                # m2s = "delay 300ms" (or delay = "300ms") inside [network.m2s]: text is the whole table
+                parent, _, name = prefix.rstrip(".").rpartition(".")
+                text = data[key] if key == name else f"{key} {data[key]}"
+                hint = (f"; text replaces the whole table: write {name} = \"{text}\" under [{parent}], "
+                        f"or fields such as delay_ms = 300 under [{parent}.{name}]")
+            raise ConfigError(f"{prefix}{key}", f"unknown key{hint} (known: {known})")
     kwargs = {}
     for name, value in data.items():
         f = fields[name]

@@ -47,6 +47,25 @@ def test_netem_text_and_table_forms():
     assert sc.network.s2m.delay_ms == 300
 
 
+def test_netem_text_inside_its_own_table_names_the_right_form(tmp_path):
+    """`m2s = "..."` belongs under [network]; inside [network.m2s] the error says where it goes."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[network.m2s]\nm2s = "delay 300ms 20ms loss 1%"\n')
+    with pytest.raises(ConfigError) as e:
+        load_scenario(str(bad))
+    assert e.value.field == "network.m2s.m2s"
+    assert e.value.reason.startswith('unknown key; text replaces the whole table: write '
+                                     'm2s = "delay 300ms 20ms loss 1%" under [network], or fields such as '
+                                     'delay_ms = 300 under [network.m2s]')
+    good = tmp_path / "good.toml"
+    good.write_text('[network]\nm2s = "delay 300ms 20ms loss 1%"\n')
+    sc = load_scenario(str(good))
+    assert (sc.network.m2s.delay_ms, sc.network.m2s.jitter_ms, sc.network.m2s.loss_pct) == (300, 20, 1)
+    with pytest.raises(ConfigError) as e:  # a number is no text: no hint
+        load_scenario("paper", ["network.m2s.bogus=1"])
+    assert e.value.reason.startswith("unknown key (known: ")
+
+
 def test_printed_scenario_is_the_paper_as_printed():
     from common.config import DSMCConfig
     sc = load_scenario("printed")
