@@ -522,7 +522,7 @@ class SideLoop:
             "loop_realtime_message": self.loop.realtime_message,
             "link": {"received": ls["received"], "accepted": ls["accepted"], "lost": ls["lost"],
                      "reordered": ls["reordered"], "duplicates": ls["duplicates"],
-                     "bad": {k: v for k, v in ls["dropped"].items() if v},
+                     "dropped": dict(ls["dropped"]),
                      "safe_state_entries": ls["safe_state_entries"], "peer_restarts": ls["peer_restarts"],
                      "delay_p50_ms": ls["delay_p50_ms"], "delay_p99_ms": ls["delay_p99_ms"],
                      "delay_samples": ls["delay_samples"], "delay_unmeasured": ls["delay_unmeasured"],
@@ -785,7 +785,10 @@ def run_side(args: argparse.Namespace, side: str) -> int:
                            f"{zcfg.session!r})")
                     if zcfg.user is not None:
                         raise UserError(msg + "; with user/password a peer that is refused fails silently")
-                    log(side, msg + "; holding (safe state) until it appears", err=True)
+                    # before any packet the side holds its start pose, which is not the safe state
+                    # (its packets say not-safe); the safe state follows a peer that went quiet
+                    hold = "in the safe state" if node.safe else "holding the start pose"
+                    log(side, f"{msg}; {hold} until it appears", err=True)
                 elif node.peer_alive and warned_peer:
                     warned_peer = False
                     log(side, f"{peer} is up")

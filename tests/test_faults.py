@@ -226,7 +226,7 @@ def test_soak_demo(tmp_path):
         assert 0 <= sent - relay_in <= 200, (d, sent, relay_in)
         assert 0 <= relay_out - rl["received"] <= 200, (d, relay_out, rl["received"])
         assert rl["lost"] <= sent - rl["received"], (d, rl)
-        assert not summary[dst]["link"]["bad"], summary[dst]["link"]
+        assert not any(summary[dst]["link"]["dropped"].values()), summary[dst]["link"]
     (tmp_path / "soak.json").write_text(json.dumps(report, indent=2))
     print("SOAK", json.dumps(report, indent=2))
     Path(os.environ.get("BILATERAL_SOAK_REPORT", "/tmp/bilateral_soak.json")).write_text(json.dumps(report, indent=2))

@@ -112,6 +112,19 @@ def test_own_stall_does_not_raise_the_playout_delay():
     assert node.summary()["link"]["playout_delay_ms"] == pytest.approx(52.0)
 
 
+def test_summary_counts_drops_under_the_lockstep_name():
+    """`--out` JSON (and so summary.json) has link.dropped with every reason, as `sim --out` has."""
+    from common.sim import simulate
+
+    sc, node, _, _ = _loop(side="slave")
+    node.inbox.append((node.clock.now_ns(), b"BLT1"))  # 4 bytes: short
+    node.step()
+    link = node.summary()["link"]
+    assert "bad" not in link and link["dropped"]["short"] == 1 and sum(link["dropped"].values()) == 1
+    lockstep = simulate(load_scenario("paper", ["sim.duration_s=0.01"])).link_stats
+    assert set(link["dropped"]) == set(lockstep["slave"]["dropped"]) == set(lockstep["master"]["dropped"])
+
+
 def test_hold_start_pose_then_follow_then_safe_when_stale():
     sc, node, states, _ = _loop(side="slave", overrides=["link.mode=latest"])
     peer = StateSender(Side.MASTER, Codec(None), 7)

@@ -118,7 +118,7 @@ def test_receiver_measured_delay_matches_configured(trio):
         excess_ms = link["delay_p99_ms"] - DELAY_MS
         stall_ms = _stall_s(parts, netem) * 1e3
         assert excess_ms > -2.0 and (excess_ms < 10.0 or excess_ms < stall_ms + 2.0), (link, stall_ms)
-        assert link["lost"] == 0 and not link["bad"]
+        assert link["lost"] == 0 and not any(link["dropped"].values())
 
 
 def test_lockstep_and_realtime_agree(trio):
@@ -168,7 +168,7 @@ def test_own_stall_does_not_raise_playout_delay(tmp_path):
     lag_err = np.linalg.norm(tr["chi_s"][d:, :2] - tr["chi_m"][:-d, :2], axis=1)
     after = lag_err[tr["t_s"][d:] >= stall_t_s + 1.0]
     assert np.sqrt(np.mean(after ** 2)) < 0.006 and after.max() < 0.012, (np.sqrt(np.mean(after ** 2)), after.max())
-    assert not link["lost"] and not link["bad"]
+    assert not link["lost"] and not any(link["dropped"].values())
 
 
 class Telemetry:
@@ -261,6 +261,24 @@ def test_wrong_password_peer_exits_2_after_peer_timeout(tmp_path):
         procs.stop_all()
 
 
+def test_master_without_peer_says_it_holds_the_start_pose(tmp_path):
+    """No packet ever arrived: the master holds its start pose, which is not the safe state
+    (its packets say not-safe, 0 safe-state entries), and its log says so in those words."""
+    ports = {"master": free_tcp_port()}
+    procs = Procs(tmp_path)
+    try:
+        procs.start("master", ["-m", "master", *endpoints(ports, "master"), "--duration-s", "3",
+                               "--set", "realtime.peer_timeout_s=1", "--out", str(tmp_path)])
+        assert procs.wait("master", 30) == 0, procs.log("master")
+    finally:
+        procs.stop_all()
+    log = procs.log("master")
+    assert "no slave reachable" in log and "; holding the start pose until it appears" in log, log
+    assert "safe state" not in log, log
+    s = json.loads((tmp_path / "master.json").read_text())
+    assert s["link"]["safe_state_entries"] == 0 and s["link"]["received"] == 0 and not s["safe_at_exit"]
+
+
 def test_bad_cli_value_is_a_user_error(tmp_path):
     procs = Procs(tmp_path)
     try:
@@ -287,7 +305,7 @@ def test_demo_writes_summary_and_recording(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     for side in ("master", "slave"):
         assert {"period_error_p50_us", "period_error_p99_us", "missed_deadlines", "steps"} <= set(s[side]["loop"])
-        assert {"received", "lost", "reordered", "duplicates", "bad", "safe_state_entries"} <= set(s[side]["link"])
+        assert {"received", "lost", "reordered", "duplicates", "dropped", "safe_state_entries"} <= set(s[side]["link"])
     assert s["metrics"]["status"] == "ok" and s["metrics"]["sim_time_s"] > 3
     with open(tmp_path / "rec" / "master.mcap", "rb") as fh:
         topics = {ch.topic for _, ch, _ in make_reader(fh).iter_messages()}
