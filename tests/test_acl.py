@@ -4,7 +4,9 @@
     are dropped and counted (missing_tag / bad_tag), and never become its reference;
 (b) router with user/password and the sample ACL (common/acl_example.json5): a client
     with a wrong password cannot join, and an authenticated client without publish
-    rights cannot get a single sample onto the state keys.
+    rights cannot get a single sample onto the state keys;
+(c) the same ACL gives master and slave subjects of their own: each may publish only its
+    own state and telemetry, not the other side's.
 """
 from __future__ import annotations
 
@@ -137,6 +139,81 @@ def test_router_acl_unauthorised_client_cannot_publish_state(tmp_path):
         with pytest.raises(Exception):
             s = open_session(ZenohConfig(mode="client", connect=(ep,), user="mallory", password="x"))
             sessions.append(s)
+    finally:
+        for s in sessions:
+            try:
+                s.close()
+            except Exception:
+                pass
+        procs.stop_all()
+    assert "Traceback" not in procs.log("router"), procs.log("router")
+
+
+def test_router_acl_each_arm_publishes_only_its_own_keys(tmp_path):
+    """Logged in as `master`, a client's samples on the slave's state and telemetry keys are
+    refused at the router, and the other way round; each side's own keys still get through."""
+    from common.errors import UserError
+
+    port = free_tcp_port()
+    procs = Procs(tmp_path)
+    users = _write_users(tmp_path)
+    ep = f"tcp/127.0.0.1:{port}"
+    keys = Keys()
+    own = {"master": (keys.master_state, keys.master_telemetry), "slave": (keys.slave_state, keys.slave_telemetry)}
+    sessions = []
+
+    def client(user):
+        deadline = time.monotonic() + 15
+        while True:  # until the router listens
+            try:
+                s = open_session(ZenohConfig(mode="client", connect=(ep,), user=user, password=f"pw-{user}"))
+                sessions.append(s)
+                return s
+            except UserError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+
+    try:
+        procs.start("router", ["-m", "common.cli", "router", "--listen", ep, "--users-file", str(users),
+                               "--user", "master", "--password", "pw-master",
+                               "--acl", str(ROOT / "common" / "acl_example.json5"), "--duration-s", "40"])
+        seen: dict[str, list[bytes]] = {k: [] for ks in own.values() for k in ks}
+        lock = threading.Lock()
+
+        def on_sample(sample):
+            with lock:
+                seen[str(sample.key_expr)].append(sample.payload.to_bytes())
+
+        monitor = client("viewer")
+        subs = [monitor.declare_subscriber(k, on_sample) for k in seen]  # noqa: F841 (kept alive)
+        pubs = {user: {k: client(user).declare_publisher(k) for ks in own.values() for k in ks}
+                for user in own}
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:  # until the subscriptions have reached the router
+            for user, ks in own.items():
+                for k in ks:
+                    pubs[user][k].put(f"{user}-own".encode())
+            with lock:
+                if all(seen.values()):
+                    break
+            time.sleep(0.05)
+        with lock:
+            assert all(seen.values()), {k: len(v) for k, v in seen.items()}
+        for _ in range(50):
+            for user, other in (("master", "slave"), ("slave", "master")):
+                for k in own[other]:
+                    pubs[user][k].put(f"{user}-forged".encode())
+                for k in own[user]:
+                    pubs[user][k].put(f"{user}-own".encode())
+            time.sleep(0.01)
+        time.sleep(1.0)
+        with lock:
+            got = {k: sorted(set(v)) for k, v in seen.items()}
+            counts = {k: len(v) for k, v in seen.items()}
+        assert got == {keys.master_state: [b"master-own"], keys.master_telemetry: [b"master-own"],
+                       keys.slave_state: [b"slave-own"], keys.slave_telemetry: [b"slave-own"]}, got
+        assert min(counts.values()) >= 50, counts  # the own samples after the forged ones arrived
     finally:
         for s in sessions:
             try:
