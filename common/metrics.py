@@ -1,6 +1,6 @@
 """The run's metrics, one definition used everywhere (sim, stress, demo, bench).
 
-Pure functions of a trace (dict of per-step arrays, SI units); see ALGORITHM.md
+Pure functions of a trace (dict of per-step arrays, SI units); see common/ALGORITHM.md
 'Metrics'. Trace keys used: t_s (N,), chi_m, chi_s, chi_hat_m, chi_hat_s,
 theta_hat_m, theta_hat_s, theta_true_m, theta_true_s, u_m, u_s, tau_m, tau_s (N, 3).
 """

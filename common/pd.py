@@ -1,6 +1,6 @@
 """Delayed task-space PD with local damping: the comparison controller.
 
-u = -Kp e_p - Kd e_v - B chi_dot + g_task, e = X - X_d (ALGORITHM.md, baseline).
+u = -Kp e_p - Kd e_v - B chi_dot + g_task, e = X - X_d (common/ALGORITHM.md, the baseline).
 """
 from __future__ import annotations
 

@@ -16,7 +16,7 @@ def test_index_term_83():
     rl = ReachingLaw(PAPER, H)
     assert rl.index(np.array([0.0]))[0] == pytest.approx(1.0)
     assert rl.index(np.array([5.0]))[0] == pytest.approx(PAPER.delta)
-    # with the paper's values Phi < 0.99 only once |s| > 0.481 (ALGORITHM.md says 0.52:
+    # with the paper's values Phi < 0.99 only once |s| > 0.481 (an earlier reading said 0.52:
     # (1 - delta)(1 - exp(-phi s^gamma)) = 0.01 gives s = (-ln(1 - 0.01/0.75)/20)^(1/10))
     threshold = (-np.log(1 - 0.01 / 0.75) / 20) ** 0.1
     assert threshold == pytest.approx(0.481, abs=1e-3)

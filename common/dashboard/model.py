@@ -11,7 +11,7 @@ crosses loopback or the LAN in well under a plot pixel (~1 ms vs 10 s / 400 px),
 comparing the two sides at equal arrival time is what the sync error needs. Plots are
 sampled at the render rate (sample-and-hold of the newest message of each side).
 
-Metrics follow ALGORITHM.md 'Metrics' (the same definitions as ``common.metrics``):
+Metrics follow common/ALGORITHM.md 'Metrics' (the same definitions as ``common.metrics``):
 - sync error ``|chi_m(t) - chi_s(t)|`` over (x, y);
 - delayed tracking error ``|chi_s(t) - chi_m(t - T_m)|`` over (x, y), with T_m the
   delay of the slave's reference: its link's playout D, else the m->s delay it measures
