@@ -240,7 +240,10 @@ def run_side(args: argparse.Namespace, parts: SideParts) -> int:
                            f"{zcfg.session!r})")
                     if zcfg.user is not None:
                         raise UserError(msg + "; with user/password a peer that is refused fails silently")
-                    log(side, msg + "; holding (safe state) until it appears", err=True)
+                    # before any packet the side holds its start pose, which is not the safe state
+                    # (its packets say not-safe); the safe state follows a peer that went quiet
+                    hold = "in the safe state" if node.safe else "holding the start pose"
+                    log(side, f"{msg}; {hold} until it appears", err=True)
                 elif node.peer_alive and warned_peer:
                     warned_peer = False
                     log(side, f"{peer} is up")

@@ -280,7 +280,7 @@ class SideLoop:
             "loop_realtime_message": self.loop.realtime_message,
             "link": {"received": ls["received"], "accepted": ls["accepted"], "lost": ls["lost"],
                      "reordered": ls["reordered"], "duplicates": ls["duplicates"],
-                     "bad": {k: v for k, v in ls["dropped"].items() if v},
+                     "dropped": dict(ls["dropped"]),
                      "safe_state_entries": ls["safe_state_entries"], "peer_restarts": ls["peer_restarts"],
                      "delay_p50_ms": ls["delay_p50_ms"], "delay_p99_ms": ls["delay_p99_ms"],
                      "delay_samples": ls["delay_samples"], "delay_unmeasured": ls["delay_unmeasured"],

@@ -279,7 +279,7 @@ def open_session(cfg: ZenohConfig, *, extra_json5: Mapping[str, str] = {}) -> "z
 
 
 class Keys:
-    """Key expressions under ``bilateral/<session>/`` (see DESIGN.md)."""
+    """Key expressions under ``bilateral/<session>/``, one attribute each."""
 
     __slots__ = ("session", "prefix", "master_state", "slave_state", "net_master_state",
                  "net_slave_state", "master_telemetry", "slave_telemetry", "netem_stats",

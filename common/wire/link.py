@@ -1,4 +1,4 @@
-"""Receiving side of the state link: where a controller gets X_d (DESIGN.md).
+"""Receiving side of the state link: where a controller gets X_d (README: "Where a receiver gets X_d").
 
 ``Link.receive(data, now_ns)`` decodes and validates one packet from the peer
 and stores it; ``Link.reference(now_ns)`` gives what the controller tracks now.
