@@ -96,7 +96,10 @@ def test_quick_bench_writes_json_and_markdown(tmp_path):
     assert flat["realtime_fifo_missed_deadlines"] is None
     prof = r["lockstep"]["profile"]
     assert sum(prof["share"].values()) == pytest.approx(1.0)
-    assert prof["share"]["DART calls (dartpy)"] > 0.02 and prof["share"]["link (common/link.py)"] > 0.02
+    share = {k.split(" (")[0]: v for k, v in prof["share"].items()}
+    # every part's files are where the profile looks for them (a moved module would count as "other")
+    assert share["DART calls"] > 0.02 and share["link"] > 0.02 and share["side step glue"] > 0.02
+    assert share["lockstep loop, operator, environment"] > 0.005 and share["packets"] > 0.005
     assert any(k.startswith("compiled step kernels") and v > 0 for k, v in prof["share"].items())
     assert 50 < prof["calls_per_step"] < 1000
     pp = r["packet_path"]
