@@ -1,15 +1,5 @@
 """`bilateral master`: the master arm in real time (operator force: master.operator)."""
-from __future__ import annotations
-
-import argparse
-
-from common.runtime import shell
+from common.runtime.shell import side_command
 from master.parts import PARTS
 
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    shell.add_arguments(parser)
-
-
-def run(args: argparse.Namespace) -> int:
-    return shell.run_side(args, PARTS)
+add_arguments, run = side_command(PARTS)

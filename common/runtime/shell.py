@@ -124,6 +124,11 @@ def _poll_alive(session, keys, alive: set, node, peer: str, stop: "StopFlag", pe
         node.peer_alive = peer in alive
 
 
+def side_command(parts: SideParts):
+    """``(add_arguments, run)`` of the ``bilateral`` subcommand that runs side ``parts``."""
+    return add_arguments, lambda args: run_side(args, parts)
+
+
 def run_side(args: argparse.Namespace, parts: SideParts) -> int:
     """`bilateral master|slave`: one side's process (see the module docstring)."""
     import zenoh
