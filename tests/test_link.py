@@ -479,10 +479,22 @@ def test_auto_playout_delay_absorbs_jitter_and_reordering():
 
 
 def test_auto_playout_delay_falls_slowly():
+    """500 samples at 400 ms, then 100 ms: p99 remembers the 400 ms samples until they leave
+    the 4,096-arrival window (step 5,400), then D falls 20 ms per second of calls, no faster,
+    from 402 ms to the new p99 + margin, 102 ms."""
     lk = Link(LinkConfig(mode="playout", playout_slew_ms_per_s=20.0), H_S, Side.MASTER)
-    _stream(lk, 1500, lambda j: 400_000_000 if j < 500 else 100_000_000)
-    d_before = lk.playout_delay_ns
-    assert d_before > 300_000_000  # p99 still remembers the 400 ms samples
+    n = 21_000
+    arrivals = sorted((j * H_NS + (400 * MS if j < 500 else 100 * MS), j) for j in range(n))
+    d, k = [], 0
+    for step in range(n):
+        now = step * H_NS
+        while k < n and arrivals[k][0] <= now:
+            lk.receive(raw(arrivals[k][1]), arrivals[k][0])
+            k += 1
+        lk.reference(now)
+        d.append(lk.playout_delay_ns)
+    changes = [(s, d[s] // MS) for s in range(1, n) if d[s] != d[s - 1]]
+    assert changes == [(400, 402)] + [(5400 + 1000 * i, 382 - 20 * i) for i in range(15)]
 
 
 def _stalled_stream(lk: Link, n: int, stall: tuple[int, int], tell: bool, delay_ns: int = 80 * MS):
