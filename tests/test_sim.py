@@ -56,8 +56,13 @@ def test_default_beats_pd(default_run, pd_run):
 
 
 def test_estimation_claims(default_run):
+    """Measured on this short run: position max 0.78 mm, disturbance RMS 0.54; a constant
+    theta = 2.5 gives 112, 200x worse (the paper's claim: at least 10x)."""
     m = default_run.metrics
-    assert m["position_estimation_error_max_m"] < 0.02
+    assert m["position_estimation_error_max_m"] < 0.002
+    assert m["disturbance_estimation_error_rms"] < 1.1
+    constant = run("observer.form=constant", "sim.duration_s=6", "operator.release_s=3").metrics
+    assert constant["disturbance_estimation_error_rms"] >= 10 * m["disturbance_estimation_error_rms"]
 
 
 def test_paper_noise_2mm_stays_sound():
@@ -67,7 +72,8 @@ def test_paper_noise_2mm_stays_sound():
     assert m["operator_displacement_max_m"] >= 0.10
     assert m["delayed_tracking_rms_m"] <= 0.5 * p["delayed_tracking_rms_m"]
     assert m["chattering_index"] <= p["chattering_index"]
-    assert m["position_estimation_error_max_m"] < 0.02
+    assert m["position_estimation_error_max_m"] < 0.016  # measured 7.8 mm
+    assert m["disturbance_estimation_error_rms"] < 7.5  # measured 3.7
 
 
 def test_printed_method_diverges():
