@@ -12,7 +12,8 @@ Sections (each can be skipped; skipped sections are ``null`` in bench.json):
   per call) of the DART step alone (world step plus reading q and dq), the observer
   step, the controller step (both with the arguments ``SideCore.step`` passes them,
   captured from a real step), packet encode and decode, the link (receive +
-  reference), and one whole ``SideCore.step``;
+  reference), the emulator (send + poll, constant 300 ms delay, 200-byte payloads)
+  and one whole ``SideCore.step``;
 - ``lockstep``: simulated seconds per wall second of the paper scenario in lockstep
   (``common.sim.simulate``), default controller and PD;
 - ``realtime``: ``bilateral demo`` (master, slave, relay, dashboard) at 1 kHz, with and
@@ -267,6 +268,20 @@ def bench_per_step(scenario_name: str, n: int) -> dict:
 
     out["link"] = step_stats(_time_calls(link_step, n, warmup=400))
     out["link_accepted"] = link.accepted
+
+    # the emulator: one send and one poll per step on a constant-delay link (a relay's work)
+    from netem.core import Emulator, Impairment
+    emu = Emulator(Impairment(delay_ms=300), seed=1)
+    payload = b"x" * 200
+    e = [0]
+
+    def emulator_step():
+        now = e[0] * h_ns
+        emu.send(payload, now)
+        emu.poll(now)
+        e[0] += 1
+
+    out["emulator"] = step_stats(_time_calls(emulator_step, n))
 
     # one whole side step (fresh side, so the arm starts where the scenario starts)
     core2 = SideCore(sc, "master", np.random.default_rng(1))
@@ -729,7 +744,7 @@ def targets_table(flat: dict) -> list[dict]:
 _STEP_NAMES = (("dart_step", "DART step (world step + read q, dq)"), ("observer_step", "observer step (AESO)"),
                ("controller_step", "controller step (DSMC)"), ("packet_encode", "packet encode"),
                ("packet_decode", "packet decode"), ("link", "link (receive + reference)"),
-               ("side_step", "whole side step (SideCore.step)"))
+               ("emulator", "emulator (send + poll, constant delay)"), ("side_step", "whole side step (SideCore.step)"))
 
 
 def render_markdown(r: dict) -> str:

@@ -75,7 +75,7 @@ def test_quick_bench_writes_json_and_markdown(tmp_path):
     for key in ("cpu", "cores", "python", "numpy", "dartpy", "loadavg_start"):
         assert r["machine"][key] is not None
     for name in ("dart_step", "observer_step", "controller_step", "packet_encode", "packet_decode", "link",
-                 "side_step"):
+                 "emulator", "side_step"):
         s = r["per_step_us"][name]
         assert s["median_us"] > 0 and s["p99_us"] >= s["median_us"] and s["n"] == 500
     flat = r["results"]

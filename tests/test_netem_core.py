@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import struct
-import time
 
 import numpy as np
 import pytest
@@ -604,19 +603,6 @@ def test_conservation_and_release_order(imp, imp2, seed, gaps):
     assert s["in_flight"] == 0 and emu.next_due_ns() is None
     assert s["sent"] + s["duplicated"] == s["delivered"] + s["dropped_loss"] + s["dropped_limit"] + s["dropped_outage"]
     assert s["delivered"] == len(released)
-
-
-def test_per_call_cost_on_a_constant_delay_link():
-    emu = Emulator(Impairment(delay_ms=300), seed=1)
-    p = b"x" * 200
-    n = 100_000
-    t0 = time.perf_counter()
-    for i in range(n):
-        now = i * MS
-        emu.send(p, now)
-        emu.poll(now)
-    per_call = (time.perf_counter() - t0) / (2 * n)
-    assert per_call < 10e-6  # measured ~0.8 us; generous for slow CI machines
 
 
 def test_delay_percentiles_match_numpy_and_stats_without_them():
