@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from common.errors import UserError
 from common.packet import Codec, Side, StatePacket
 from common.transport import Keys, ZenohConfig, free_tcp_port, open_session
 from tests.proc_util import ROOT, Procs, endpoints
@@ -131,10 +132,10 @@ def test_router_acl_unauthorised_client_cannot_publish_state(tmp_path):
         last_s = viewer.since("slave", t0)[-1][1]
         assert last_s["link"]["dropped"].get("bad_magic", 0) == 0, last_s["link"]
         # a stranger with a wrong password is refused outright (client: an exception)
-        with pytest.raises(Exception):
+        with pytest.raises(UserError, match="refused the Zenoh session"):
             s = open_session(ZenohConfig(mode="client", connect=(ep,), user="viewer", password="nope"))
             sessions.append(s)
-        with pytest.raises(Exception):
+        with pytest.raises(UserError, match="refused the Zenoh session"):
             s = open_session(ZenohConfig(mode="client", connect=(ep,), user="mallory", password="x"))
             sessions.append(s)
     finally:

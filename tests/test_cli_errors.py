@@ -27,10 +27,13 @@ CASES = [
     (["--set", 'link.watchdog_timeout_ms="abc"'], "link.watchdog_timeout_ms", "must be a number"),
     (["--set", "link.seq_window=1.5"], "link.seq_window", "integer"),
     (["--set", "link.mode=3"], "link.mode", "must be one of"),
-    (["--set", "link.watchdog_timeout_ms=-3"], "link.watchdog_timeout_ms", ""),
+    (["--set", "link.watchdog_timeout_ms=-3"], "link.watchdog_timeout_ms", "> 0, got -3.0"),
     (["--set", "realtime.key=short"], "realtime.key", "at least 16 bytes"),
     (["--set", "sim.h_s"], "sim.h_s", "section.key=value"),
-    (["--set", 'network.m2s_timeline="[[step]]\nat_s=-1\noutage_s=2\n"'], "network.m2s_timeline", ""),
+    (["--set", 'network.m2s_timeline="[[step]]\nat_s=-1\n"'], "network.m2s_timeline.toml", "not valid TOML"),
+    # TOML escapes in a basic string (a raw newline there is the syntax error above)
+    (["--set", 'network.m2s_timeline="[[step]]\\nat_s=-1\\noutage_s=2\\n"'], "network.m2s_timeline.step[0].at_s",
+     ">= 0, got -1.0"),
 ]
 
 

@@ -204,14 +204,19 @@ def test_real_clock_runs_about_300_steps_at_1khz():
     clock = MonotonicClock()
     loop = RateLoop(P, clock)
     t_start = clock.now_ns()
+    lateness = []
     while clock.now_ns() - t_start < 300_000_000:
-        loop.wait()
+        lateness.append(loop.wait().lateness_ns)
     s = loop.stats()
     # A noisy machine may miss deadlines; steps + misses still cover the 0.3 s grid.
     assert 200 <= s["steps"] <= 302
     assert 295 <= s["steps"] + s["missed_deadlines"] <= 302
-    assert -1000.0 <= s["period_error_p50_us"] <= 1000.0
-    assert s["period_error_p99_us"] <= s["period_error_max_us"]
+    # The spin never wakes before the deadline; half the wakes are within 20 us of it and
+    # the median period is exact (measured, also with both cores busy: lateness median
+    # 0.15-0.55 us, period error p50 0.0 us). Tails are the bench's (realtime section).
+    assert min(lateness) >= 0
+    assert sorted(lateness)[len(lateness) // 2] < 20_000
+    assert abs(s["period_error_p50_us"]) < 20.0
 
 
 def test_fair_slice_request_is_reported_and_never_raises():

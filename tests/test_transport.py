@@ -331,8 +331,11 @@ def test_router_command_stops_on_sigterm_and_serves_clients(opened):
     )
     try:
         assert "listening on" in proc.stdout.readline()
-        s = opened(ZenohConfig(mode="client", connect=(ep,), user="u", password="pw"))
-        assert s is not None
+        a = opened(ZenohConfig(mode="client", connect=(ep,), user="u", password="pw"))
+        b = opened(ZenohConfig(mode="client", connect=(ep,), user="u", password="pw"))
+        inbox = Inbox()
+        a.declare_subscriber("bilateral/t/routed", inbox)
+        assert put_until_received(b, "bilateral/t/routed", inbox)  # client to client via the router
         proc.terminate()
         out, err = proc.communicate(timeout=10)
         assert proc.returncode == 0, err
