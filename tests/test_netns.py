@@ -34,7 +34,8 @@ def two_hosts():
     try:
         r = _ip("netns", "add", a, check=False)
         if r.returncode != 0:
-            pytest.skip(f"network namespaces not permitted here: {r.stderr.strip()}")
+            pytest.skip(f"needs root (CAP_SYS_ADMIN) to create network namespaces: 'ip netns add' "
+                        f"said: {r.stderr.strip()}")
         created.append(a)
         _ip("netns", "add", b)
         created.append(b)
