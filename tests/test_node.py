@@ -182,23 +182,33 @@ def test_relay_config_messages():
 
 
 def test_relay_releases_at_due_time_and_counts_bad_config():
+    """Packets reach the subscriber (the publish callback) 5 ms after they arrived, stamped
+    on both ends here, not by the emulator's own due time: never early, the median within
+    1 ms (measured: min 5.005 ms, median 5.007-5.020 ms, also with both cores busy; the
+    slowest of 20 up to 11.6 ms then, so no bound on it)."""
+    import time
+
     sc = load_scenario("paper", ['network.m2s="delay 5ms"', 'network.s2m="delay 5ms"'])
-    out = []
-    relay = Relay(sc.network, lambda d, b: out.append(d))
+    sent, got = {}, {}
+    relay = Relay(sc.network, lambda d, b: got.setdefault(b, (d, time.monotonic_ns())))
     relay.start()
     try:
-        for _ in range(20):
-            relay.arrive("m2s", b"x" * 84)
+        for i in range(20):
+            payload = i.to_bytes(4, "big") + b"x" * 80
+            sent[payload] = time.monotonic_ns()
+            relay.arrive("m2s", payload)
+            time.sleep(0.001)
         assert not relay.configure(b'{"m2s": "delay -1ms"}')
         assert relay.configure(b'{"s2m": {"delay_ms": 1}}')
-        import time
         time.sleep(0.1)
     finally:
         relay.stop()
     st = relay.stats()
-    assert out.count("m2s") == 20 and st["config_errors"] == 1 and st["last_config_error"]
+    assert sorted(got) == sorted(sent) and {d for d, _ in got.values()} == {"m2s"}
+    assert st["config_errors"] == 1 and "delay" in st["last_config_error"]
     assert st["s2m"]["impairment"]["delay_ms"] == 1
-    assert st["release_error_us"]["p50"] < 5000
+    delays_ms = sorted((got[p][1] - t) / 1e6 for p, t in sent.items())
+    assert delays_ms[0] >= 5.0 and delays_ms[len(delays_ms) // 2] < 6.0, delays_ms
 
 
 def test_combined_trace_aligns_by_sample_time():
