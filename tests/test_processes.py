@@ -42,8 +42,11 @@ def _run_trio(out, stall: tuple[str, float, float] | None = None):
     common = ["--duration-s", str(RUN_S), "--out", str(out)]
     try:
         procs.start("slave", ["-m", "slave", *endpoints(ports, "slave"), *common, *RT])
-        procs.start("netem", ["-m", "netem", *endpoints(ports, "netem"), *common, "--delay-ms", str(DELAY_MS),
-                              "--spin-us", "50", "--realtime-priority"])
+        # the relay runs until both sides have stopped: with --duration-s it started its 8 s
+        # before the sides had loaded their kernels and stopped up to 2 s before them, so
+        # their last samples were held references and safe state (the end of the trace)
+        procs.start("netem", ["-m", "netem", *endpoints(ports, "netem"), "--out", str(out), "--delay-ms",
+                              str(DELAY_MS), "--spin-us", "50", "--realtime-priority"])
         procs.start("master", ["-m", "master", *endpoints(ports, "master"), *common, *RT])
         if stall is not None:
             who, at_s, for_ms = stall
@@ -53,8 +56,10 @@ def _run_trio(out, stall: tuple[str, float, float] | None = None):
             os.kill(pid, signal.SIGSTOP)
             time.sleep(for_ms / 1e3)
             os.kill(pid, signal.SIGCONT)
-        for name in ("master", "slave", "netem"):
+        for name in ("master", "slave"):
             assert procs.wait(name, RUN_S + 30) == 0, procs.log(name)
+        procs.kill("netem", signal.SIGINT)
+        assert procs.procs["netem"].returncode == 0, procs.log("netem")
     finally:
         procs.stop_all()
     sc = load_scenario("paper", [f'network.m2s="delay {DELAY_MS}ms"', f'network.s2m="delay {DELAY_MS}ms"'])
@@ -70,16 +75,28 @@ def trio(tmp_path_factory):
     return _run_trio(tmp_path_factory.mktemp("trio"))[:4]
 
 
+# A stall the processes measured excuses at most this much: here they measure 6-8 ms in
+# every run (27 ms once at load average 9); a loop blocked for longer is a failure to see.
+STALL_CAP_S = 0.020
+
+
 def _stall_s(parts, netem) -> float:
-    """The longest stall any of the three processes measured in its own loop (s)."""
-    return max(netem["release_error_us"]["max"], parts["master"]["loop"]["period_error_max_us"],
-               parts["slave"]["loop"]["period_error_max_us"]) / 1e6
+    """The longest stall any of the three processes measured in its own loop (s), capped."""
+    return min(STALL_CAP_S, max(netem["release_error_us"]["max"], parts["master"]["loop"]["period_error_max_us"],
+                                parts["slave"]["loop"]["period_error_max_us"]) / 1e6)
+
+
+def _relay_stall_s(netem) -> float:
+    """The relay's longest release stall (s), capped: the only stall that delays packets
+    (a side's own stall does not move its measured delay: Link.receiver_stalled)."""
+    return min(STALL_CAP_S, netem["release_error_us"]["max"] / 1e6)
 
 
 def _stall_allowance_m(tr, parts, netem) -> float:
     """How far a stall S can put the slave off the delayed master: the master moves up to
     v_max S meanwhile (the slave's own stall freezes it; a relay stall is network delay that
-    playout D then covers, so the slave tracks S later until D comes down again)."""
+    playout D then covers, so the slave tracks S later until D comes down again). At most
+    v_max STALL_CAP_S (3 mm at the master's 0.15 m/s)."""
     v_max = np.linalg.norm(tr["chi_dot_m"][:, :2], axis=1).max()
     return v_max * _stall_s(parts, netem)
 
@@ -89,15 +106,17 @@ def test_slave_follows_master_through_relay(trio):
     d = int(DELAY_MS / 1e3 / sc.h_s)
     pm, ps = tr["chi_m"][:, :2], tr["chi_s"][:, :2]
     moved = np.linalg.norm(pm - pm[0], axis=1).max()
-    lag_err = np.linalg.norm(ps[d:] - pm[:-d], axis=1)
+    # without the last delay's worth: whichever side stops last has no peer for it
+    lag_err = np.linalg.norm(ps[d:] - pm[:-d], axis=1)[:-d]
     assert moved > 0.1, "the operator script should move the master"
-    # 3 cm, and what a stall the processes measured in this run explains (a CI run had the
-    # slave 3.4 cm off at the end; test_own_stall_does_not_raise_playout_delay)
+    # measured RMS 3.7-4.5 mm, max 7.3-9.3 mm (load average 7-9), and what a stall the
+    # processes measured in this run explains (test_own_stall_does_not_raise_playout_delay)
     allow = _stall_allowance_m(tr, parts, netem)
-    assert np.sqrt(np.mean(lag_err ** 2)) < 0.01 + allow and lag_err.max() < 0.03 + allow, (lag_err.max(), allow)
+    rms = np.sqrt(np.mean(lag_err ** 2))
+    assert rms < 0.009 + allow and lag_err.max() < 0.020 + allow, (rms, lag_err.max(), allow)
     assert not tr["safe_m"][1000:].any() and not tr["safe_s"][1000:].any()
     # the relay released everything that came in but the last delay's worth, and the master
-    # ran most of the relay's 8 s (it starts last, after importing and loading its kernels)
+    # sent for most of its 8 s (it starts last, after importing and loading its kernels)
     m2s = netem["m2s"]
     assert m2s["delivered"] + m2s["in_flight"] == m2s["sent"] and m2s["in_flight"] <= DELAY_MS + 20, m2s
     assert m2s["sent"] > 0.8 * RUN_S * 1000 and netem["config_errors"] == 0, m2s
@@ -111,12 +130,11 @@ def test_receiver_measured_delay_matches_configured(trio):
         # The p99 (goal: within 2 ms) is a timing figure of the host as much as of the code:
         # `bilateral bench` reports it (received delay beyond configured; 1.5-3.9 ms in 60 s
         # runs here), and 8 s runs give 1.3-1.8 ms. Here it only has to catch gross errors (a
-        # release a period late, a queue that grows): within 10 ms, or no more than a stall
-        # the processes saw in the same run explains. A relay stall of S ms delays the packets
-        # in flight by up to S ms: one of ~100 ms puts 1 % of an 8 s run 24 ms late. (A side's
-        # own stall does not count: Link.receiver_stalled.)
+        # release a period late, a queue that grows): within 10 ms, or no more than the relay's
+        # stall in the same run explains (capped). A relay stall of S ms delays the packets in
+        # flight by up to S ms. (A side's own stall does not count: Link.receiver_stalled.)
         excess_ms = link["delay_p99_ms"] - DELAY_MS
-        stall_ms = _stall_s(parts, netem) * 1e3
+        stall_ms = _relay_stall_s(netem) * 1e3
         assert excess_ms > -2.0 and (excess_ms < 10.0 or excess_ms < stall_ms + 2.0), (link, stall_ms)
         assert link["lost"] == 0 and not link["bad"]
 
