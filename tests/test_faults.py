@@ -400,14 +400,21 @@ def test_recording_readable_after_sigterm_and_sigkill(tmp_path, sig):
 # ---------------------------------------------------------------------------- network faults (lockstep)
 
 FAULT_AT_S = 4.0
+# name: (timeline of both directions, fault end (s), run length (s), measured sync error max
+# (m), measured recovery (s)); bounds are about twice the measured values
 NET_FAULTS = {
     # both directions out for 2 s
-    "outage_2s": ("[[step]]\nat_s = 4.0\noutage_s = 2.0\n", 6.0),
-    # delay step 50 -> 800 ms, and back 2 s later
-    "delay_50_800": ("[[step]]\nat_s = 4.0\nset = { delay_ms = 800 }\n[[step]]\nat_s = 6.0\nset = { delay_ms = 50 }\n", 6.0),
-    # 30 % loss in bursts (correlated loss) for 2 s
-    "loss_30pct_bursts": ("[[step]]\nat_s = 4.0\nset = { loss_pct = 30, loss_correlation_pct = 75 }\n"
-                          "[[step]]\nat_s = 6.0\nset = { loss_pct = 0, loss_correlation_pct = 0 }\n", 6.0),
+    "outage_2s": ("[[step]]\nat_s = 4.0\noutage_s = 2.0\n", 6.0, 12.0, 0.0342, 0.26),
+    # delay step 50 -> 800 ms, and back 2 s later. Playout D rises to ~800 ms at once and, once
+    # the 800 ms samples have left the delay window, slews back at 20 ms/s
+    # (link.playout_slew_ms_per_s): 52 ms again at about 48.5 s, so this run is 50 s long
+    "delay_50_800": ("[[step]]\nat_s = 4.0\nset = { delay_ms = 800 }\n[[step]]\nat_s = 6.0\nset = { delay_ms = 50 }\n",
+                     6.0, 50.0, 0.0678, 12.7),
+    # 30 % loss in bursts (Gilbert-Elliott: p = 10.7 %, r = 25 %, mean burst 4 packets) for
+    # 2 s. (netem's correlated random loss, "loss 30% 75%", drops only about 4 %.)
+    "loss_30pct_bursts": ('[[step]]\nat_s = 4.0\nset = { loss_model = "gemodel", loss_ge_p_pct = 10.7, '
+                          'loss_ge_r_pct = 25 }\n[[step]]\nat_s = 6.0\nset = { loss_ge_p_pct = 0 }\n',
+                          6.0, 12.0, 0.0121, 0.0),
 }
 NET_RESULTS: dict = {}
 
@@ -423,14 +430,22 @@ def _lockstep(timeline: str | None, duration_s: float = 12.0):
 
 
 @pytest.fixture(scope="module")
-def baseline():
-    return _lockstep(None)
+def baselines():
+    """The fault-free run of each length, computed once."""
+    runs: dict = {}
+
+    def get(duration_s: float):
+        if duration_s not in runs:
+            runs[duration_s] = _lockstep(None, duration_s)
+        return runs[duration_s]
+    return get
 
 
 @pytest.mark.parametrize("fault", list(NET_FAULTS))
-def test_network_fault_bounded_error_no_divergence(baseline, fault):
-    timeline, end_s = NET_FAULTS[fault]
-    r = _lockstep(timeline)
+def test_network_fault_bounded_error_no_divergence(baselines, fault):
+    timeline, end_s, duration_s, sync_max_m, recovery_s_measured = NET_FAULTS[fault]
+    baseline = baselines(duration_s)
+    r = _lockstep(timeline, duration_s)
     tr, b = r.trace, baseline.trace
     assert r.metrics["status"] == "ok", r.metrics
     sync = np.linalg.norm(tr["chi_m"][:, :2] - tr["chi_s"][:, :2], axis=1)
@@ -446,19 +461,28 @@ def test_network_fault_bounded_error_no_divergence(baseline, fault):
     envelope = float(sync_b[after].max()) + 0.002
     over = np.nonzero(after & (sync > envelope))[0]
     recovery_s = float(t[over[-1]] - end_s) if len(over) else 0.0
+    em, links = r.emulator_stats, r.link_stats
     res = {"sync_error_max_m": float(sync.max()), "baseline_sync_error_max_m": float(sync_b.max()),
            "deviation_from_baseline_max_m": float(dev.max()), "recovery_to_2mm_s": recovery_s,
            "deviation_at_end_m": float(dev[-1]), "peak_force_n": r.metrics["peak_force_n"],
            "baseline_peak_force_n": baseline.metrics["peak_force_n"],
-           "safe_steps_m": int(tr["safe_m"].sum()), "safe_steps_s": int(tr["safe_s"].sum())}
+           "safe_steps_m": int(tr["safe_m"].sum()), "safe_steps_s": int(tr["safe_s"].sum()),
+           "dropped_loss": [em[d]["dropped_loss"] for d in ("m2s", "s2m")],
+           "dropped_outage": [em[d]["dropped_outage"] for d in ("m2s", "s2m")],
+           "lost": [links[s]["lost"] for s in ("slave", "master")],
+           "playout_delay_ms_at_end": [links[s]["playout_delay_ms"] for s in ("master", "slave")]}
     NET_RESULTS[fault] = res
     print("NETFAULT", fault, json.dumps(res))
     assert np.isfinite(sync).all()
-    assert sync.max() < 0.15, res              # bounded
-    if fault != "delay_50_800":
-        assert recovery_s < 3.0, res           # synchronised again within 3 s of the fault's end
-    # delay step: playout D rises to ~800 ms at once and slews back at 20 ms/s
-    # (link.playout_slew_ms_per_s), so the sync error stays at the long-delay level for ~37 s
-    assert r.metrics["peak_force_n"] < 3 * baseline.metrics["peak_force_n"] + 10, res
+    assert sync.max() < 2 * sync_max_m, res                            # bounded
+    assert recovery_s < max(0.6, 2 * recovery_s_measured), res          # synchronised again
+    # measured 31.8-34.9 N, fault-free 34.9 N
+    assert r.metrics["peak_force_n"] < 2 * baseline.metrics["peak_force_n"], res
     if fault == "outage_2s":
         assert res["safe_steps_m"] > 0 and res["safe_steps_s"] > 0   # the watchdog fired
+        assert min(res["dropped_outage"]) > 1900 and res["lost"] == res["dropped_outage"], res
+    if fault == "loss_30pct_bursts":
+        # 30 % of the 2 s is 600 packets each way (measured 614 and 614), all seen as lost
+        assert all(450 < n < 750 for n in res["dropped_loss"]) and res["lost"] == res["dropped_loss"], res
+    if fault == "delay_50_800":
+        assert res["playout_delay_ms_at_end"] == [52.0, 52.0], res   # D came back down
