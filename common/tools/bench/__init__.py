@@ -12,7 +12,8 @@ Sections (each can be skipped; skipped sections are ``null`` in bench.json):
   per call) of the DART step alone (world step plus reading q and dq), the observer
   step, the controller step (both with the arguments ``SideCore.step`` passes them,
   captured from a real step), packet encode and decode, the link (receive +
-  reference), and one whole ``SideCore.step``;
+  reference), the emulator (send + poll, constant 300 ms delay, 200-byte payloads)
+  and one whole ``SideCore.step``;
 - ``lockstep``: simulated seconds per wall second of the paper scenario in lockstep
   (``common.tools.sim.simulate``), default controller and PD;
 - ``realtime``: ``bilateral demo`` (master, slave, relay, dashboard) at 1 kHz, with and

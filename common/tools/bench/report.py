@@ -54,7 +54,7 @@ def targets_table(flat: dict) -> list[dict]:
 _STEP_NAMES = (("dart_step", "DART step (world step + read q, dq)"), ("observer_step", "observer step (AESO)"),
                ("controller_step", "controller step (DSMC)"), ("packet_encode", "packet encode"),
                ("packet_decode", "packet decode"), ("link", "link (receive + reference)"),
-               ("side_step", "whole side step (SideCore.step)"))
+               ("emulator", "emulator (send + poll, constant delay)"), ("side_step", "whole side step (SideCore.step)"))
 
 
 def render_markdown(r: dict) -> str:

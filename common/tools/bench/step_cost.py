@@ -103,6 +103,20 @@ def bench_per_step(scenario_name: str, n: int) -> dict:
     out["link"] = step_stats(_time_calls(link_step, n, warmup=400))
     out["link_accepted"] = link.accepted
 
+    # the emulator: one send and one poll per step on a constant-delay link (a relay's work)
+    from netem.core import Emulator, Impairment
+    emu = Emulator(Impairment(delay_ms=300), seed=1)
+    payload = b"x" * 200
+    e = [0]
+
+    def emulator_step():
+        now = e[0] * h_ns
+        emu.send(payload, now)
+        emu.poll(now)
+        e[0] += 1
+
+    out["emulator"] = step_stats(_time_calls(emulator_step, n))
+
     # one whole side step (fresh side, so the arm starts where the scenario starts)
     core2 = SideCore(sc, "master", np.random.default_rng(1))
     x0 = core2.own_state_estimate()
