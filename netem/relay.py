@@ -145,8 +145,9 @@ class Relay:
                 self.last_config_error = str(exc)[:300]
             return False
         with self.cond:
+            now = self.clock_ns()
             for d, imp in new.items():
-                self.emulators[d].reconfigure(imp)
+                self.emulators[d].reconfigure(imp, now)
             self.cond.notify()
         return True
 

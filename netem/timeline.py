@@ -241,7 +241,7 @@ class ScheduledEmulator:
         self._valid_from, self._valid_until = (now if ramping else start), end
         imp = self.timeline.impairment_at(now)
         if imp is not self.emulator.impairment and imp != self.emulator.impairment:
-            self.emulator.reconfigure(imp)
+            self.emulator.reconfigure(imp, now)
 
     def send(self, payload: bytes, now_ns: int) -> None:
         self._update(now_ns)

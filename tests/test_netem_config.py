@@ -27,7 +27,6 @@ def test_from_netem_parses_the_example():
 @pytest.mark.parametrize("text,field,value", [
     ("delay 1s", "delay_ms", 1000.0),
     ("delay 500us", "delay_ms", 0.5),
-    ("delay 500", "delay_ms", 0.5),  # tc: a bare time is microseconds
     ("delay 2.5ms", "delay_ms", 2.5),
     ("latency 10ms", "delay_ms", 10.0),
     ("delay 10ms 1000us", "jitter_ms", 1.0),
@@ -52,6 +51,12 @@ def test_from_netem_parses_the_example():
     ("loss gemodel 2% 40% 80% 1%", "loss_ge_1_k_pct", 1.0),
     ("loss gemodel 2%", "ge_r_pct", 98.0),  # tc default r = 1 - p
     ("limit 50", "limit_packets", 50),
+    ("delay 1ms delay 2ms", "delay_ms", 2.0),  # tc: the last one wins
+    ("corrupt 1% corrupt_mode payload", "corrupt_mode", "payload"),
+    ("corrupt 1%", "corrupt_mode", "drop"),
+    ("delay 10ms 1ms 20% correlated_jitter", "correlated_jitter", True),
+    ("rate 1mbit frame_overhead 0", "frame_overhead_bytes", 0),
+    ("rate 1mbit", "frame_overhead_bytes", 42),
     ("delay 100ms 10ms preserve_order", "preserve_order", True),
 ])
 def test_from_netem_units_and_defaults(text, field, value):
@@ -70,13 +75,16 @@ def test_from_netem_units_and_defaults(text, field, value):
     ("reorder 5%", "without specifying some delay"),
     ("delay 10ms gap 3", "gap specified without reorder"),
     ("delay 10ms distribution normal", "no latency and jitter"),
-    ("delay 10ms 5ms distribution gamma", "unknown table 'gamma'"),
+    ("delay 10ms 5ms distribution gamma", "gamma.dist"),
     ("rate 2mfoo", "unknown rate unit"),
-    ("rate 10%", "percent of the device"),
+    ("rate 10%", "link speed"),
+    ("delay 500", "has no unit"),
+    ("corrupt 1% corrupt_mode maybe", "'corrupt_mode'"),
+    ("frame_overhead -1", "'frame_overhead'"),
     ("delay 10ms 5ms 150%", "'delay correlation'"),
     ("slot 5ms 1ms", "max_delay"),
     ("limit -3", "'limit'"),
-    ("delay 1ms delay 2ms", "given twice"),
+    ("loss 1% loss 2%", "given twice"),
     ("loss 1% ecn", "'ecn' is not supported"),
 ])
 def test_from_netem_bad_text_names_the_token(text, needle):
@@ -96,7 +104,9 @@ def imp_strategy():
             delay_ms=draw(ms), jitter_ms=draw(ms), delay_correlation_pct=draw(pct),
             duplicate_pct=draw(pct), duplicate_correlation_pct=draw(pct),
             corrupt_pct=draw(pct), corrupt_correlation_pct=draw(pct),
-            limit_packets=draw(st.integers(1, 100_000)), preserve_order=draw(st.booleans()),
+            limit_packets=draw(st.integers(0, 100_000)), preserve_order=draw(st.booleans()),
+            corrupt_mode=draw(st.sampled_from(["drop", "payload"])), correlated_jitter=draw(st.booleans()),
+            frame_overhead_bytes=draw(st.sampled_from([42, 0, 28])),
         )
         if kw["delay_ms"] and kw["jitter_ms"]:
             kw["distribution"] = draw(st.sampled_from(["uniform", "normal", "pareto", "paretonormal"]))
@@ -159,7 +169,10 @@ def test_to_netem_of_a_perfect_link():
     (dict(loss_pct=101.0), "loss_pct"),
     (dict(duplicate_pct=-0.5), "duplicate_pct"),
     (dict(rate_bps=-5.0), "rate_bps"),
-    (dict(limit_packets=0), "limit_packets"),
+    (dict(limit_packets=-1), "limit_packets"),
+    (dict(corrupt_mode="flip"), "corrupt_mode"),
+    (dict(frame_overhead_bytes=-1), "frame_overhead_bytes"),
+    (dict(correlated_jitter=1), "correlated_jitter"),
     (dict(reorder_pct=5.0), "reorder_pct"),  # needs a delay
     (dict(delay_ms=5.0, reorder_pct=5.0, reorder_gap=0), "reorder_gap"),
     (dict(distribution="gamma"), "distribution"),

@@ -13,10 +13,10 @@ import time
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
-from scipy import integrate, stats
+from scipy import stats
 from scipy.signal import lfilter
 
-from netem.core import Emulator, Event, Impairment, quantile
+from netem.core import Emulator, Event, Impairment, quantile, table
 
 MS = 1_000_000
 S = 1_000_000_000
@@ -231,21 +231,25 @@ def test_duplicate_of_a_lost_packet_is_sent_once():
 # delay distributions and correlation
 # --------------------------------------------------------------------------- #
 MU, SIGMA = 100.0, 10.0  # ms
-C_MAX = 32767 / 8192  # table clip, in sigma
+C_MAX = 32767 / 8192  # the s16 table range, in sigma
 
 
-def q_ref(dist, u):
-    """Inverse CDFs written out from iproute2's normal.c / pareto.c / paretonormal.c,
-    independently of netem.core (tables are s16 fixed point /8192, hence the clip)."""
-    u = np.asarray(u, float)
-    with np.errstate(divide="ignore"):
-        normal = np.clip(stats.norm.ppf(u), -4.0, C_MAX)
-        pareto = np.minimum((4 / 3) * ((1 - u) ** (-1 / 3) - 1.5), C_MAX)
+def tables_ref(dist):
+    """iproute2's netem/normal.c, pareto.c and paretonormal.c written out again, independently
+    of netem.distributions: 4096 s16 entries, the inverse CDF in units of sigma / 8192."""
+    cell = {}
+    x = -10.0
+    while x < 10.05:  # normal.c: the last x of each rint(16384 Phi(x))
+        cell[round(16384 * (0.5 + 0.5 * math.erf(x / math.sqrt(2.0))))] = x
+        x += 0.00005
+    normal = [round(cell[i] * 8192) for i in range(0, 16384, 4)]
+    pareto = [round(min((4 / 3) * 8192 * ((i / 65536) ** (-1 / 3) - 1.5), 32767.0)) for i in range(65536, 0, -16)]
+    clip = lambda v: max(-32768, min(32767, v))  # noqa: E731
     if dist == "normal":
-        return normal
+        return [clip(v) for v in normal]
     if dist == "pareto":
         return pareto
-    return np.clip(0.25 * normal + 0.75 * pareto, -4.0, C_MAX)
+    return [clip(int((n + 3 * p) / 4)) for n, p in zip(normal, pareto)]  # C integer division
 
 
 def pareto_cdf(x):
@@ -253,33 +257,24 @@ def pareto_cdf(x):
     return np.where(x < -2 / 3, 0.0, 1 - np.power(np.maximum(1.5 + 0.75 * x, 1.0), -3.0))
 
 
-def paretonormal_cdf(x):
-    # invert Q(u) = 0.25 clip(Phi^-1(u)) + 0.75 pareto(u) by bisection (Q is increasing)
-    x = np.asarray(x, float)
-    lo, hi = np.zeros_like(x), np.ones_like(x)
-    for _ in range(60):
-        mid = (lo + hi) / 2
-        below = q_ref("paretonormal", mid) <= x
-        lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
-    return lo
-
-
-def moments(dist):
-    m1 = integrate.quad(lambda u: float(q_ref(dist, u)), 0, 1, limit=400)[0]
-    m2 = integrate.quad(lambda u: float(q_ref(dist, u)) ** 2, 0, 1, limit=400)[0]
-    return m1, math.sqrt(m2 - m1 * m1)
-
-
-def test_pareto_quantile_matches_iproute2_table_formula():
-    # pareto.c: value(i) = (4/3)(1/(i/65536)^(1/3) - 1.5) for i = 65536, 65520, ... (u = 1 - i/65536)
-    u = np.array([0.0, 0.25, 0.5, 0.9])
-    assert np.allclose(quantile("pareto", u), (4 / 3) * ((1 - u) ** (-1 / 3) - 1.5))
-    assert quantile("pareto", 0.999) == pytest.approx(C_MAX)  # clipped to the s16 table range
-    # paretonormal.c: (normal + 3 * pareto) / 4 at the same table index
-    assert quantile("paretonormal", 0.3) == pytest.approx(0.25 * stats.norm.ppf(0.3) + 0.75 * quantile("pareto", 0.3))
-    grid = np.linspace(0, 1, 10_001)
+def test_tables_are_iproute2s_and_quantile_reads_them():
     for dist in ("normal", "pareto", "paretonormal"):
-        assert np.allclose(quantile(dist, grid), q_ref(dist, grid))
+        ref = tables_ref(dist)
+        assert list(table(dist)) == ref and len(ref) == 4096
+        assert all(a <= b for a, b in zip(ref, ref[1:]))  # an inverse CDF
+        u = (np.arange(4096) + 0.5) / 4096
+        assert np.array_equal(quantile(dist, u), np.array(ref) / 8192)
+    # pareto.c: entry k = (4/3)((1 - k/4096)^(-1/3) - 1.5), capped at 32767/8192
+    u = np.array([0.0, 0.25, 0.5, 0.875])  # cell starts: k/4096
+    assert np.allclose(quantile("pareto", u), (4 / 3) * ((1 - u) ** (-1 / 3) - 1.5), atol=1e-4)
+    assert quantile("pareto", 0.999) == pytest.approx(C_MAX)
+    assert sum(v == 32767 for v in table("pareto")) == 44  # 1.07 % of the mass at the cap
+    # the normal table: -4 (entry 0, clipped) to +3.52 sigma; the others about Phi^-1((k + 1/8)/4096)
+    normal = np.array(table("normal")) / 8192
+    assert normal[0] == -4.0 and normal[-1] == pytest.approx(3.5227, abs=1e-4)
+    k = np.arange(1, 4096)
+    assert np.allclose(normal[1:], stats.norm.ppf((k + 0.125) / 4096), atol=2e-4)
+    assert quantile("uniform", 0.25) == -0.5
 
 
 @pytest.mark.parametrize("dist", ["uniform", "normal", "pareto", "paretonormal"])
@@ -289,48 +284,73 @@ def test_delay_distribution_moments_and_goodness_of_fit(dist):
     _, d = delays_in_send_order(sends, got)
     t = (d / MS - MU) / SIGMA
     if dist == "uniform":
-        m, s, cdf = 0.0, 1 / math.sqrt(3), stats.uniform(loc=-1, scale=2).cdf
-    elif dist == "normal":
-        m, s, cdf = 0.0, 1.0, stats.norm.cdf
+        m, s = 0.0, 1 / math.sqrt(3)
+        assert stats.kstest(t, stats.uniform(loc=-1, scale=2).cdf).pvalue > 1e-3
+        other = stats.norm(loc=m, scale=s).cdf
     else:
-        m, s = moments(dist)
-        cdf = pareto_cdf if dist == "pareto" else paretonormal_cdf
+        ref = np.array(tables_ref(dist)) / 8192  # each entry equally likely (table[rnd % 4096])
+        m, s = ref.mean(), ref.std()
+        # every delay is one of the table's values; their frequencies are the table's
+        values = np.unique(ref)
+        i = np.clip(np.searchsorted(values, t), 1, len(values) - 1)
+        assert np.minimum(abs(t - values[i - 1]), abs(t - values[i])).max() < 1e-6  # ns rounding only
+        edges = np.unique(ref[::128])
+        expected = np.diff(np.searchsorted(ref, edges, side="left"), append=len(ref)) / len(ref)
+        observed = np.diff(np.searchsorted(np.sort(t), edges - 1e-6, side="left"), append=len(t))
+        assert stats.chisquare(observed, expected * len(t)).pvalue > 1e-3
+        other = stats.norm(loc=m, scale=s).cdf if dist != "normal" else \
+            stats.uniform(loc=-math.sqrt(3), scale=2 * math.sqrt(3)).cdf
     assert t.mean() == pytest.approx(m, abs=4 * s / math.sqrt(len(t)))
     assert t.std() == pytest.approx(s, rel=0.03)
-    sample = t
-    if dist == "pareto":  # 1.1 % of the mass sits exactly at the clip: test the continuous part
+    if dist == "pareto":  # 1.07 % of the mass sits exactly at the cap; the rest is Pareto
         atom = t >= C_MAX - 1e-6
+        assert atom.mean() == pytest.approx(44 / 4096, rel=0.15)
         assert atom.mean() == pytest.approx(1 - pareto_cdf(C_MAX - 1e-9), rel=0.15)
-        sample = t[~atom]
-        fc = pareto_cdf(C_MAX - 1e-9)
-        cdf = lambda x: pareto_cdf(x) / fc  # noqa: E731
-    assert stats.kstest(sample, cdf).pvalue > 1e-3
     # and the test has power: the same samples are rejected against another shape
-    other = stats.norm(loc=m, scale=s).cdf if dist != "normal" else stats.uniform(loc=-math.sqrt(3), scale=2 * math.sqrt(3)).cdf
-    assert stats.kstest(sample, other).pvalue < 1e-6
+    assert stats.kstest(t, other).pvalue < 1e-6
 
 
 @pytest.mark.parametrize("rho", [0.0, 0.25, 0.75])
-def test_uniform_jitter_correlation_is_netem_ar1(rho):
-    # u_n = (1-rho) v_n + rho u_{n-1}: lag-1 autocorrelation rho and
-    # std shrinks to (sigma/sqrt 3) * sqrt((1-rho)/(1+rho))
+def test_uniform_jitter_correlation_is_netems_modulo(rho):
+    # tabledist: rnd % (2 sigma) of the correlated number keeps only its low digits, so the
+    # delays are independent and keep the full width sigma/sqrt 3 whatever the correlation
     emu = Emulator(Impairment(delay_ms=MU, jitter_ms=SIGMA, delay_correlation_pct=100 * rho,
                               limit_packets=100_000), seed=5)
     sends, got = run(emu, 60_000, period_ns=MS // 4, poll_every=50)
     _, d = delays_in_send_order(sends, got)
-    r1 = np.corrcoef(d[:-1], d[1:])[0, 1]
-    assert r1 == pytest.approx(rho, abs=0.02)
-    assert d.std() / MS == pytest.approx(SIGMA / math.sqrt(3) * math.sqrt((1 - rho) / (1 + rho)), rel=0.03)
+    assert np.corrcoef(d[:-1], d[1:])[0, 1] == pytest.approx(0.0, abs=0.015)
+    assert d.std() / MS == pytest.approx(SIGMA / math.sqrt(3), rel=0.02)
+
+
+@pytest.mark.parametrize("rho", [0.25, 0.75])
+def test_correlated_jitter_extension_is_ar1_at_full_width(rho):
+    emu = Emulator(Impairment(delay_ms=MU, jitter_ms=SIGMA, delay_correlation_pct=100 * rho,
+                              correlated_jitter=True, limit_packets=100_000), seed=5)
+    sends, got = run(emu, 60_000, period_ns=MS // 4, poll_every=50)
+    _, d = delays_in_send_order(sends, got)
+    assert np.corrcoef(d[:-1], d[1:])[0, 1] == pytest.approx(rho, abs=0.02)
+    assert np.corrcoef(d[:-2], d[2:])[0, 1] < rho  # decays with the lag
+    assert d.std() / MS == pytest.approx(SIGMA / math.sqrt(3), rel=0.03)
+    t = (d / MS - MU) / SIGMA
+    assert stats.kstest(t[::20], stats.uniform(loc=-1, scale=2).cdf).pvalue > 1e-3  # still uniform
 
 
 @pytest.mark.parametrize("dist", ["normal", "pareto", "paretonormal"])
 def test_table_jitter_correlation_close_to_configured(dist):
-    # through a non-linear Q the autocorrelation is only approximately rho
+    # correlated_jitter: the uniform behind the table has lag-1 autocorrelation rho, so the delays'
+    # rank autocorrelation is rho; through a non-linear table the linear one is somewhat less
+    emu = Emulator(Impairment(delay_ms=MU, jitter_ms=SIGMA, delay_correlation_pct=50, distribution=dist,
+                              correlated_jitter=True, limit_packets=100_000), seed=5)
+    sends, got = run(emu, 40_000, period_ns=MS // 4, poll_every=50)
+    _, d = delays_in_send_order(sends, got)
+    assert stats.spearmanr(d[:-1], d[1:])[0] == pytest.approx(0.5, abs=0.03)
+    assert np.corrcoef(d[:-1], d[1:])[0, 1] == pytest.approx(0.5, abs=0.1)
+    # without it, netem's: no correlation
     emu = Emulator(Impairment(delay_ms=MU, jitter_ms=SIGMA, delay_correlation_pct=50, distribution=dist,
                               limit_packets=100_000), seed=5)
     sends, got = run(emu, 40_000, period_ns=MS // 4, poll_every=50)
     _, d = delays_in_send_order(sends, got)
-    assert np.corrcoef(d[:-1], d[1:])[0, 1] == pytest.approx(0.5, abs=0.05)
+    assert abs(np.corrcoef(d[:-1], d[1:])[0, 1]) < 0.02
 
 
 # --------------------------------------------------------------------------- #
@@ -401,19 +421,21 @@ def test_reordered_packet_overtakes_queued_ones():
 # rate, cells, limit, slot
 # --------------------------------------------------------------------------- #
 def test_rate_serialisation_time_with_overhead_and_queueing():
-    # (200 + 20) bytes * 8 / 1 Mbit/s = 1.76 ms per packet, queued back to back
+    # (200 + 42 + 20) bytes * 8 / 1 Mbit/s = 2.096 ms per packet, queued back to back: the
+    # payload, the UDP/IPv4/Ethernet headers netem counts, and tc's PACKETOVERHEAD
     emu = Emulator(Impairment(rate_bps=1e6, packet_overhead_bytes=20), seed=1)
     for i in range(10):
         emu.send(payload(i, 200), 0)
     got = emu.poll_timed(1 * S)
-    assert [t for t, _ in got] == [(k + 1) * 1_760_000 for k in range(10)]
+    assert [t for t, _ in got] == [(k + 1) * 2_096_000 for k in range(10)]
     # an idle link: a packet sent later only pays its own serialisation time
     emu.send(payload(99, 100), 2 * S)
-    assert emu.poll_timed(3 * S)[0][0] == 2 * S + 120 * 8 * 1000
+    assert emu.poll_timed(3 * S)[0][0] == 2 * S + 162 * 8 * 1000
 
 
 def test_rate_with_delay_queues_behind_the_last_packet():
-    emu = Emulator(Impairment(delay_ms=50, rate_bps=1e6, packet_overhead_bytes=20), seed=1)
+    emu = Emulator(Impairment(delay_ms=50, rate_bps=1e6, packet_overhead_bytes=20, frame_overhead_bytes=0),
+                   seed=1)
     emu.send(payload(0, 200), 0)
     emu.send(payload(1, 200), 1 * MS)
     got = emu.poll_timed(1 * S)
@@ -426,10 +448,13 @@ def test_rate_with_delay_queues_behind_the_last_packet():
 
 
 def test_rate_cells():
-    # ATM-like: 200 B -> ceil(200/53) = 4 cells of 53 + 5 bytes = 232 bytes on the wire
+    # ATM-like: a 200 B payload is a 242 B frame -> ceil(242/53) = 5 cells of 53 + 5 bytes = 290 bytes
     emu = Emulator(Impairment.from_netem("rate 1mbit 0 53 5"), seed=1)
     emu.send(payload(0, 200), 0)
-    assert emu.poll_timed(S)[0][0] == 232 * 8 * 1000
+    assert emu.poll_timed(S)[0][0] == 290 * 8 * 1000
+    emu = Emulator(Impairment.from_netem("rate 1mbit 0 53 5 frame_overhead 0"), seed=1)
+    emu.send(payload(0, 200), 0)
+    assert emu.poll_timed(S)[0][0] == 232 * 8 * 1000  # ceil(200/53) = 4 cells
 
 
 def test_queue_limit_drops_when_full():
@@ -442,12 +467,12 @@ def test_queue_limit_drops_when_full():
 
 
 def test_overloaded_rate_fills_the_queue_then_drops():
-    # 1 packet/ms of 200 B into 1 Mbit/s (1.6 ms each): the queue grows to the limit
+    # 1 packet/ms of 200 B (242 B frames) into 1 Mbit/s (1.936 ms each): the queue grows to the limit
     emu = Emulator(Impairment(rate_bps=1e6, limit_packets=50), seed=1)
     run(emu, 2000, drain=False)
     s = emu.stats()
     assert s["in_flight"] >= 49 and s["dropped_limit"] > 0
-    assert s["delivered"] == pytest.approx(2000 / 1.6, abs=2)
+    assert s["delivered"] == pytest.approx(2000 / 1.936, abs=2)
 
 
 def test_slot_releases_in_bursts():
@@ -478,7 +503,8 @@ def test_duplicate_rate_and_identical_copies():
 
 
 def test_corrupt_rate_and_exactly_one_bit():
-    emu = Emulator(Impairment(corrupt_pct=10), seed=4)
+    # corrupt_mode = "payload" (ours): delivered with one payload bit flipped
+    emu = Emulator(Impairment(corrupt_pct=10, corrupt_mode="payload"), seed=4)
     _, got = run(emu, 50_000, size=64)
     assert len(got) == 50_000  # no loss, no jitter: the k-th delivery is the k-th send
     flipped = 0
@@ -514,7 +540,7 @@ def test_same_seed_same_outputs_different_seed_different():
 
 
 def test_event_log_replays_the_run():
-    text = EVERYTHING.replace("corrupt 0.1% ", "")  # keep the ids in the payloads readable
+    text = EVERYTHING.replace("corrupt 0.1%", "corrupt 1%")  # dropped on arrival: the ids stay readable
     emu = Emulator(Impairment.from_netem(text), seed=9, record_events=True)
     _, got = run(emu, 3000)
     ev = emu.events
@@ -522,7 +548,8 @@ def test_event_log_replays_the_run():
     delivered = [(e.t_ns, e.packet_id) for e in ev if e.kind == "deliver"]
     assert delivered == [(t, pid(p) + 1) for t, p in got]
     kinds = {e.kind for e in ev}
-    assert {"send", "enqueue", "deliver", "drop_loss", "duplicate", "reorder"} <= kinds
+    assert {"send", "enqueue", "deliver", "drop_loss", "duplicate", "reorder", "corrupt", "drop_corrupt"} <= kinds
+    assert sum(e.kind == "drop_corrupt" for e in ev) == emu.stats()["dropped_corrupt"] > 0
     assert sum(e.kind == "send" for e in ev) == 3000
     # the same run without the log gives the same packets
     assert run(Emulator(Impairment.from_netem(text), seed=9), 3000)[1] == got
@@ -572,6 +599,8 @@ imp_strategy = st.builds(
     loss_pct=st.sampled_from([0.0, 5.0, 50.0]),
     duplicate_pct=st.sampled_from([0.0, 10.0]),
     corrupt_pct=st.sampled_from([0.0, 10.0]),
+    corrupt_mode=st.sampled_from(["drop", "payload"]),
+    correlated_jitter=st.booleans(),
     reorder_pct=st.sampled_from([0.0, 30.0]),
     reorder_gap=st.integers(1, 4),
     rate_bps=st.sampled_from([0.0, 1e6, 1e8]),
@@ -602,7 +631,8 @@ def test_conservation_and_release_order(imp, imp2, seed, gaps):
     assert [r for r, _ in released] == sorted(r for r, _ in released)
     s = emu.stats()
     assert s["in_flight"] == 0 and emu.next_due_ns() is None
-    assert s["sent"] + s["duplicated"] == s["delivered"] + s["dropped_loss"] + s["dropped_limit"] + s["dropped_outage"]
+    assert s["sent"] + s["duplicated"] == (s["delivered"] + s["dropped_loss"] + s["dropped_limit"]
+                                           + s["dropped_outage"] + s["dropped_corrupt"])
     assert s["delivered"] == len(released)
 
 
