@@ -11,7 +11,7 @@ sequence of calls give identical outputs.
 The configuration is :class:`~netem.impairment.Impairment` (fields, TOML and the
 tc text, in ``netem.impairment``); the delay tables are in
 ``netem.distributions``.  Both are re-exported here.  The reference is Linux
-6.18 ``net/sched/sch_netem.c`` (6.1 behaves the same for everything below).
+6.18 ``net/sched/sch_netem.c``.
 
 What a packet goes through (``netem_enqueue``)
 ----------------------------------------------

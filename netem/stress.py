@@ -313,7 +313,7 @@ def _flat_stats(result) -> dict:
     links = {"m2s": result.link_stats["slave"], "s2m": result.link_stats["master"]}
     for d, em in result.emulator_stats.items():
         for k in ("sent", "delivered", "dropped_loss", "dropped_outage", "duplicated", "corrupted",
-                  "reordered", "delivered_out_of_order"):
+                  "dropped_corrupt", "reordered", "delivered_out_of_order"):
             out[f"{d}_{k}"] = em.get(k)
         link = links[d]
         out[f"{d}_link_accepted"] = link.get("accepted")

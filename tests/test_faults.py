@@ -214,7 +214,7 @@ def test_soak_demo(tmp_path):
         rl = summary[dst]["link"]
         relay_in = n["sent"]
         relay_out = n["delivered"]
-        dropped = n["dropped_loss"] + n["dropped_limit"] + n["dropped_outage"]
+        dropped = n["dropped_loss"] + n["dropped_limit"] + n["dropped_outage"] + n["dropped_corrupt"]
         report["counters"][d] = {"sent": sent, "relay_in": relay_in, "relay_delivered": relay_out,
                                  "relay_dropped": dropped, "relay_in_flight": n["in_flight"],
                                  "duplicated": n["duplicated"], "received": rl["received"], "lost": rl["lost"],
