@@ -683,23 +683,33 @@ class Emulator:
             return
         # no slots: the watchdog follows the head, so each packet leaves at its due
         # time (or at its enqueue, if that was later); reordered packets at their enqueue
-        imm = self._immediate
+        fifo, heap, imm = self._fifo, self._heap, self._immediate
         while True:
-            q = self._peek()
-            if q is None:
+            if heap:
+                q = fifo if fifo and fifo[0][0] <= heap[0][0] else heap
+            elif fifo:
+                q = fifo
+            else:
                 while imm:
                     e = imm.popleft()
                     self._deliver(e, e[_DUE])
                 return
             e = q[0]
-            t = e[_DUE] if e[_DUE] > e[_SENT] else e[_SENT]
+            t = e[_DUE]
+            if t < e[_SENT]:
+                t = e[_SENT]
             if imm and imm[0][_DUE] <= t:
                 e = imm.popleft()
                 self._deliver(e, e[_DUE])
                 continue
             if t > now:
                 return
-            self._pop(q)
+            if q is fifo:
+                fifo.popleft()
+            else:
+                heapq.heappop(heap)
+            if not fifo and not heap:
+                self._last_due = None
             self._deliver(e, t)
 
     def _dequeue(self, now: int) -> None:

@@ -687,3 +687,35 @@ def test_release_errors_cover_a_minute_and_match_numpy():
         small.add(x)
     assert small.stats()["p50"] == pytest.approx(np.percentile([1000, 20, 30, 40], 50) / 1e3)
     assert small.stats()["max"] == 1.0 and ReleaseErrors().stats()["p99"] is None
+
+
+@pytest.mark.parametrize("texts", [
+    ("delay 20ms 15ms slot 2ms 9ms packets 2", "delay 20ms 15ms", "delay 5ms slot 4ms bytes 500 corrupt 5%"),
+    ("delay 5ms 5ms rate 1mbit", "delay 5ms 5ms rate 1mbit slot 3ms", "delay 30ms reorder 20% duplicate 10%"),
+])
+def test_polling_independence_across_reconfigures(texts):
+    """Slots switched on, off and changed while packets wait: the kernel's dequeue times
+    depend on the send and configuration times only, not on when the caller polls."""
+    imps = [Impairment.from_netem(t) for t in texts]
+    sends = [i * MS + (i * 7919) % 700_000 for i in range(3000)]
+    changes = {1000: 1, 2000: 2}
+    lock = Emulator(imps[0], seed=4)
+    a = []
+    for i, t in enumerate(sends):
+        if i in changes:
+            lock.reconfigure(imps[changes[i]], t)
+        lock.send(payload(i), t)
+        a.extend(lock.poll_timed(t))
+    a.extend(lock.poll_timed(sends[-1] + 100 * S))
+    ev = Emulator(imps[0], seed=4)
+    b = []
+    for i, t in enumerate(sends):
+        while (nd := ev.next_due_ns()) is not None and nd < t:
+            b.extend(ev.poll_timed(nd))
+        if i in changes:
+            ev.reconfigure(imps[changes[i]], t)
+        ev.send(payload(i), t)
+    while (nd := ev.next_due_ns()) is not None:
+        b.extend(ev.poll_timed(nd))
+    assert len(a) > 2500 and sorted(a) == sorted(b)
+    assert [r for r, _ in a] == sorted(r for r, _ in a)
