@@ -127,9 +127,10 @@ Deviations from the kernel, on purpose
   reads text the way the kernel ends up seeing it).
 * A negative ``packet_overhead_bytes`` larger than the frame gives a zero
   serialisation time; the kernel's unsigned length wraps around.
-* ``ecn``, ``seed``, custom distribution tables, slot distributions, a rate in
-  percent of the device speed and netem with a child qdisc are not supported
-  (refused by the parser).
+* Times are rounded to whole ns (tc truncates): at most 1 ns apart.
+* ``ecn``, ``seed``, custom distribution tables, slot distributions and a rate
+  in percent of the device speed are refused by the parser.  netem is modelled
+  alone, as the root qdisc: no child qdisc, nothing above it.
 * Outages (``set_outages``) and timelines are ours.  Measured delays in
   :meth:`Emulator.stats` are release time minus send time in emulated time.
 """
