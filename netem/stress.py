@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import hashlib
 import importlib
 import json
 import math
@@ -269,7 +270,8 @@ def parse_grid(data: dict, name: str = "grid") -> Grid:
     return Grid(name, spec, conditions, controllers, axes)
 
 
-def load_grid(name_or_path: str) -> Grid:
+def load_grid_data(name_or_path: str) -> tuple[str, dict]:
+    """(the grid's name, its parsed TOML table) of a built-in grid or a grid file."""
     from common.dataclass_io import load_toml
 
     path = Path(name_or_path)
@@ -278,10 +280,15 @@ def load_grid(name_or_path: str) -> Grid:
     elif not path.exists():
         builtin = ", ".join(sorted(p.stem for p in GRID_DIR.glob("*.toml")))
         raise UserError(f"--grid: '{name_or_path}' is neither a file nor a built-in grid ({builtin})")
+    return path.stem, load_toml(path)
+
+
+def load_grid(name_or_path: str) -> Grid:
+    name, data = load_grid_data(name_or_path)
     try:
-        return parse_grid(load_toml(path), path.stem)
+        return parse_grid(data, name)
     except ConfigError as exc:
-        raise ConfigError(f"{path.name}: {exc.field}", exc.reason) from None
+        raise ConfigError(f"{name}.toml: {exc.field}", exc.reason) from None
 
 
 # --------------------------------------------------------------------------- #
@@ -326,32 +333,109 @@ def _flat_stats(result) -> dict:
     return out
 
 
+def _plain(v):
+    """numpy scalars to Python (rows go through JSON and CSV unchanged)."""
+    return v.item() if hasattr(v, "item") and not isinstance(v, (str, bytes)) else v
+
+
+def _row_head(job: dict) -> dict[str, Any]:
+    cond: Condition = job["condition"]
+    return {"index": job["index"], "controller": job["controller"], "controller_label": job["label"],
+            "condition": cond.name, "scripted": cond.scripted, "seed": job["seed"],
+            "duration_s": job["duration_s"], "release_s": job["release_s"]}
+
+
+def error_row(job: dict, error: str) -> dict:
+    """The row of a run that raised: its identity, its condition and the error."""
+    cond: Condition = job["condition"]
+    row = _row_head(job)
+    for k in job["axes"]:
+        row[k] = cond.impairment.get(k)
+    row["timeline"] = json.dumps({"directions": cond.directions, "step": cond.steps}) if cond.steps else ""
+    row["outage_s"] = cond.outage_s
+    row["status"] = "error"
+    row["error"] = error
+    return row
+
+
 def run_one(job: dict) -> dict:
-    """Worker: one lockstep run -> one results.csv row (a flat dict)."""
+    """Worker: one lockstep run -> one results.csv row (a flat dict). A pure function of the job
+    (scenario + condition + seed) except for the TIMING_COLUMNS."""
     from common.tools.sim import simulate
 
     t0 = time.perf_counter()
     cond: Condition = job["condition"]
-    try:
-        sc = build_scenario(job)
-        result = simulate(sc)
-    except UserError as exc:  # ConfigError does not pickle back from a worker: send its text
-        raise UserError(f"{job['controller']} | {cond.name}: {exc}") from None
-    row: dict[str, Any] = {
-        "index": job["index"], "controller": job["controller"], "controller_label": job["label"],
-        "condition": cond.name, "scripted": cond.scripted, "seed": job["seed"],
-        "duration_s": job["duration_s"], "release_s": job["release_s"],
-    }
+    sc = build_scenario(job)
+    row = _row_head(job)
     for k in job["axes"]:
         row[k] = getattr(sc.network.m2s, k)
     row["timeline"] = json.dumps({"directions": cond.directions, "step": cond.steps}) if cond.steps else ""
     row["outage_s"] = cond.outage_s
+    try:
+        result = simulate(sc)
+    except Exception as exc:  # reported in the table, not fatal to the sweep
+        from common.tools.executor import describe
+
+        row["status"], row["error"] = "error", describe(exc)
+        row["run_wall_s"] = time.perf_counter() - t0
+        return row
     for k, v in result.metrics.items():
+        v = _plain(v)
         if isinstance(v, (int, float, str, bool)) or v is None:
             row[k] = v
-    row.update(_flat_stats(result))
+    row.update({k: _plain(v) for k, v in _flat_stats(result).items()})
     row["run_wall_s"] = time.perf_counter() - t0
     return row
+
+
+def job_key(job: dict) -> str:
+    """What a run is, as a short hash: the same job in another invocation has the same key."""
+    cond: Condition = job["condition"]
+    ident = {k: job[k] for k in ("controller", "label", "scenario", "overrides", "seed", "duration_s",
+                                 "release_s", "axes")}
+    ident["condition"] = dataclasses.asdict(cond)
+    text = json.dumps(ident, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+class RunLog:
+    """``runs.jsonl``: one line per finished run, written as it finishes (``--resume`` reads it)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def load(self) -> dict[str, dict]:
+        """key -> row of the runs already on disk; a line cut by a kill is dropped (and the file
+        rewritten without it, so appends start on a fresh line)."""
+        if not self.path.exists():
+            return {}
+        done: dict[str, dict] = {}
+        lines = self.path.read_text().splitlines()
+        good = []
+        for line in lines:
+            try:
+                rec = json.loads(line)
+                done[rec["key"]] = rec["row"]
+                good.append(line)
+            except (json.JSONDecodeError, KeyError, TypeError):
+                continue
+        if len(good) != len(lines) or (lines and not self.path.read_text().endswith("\n")):
+            self.path.write_text("".join(g + "\n" for g in good))
+        return done
+
+    def start(self, fresh: bool) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = self.path.open("w" if fresh else "a")
+
+    def append(self, key: str, row: dict) -> None:
+        self._fh.write(json.dumps({"key": key, "row": row}) + "\n")
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+
+    def close(self) -> None:
+        if getattr(self, "_fh", None):
+            self._fh.close()
+            self._fh = None
 
 
 def make_jobs(grid: Grid, duration_s: float | None = None, overrides: list[str] | None = None) -> list[dict]:
@@ -414,30 +498,27 @@ class Progress:
             print(file=self.stream, flush=True)
 
 
-def run_jobs(jobs: list[dict], n_jobs: int, progress: Progress | None = None) -> list[dict]:
+def run_jobs(jobs: list[dict], executor, progress: Progress | None = None,
+             log: RunLog | None = None) -> list[dict]:
+    """Every job on ``executor`` (:mod:`common.tools.executor`); rows by job index. Each row is
+    appended to ``log`` as it arrives; a run that raised becomes an error row."""
+    from common.tools.executor import run_tasks
+
     rows: list[dict | None] = [None] * len(jobs)
-    if n_jobs <= 1:
-        for job in jobs:
-            rows[job["index"]] = r = run_one(job)
-            if progress:
-                progress.update(_note(r))
-        return rows  # type: ignore[return-value]
-    pool = ProcessPoolExecutor(max_workers=n_jobs)
-    try:
-        futures = {pool.submit(run_one, job): job for job in jobs}
-        for fut in as_completed(futures):
-            r = fut.result()
-            rows[r["index"]] = r
-            if progress:
-                progress.update(_note(r))
-    except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
+    for o in run_tasks(run_one, jobs, executor):
+        job = jobs[o.index]
+        row = o.value if o.ok else error_row(job, o.error)
+        rows[o.index] = row
+        if log:
+            log.append(job_key(job), row)
+        if progress:
+            progress.update(_note(row))
     return rows  # type: ignore[return-value]
 
 
 def _status(row: dict) -> str:
+    if row.get("status") == "error":
+        return f"error: {row.get('error', '')}"
     if row.get("status") == "diverged":
         t = row.get("diverged_at_s")
         return f"diverged at {t:.2f} s" if isinstance(t, (int, float)) and math.isfinite(t) else "diverged"
@@ -481,6 +562,137 @@ def _fmt(v, fmt: str) -> str:
     return fmt.format(v)
 
 
+# --------------------------------------------------------------------------- #
+# statistics over seeds
+# --------------------------------------------------------------------------- #
+CONFIDENCE = 0.95
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 0  # the report's intervals are reproducible
+QUANTILES = (0.5, 0.95)  # median, p95
+# a diverged run's metric counts as +inf (worse than any stable run); scipy's bootstrap needs
+# finite numbers, so it carries this stand-in, and anything above half of it reads back as inf
+_DIVERGED = sys.float_info.max / 4
+
+
+@dataclass
+class CellStats:
+    """One controller x condition over its seeds. Intervals are (low, high) at CONFIDENCE; None
+    with fewer than 2 runs. Quantiles count a diverged run as +inf; failed runs are left out."""
+    runs: int  # runs that finished (stable or diverged)
+    stable: int
+    failed: int
+    stable_ci: tuple[float, float] | None  # Wilson score interval of the stable fraction
+    diverged_at_s: list[float]  # when each diverged run diverged
+    # metric -> {"median": v, "median_ci": (lo, hi) | None, "p95": v, "p95_ci": ...}
+    metrics: dict[str, dict[str, Any]]
+
+    @property
+    def stable_frac(self) -> float:
+        return self.stable / self.runs if self.runs else math.nan
+
+
+def _quantiles(x, axis=-1):
+    import numpy as np
+
+    return np.quantile(x, QUANTILES, axis=axis)
+
+
+def _from_sample(v: float) -> float:
+    return math.inf if v >= _DIVERGED / 2 else float(v)
+
+
+def cell_stats(rows: list[dict], metrics: list[str] | None = None) -> CellStats:
+    import warnings
+
+    import numpy as np
+    from scipy import stats
+
+    metrics = metrics if metrics is not None else [k for k, _, _ in REPORT_COLUMNS]
+    done = [r for r in rows if r.get("status") != "error"]
+    n, div = len(done), [r for r in done if r.get("status") == "diverged"]
+    k = n - len(div)
+    ci = None
+    if n:
+        w = stats.binomtest(k, n).proportion_ci(confidence_level=CONFIDENCE, method="wilson")
+        ci = (float(w.low), float(w.high))
+    out: dict[str, dict[str, Any]] = {}
+    for key in metrics:
+        x = []
+        for r in done:
+            v = r.get(key)
+            if r.get("status") == "diverged":
+                x.append(_DIVERGED)
+            elif isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+                x.append(float(v))
+        entry: dict[str, Any] = {"n": len(x)}
+        if not x:
+            out[key] = entry | {"median": None, "median_ci": None, "p95": None, "p95_ci": None}
+            continue
+        a = np.asarray(x)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # degenerate samples (all equal): the interval is the value
+            point = _quantiles(a)
+            bounds = None
+            if len(a) >= 2:
+                res = stats.bootstrap((a,), _quantiles, n_resamples=BOOTSTRAP_RESAMPLES, vectorized=True,
+                                      confidence_level=CONFIDENCE, method="percentile",
+                                      rng=np.random.default_rng(BOOTSTRAP_SEED))
+                bounds = res.confidence_interval
+        for qi, name in enumerate(("median", "p95")):
+            entry[name] = _from_sample(point[qi])
+            entry[f"{name}_ci"] = None if bounds is None else (
+                _from_sample(bounds.low[qi]), _from_sample(bounds.high[qi]))
+        out[key] = entry
+    return CellStats(n, k, len(rows) - n, ci, [r.get("diverged_at_s") for r in div], out)
+
+
+def _cells(grid: Grid, rows: list[dict]) -> dict[tuple[str, str], CellStats]:
+    by: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        by.setdefault((r["controller"], r["condition"]), []).append(r)
+    return {(c.name, k.name): cell_stats(by.get((c.name, k.name), []))
+            for c in grid.controllers for k in grid.conditions}
+
+
+def _fmt_q(v, fmt: str) -> str:
+    return "div" if v == math.inf else _fmt(v, fmt)
+
+
+def _fmt_ci(entry: dict, name: str, fmt: str) -> str:
+    v, ci = entry.get(name), entry.get(f"{name}_ci")
+    text = _fmt_q(v, fmt)
+    if ci is not None and text != "-" and not (v == ci[0] == ci[1] == math.inf):
+        text += f" [{_fmt_q(ci[0], fmt)}, {_fmt_q(ci[1], fmt)}]"
+    return text
+
+
+def _fmt_stable(c: CellStats) -> str:
+    if not c.runs:
+        return "-"
+    text = f"{c.stable}/{c.runs}"
+    if c.stable_ci:
+        text += f" [{c.stable_ci[0]:.2f}, {c.stable_ci[1]:.2f}]"
+    return text
+
+
+def write_cells_csv(grid: Grid, cells: dict[tuple[str, str], CellStats], path: Path) -> None:
+    rows = []
+    for (ctrl, cond), c in cells.items():
+        r: dict[str, Any] = {"controller": ctrl, "condition": cond, "runs": c.runs, "stable": c.stable,
+                             "failed": c.failed, "stable_frac": c.stable_frac,
+                             "stable_ci_low": c.stable_ci[0] if c.stable_ci else None,
+                             "stable_ci_high": c.stable_ci[1] if c.stable_ci else None,
+                             "diverged_at_s_median": (float(sorted(c.diverged_at_s)[len(c.diverged_at_s) // 2])
+                                                      if c.diverged_at_s else None)}
+        for key, e in c.metrics.items():
+            for name in ("median", "p95"):
+                r[f"{key}_{name}"] = e.get(name)
+                ci = e.get(f"{name}_ci")
+                r[f"{key}_{name}_ci_low"], r[f"{key}_{name}_ci_high"] = ci if ci else (None, None)
+        rows.append({k: ("inf" if v == math.inf else v) for k, v in r.items()})
+    write_csv(rows, path)
+
+
 def report_markdown(grid: Grid, rows: list[dict], meta: dict, realtime: list[dict] | None = None) -> str:
     spec = grid.spec
     out = [f"# Stress grid `{grid.name}`", ""]
@@ -491,7 +703,8 @@ def report_markdown(grid: Grid, rows: list[dict], meta: dict, realtime: list[dic
         f"- base scenario `{spec.scenario}`, {meta['duration_s']:g} s runs, operator force released at "
         f"{meta['release_s']:g} s, seeds {', '.join(map(str, spec.seeds))}",
         f"- {len(grid.conditions)} network conditions x {len(grid.controllers)} controllers: {ctrl_list}",
-        f"- {len(rows)} lockstep runs on {meta['jobs']} processes in {meta['wall_s']:.0f} s wall time",
+        f"- {len(rows)} lockstep runs on {meta['executor']} in {meta['wall_s']:.0f} s wall time"
+        + (f" ({meta['resumed']} of them from an earlier, interrupted sweep)" if meta.get("resumed") else ""),
         "- both directions get the same impairment (independent random streams) unless a condition "
         "says `directions`; *stable* = no non-finite state and |u| below the divergence bound "
         "(metrics: `common/metrics.py`, ALGORITHM.md 'Metrics'); errors of a diverged run are "
@@ -499,28 +712,37 @@ def report_markdown(grid: Grid, rows: list[dict], meta: dict, realtime: list[dic
         "",
         "## Jitter", "", JITTER_NOTE, "",
         "## Summary", "",
-        "| controller | stable | diverged | worst delayed tracking RMS of stable runs (mm) |",
-        "|---|---|---|---|",
+        "| controller | stable | diverged | failed | worst delayed tracking RMS of stable runs (mm) |",
+        "|---|---|---|---|---|",
     ]
     for c in grid.controllers:
         rs = [r for r in rows if r["controller"] == c.name]
-        ok = [r for r in rs if r.get("status") != "diverged"]
+        ok = [r for r in rs if r.get("status") not in ("diverged", "error")]
+        n_err = sum(r.get("status") == "error" for r in rs)
         worst = max((r["delayed_tracking_rms_m"] for r in ok
                      if isinstance(r.get("delayed_tracking_rms_m"), float)
                      and math.isfinite(r["delayed_tracking_rms_m"])), default=None)
-        out.append(f"| {c.name} | {len(ok)}/{len(rs)} | {len(rs) - len(ok)} | {_fmt(worst, 'mm')} |")
+        out.append(f"| {c.name} | {len(ok)}/{len(rs)} | {len(rs) - len(ok) - n_err} | {n_err} | "
+                   f"{_fmt(worst, 'mm')} |")
     out.append("")
+    failed = [r for r in rows if r.get("status") == "error"]
+    if failed:
+        out += ["## Failed runs", "", "| controller | network condition | seed | error |", "|---|---|---|---|"]
+        out += [f"| {r['controller']} | {r['condition']} | {r['seed']} | {r.get('error', '')} |" for r in failed]
+        out.append("")
     multi_seed = len(spec.seeds) > 1
-    for c in grid.controllers:
+    if multi_seed:
+        out += seed_tables(grid, rows)
+    for c in ([] if multi_seed else grid.controllers):
         out += [f"## `{c.name}`: {c.label}", ""]
-        head = ["network condition"] + (["seed"] if multi_seed else []) + ["result"] + \
+        head = ["network condition", "result"] + \
             [h for _, h, _ in REPORT_COLUMNS] + ["used m2s (%)"]
         out.append("| " + " | ".join(head) + " |")
         out.append("|" + "---|" * len(head))
         for r in rows:
             if r["controller"] != c.name:
                 continue
-            cells = [r["condition"]] + ([str(r["seed"])] if multi_seed else []) + [_status(r)]
+            cells = [r["condition"]] + [_status(r)]
             cells += [_fmt(r.get(k), f) for k, _, f in REPORT_COLUMNS]
             used = r.get("m2s_used_frac")
             cells.append(_fmt(used * 100 if isinstance(used, float) else None, "{:.0f}"))
@@ -532,6 +754,36 @@ def report_markdown(grid: Grid, rows: list[dict], meta: dict, realtime: list[dic
     if figs:
         out += ["## Figures", ""] + [f"![{p}]({p})" for p in figs] + [""]
     return "\n".join(out)
+
+
+def seed_tables(grid: Grid, rows: list[dict]) -> list[str]:
+    """Per controller, one line per condition: the stable fraction and the median and p95 of each
+    metric over the seeds, each with its interval (the per-run rows are in results.csv)."""
+    cells = _cells(grid, rows)
+    pct = f"{CONFIDENCE:.0%}"
+    out = [f"Over {len(grid.spec.seeds)} seeds per cell: *stable* with its Wilson {pct} interval; each metric's "
+           f"median and p95 with {pct} bootstrap intervals (scipy.stats.bootstrap, percentile, "
+           f"{BOOTSTRAP_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}) in brackets. A diverged run counts as worse "
+           "than any stable one (*div*: the quantile falls on diverged runs); *diverged at* is the median time "
+           "of the diverged runs. Failed runs are left out.", ""]
+    for c in grid.controllers:
+        out += [f"## `{c.name}`: {c.label}", ""]
+        head = ["network condition", "stable", "diverged at (s)"]
+        for _, h, _ in REPORT_COLUMNS:
+            head += [f"{h} median", f"{h} p95"]
+        out.append("| " + " | ".join(head) + " |")
+        out.append("|" + "---|" * len(head))
+        for cond in grid.conditions:
+            cs = cells[c.name, cond.name]
+            t = sorted(x for x in cs.diverged_at_s if isinstance(x, (int, float)))
+            line = [cond.name, _fmt_stable(cs) + (f", {cs.failed} failed" if cs.failed else ""),
+                    f"{t[len(t) // 2]:.2f}" if t else "-"]
+            for key, _, fmt in REPORT_COLUMNS:
+                e = cs.metrics.get(key, {})
+                line += [_fmt_ci(e, "median", fmt), _fmt_ci(e, "p95", fmt)]
+            out.append("| " + " | ".join(line) + " |")
+        out.append("")
+    return out
 
 
 def _heat_axes(grid: Grid) -> tuple[str, str | None]:
@@ -551,7 +803,7 @@ def write_figures(grid: Grid, rows: list[dict], out: Path) -> list[str]:
 
     names: list[str] = []
     ctrls = grid.controllers
-    seed0 = grid.spec.seeds[0]
+    n_seeds = len(grid.spec.seeds)
     x, y = _heat_axes(grid)
     if x is not None:
         xs = grid.axes[x]
@@ -559,14 +811,10 @@ def write_figures(grid: Grid, rows: list[dict], out: Path) -> list[str]:
         others = {k: v[0] for k, v in grid.axes.items() if k not in (x, y)}
         fixed = ", ".join(f"{k} = {_fmt_value(v)}" for k, v in others.items())
 
-        def cell(ctrl, xv, yv):
-            for r in rows:
-                if r["controller"] != ctrl or r["scripted"] or r["seed"] != seed0:
-                    continue
-                if r[x] != xv or (y and r[y] != yv) or any(r[k] != v for k, v in others.items()):
-                    continue
-                return r
-            return None
+        def cell(ctrl, xv, yv) -> list[dict]:
+            """The cell's runs over every seed (failed runs left out)."""
+            return [r for r in rows if r["controller"] == ctrl and not r["scripted"] and r.get("status") != "error"
+                    and r[x] == xv and (not y or r[y] == yv) and all(r[k] == v for k, v in others.items())]
 
         for key, title, fname in (("delayed_tracking_rms_m", "delayed tracking error RMS (mm)", "heatmap_tracking.png"),
                                   ("sync_error_rms_m", "sync error RMS (mm)", "heatmap_sync.png")):
@@ -577,13 +825,17 @@ def write_figures(grid: Grid, rows: list[dict], out: Path) -> list[str]:
             for ci, c in enumerate(ctrls):
                 for yi, yv in enumerate(ys):
                     for xi, xv in enumerate(xs):
-                        r = cell(c.name, xv, yv)
-                        if r is None:
+                        rs = cell(c.name, xv, yv)
+                        if not rs:
                             continue
-                        if r.get("status") == "diverged":
-                            div[ci, yi, xi] = r.get("diverged_at_s")
-                        elif isinstance(r.get(key), float) and math.isfinite(r[key]):
-                            vals[ci, yi, xi] = r[key] * 1e3
+                        p95 = cell_stats(rs, [key]).metrics[key]["p95"]  # one seed: its value
+                        if p95 == math.inf:  # the p95 falls on diverged runs
+                            bad = [r for r in rs if r.get("status") == "diverged"]
+                            t = min((r["diverged_at_s"] for r in bad if r.get("diverged_at_s") is not None),
+                                    default=None)
+                            div[ci, yi, xi] = (t, len(bad), len(rs))
+                        elif p95 is not None:
+                            vals[ci, yi, xi] = p95 * 1e3
             finite = vals[np.isfinite(vals)]
             vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
             norm = matplotlib.colors.LogNorm(max(vmin, 1e-3), max(vmax, vmin * 1.01, 1e-3 * 1.01)) \
@@ -597,9 +849,11 @@ def write_figures(grid: Grid, rows: list[dict], out: Path) -> list[str]:
                 for yi in range(len(ys)):
                     for xi in range(len(xs)):
                         if (ci, yi, xi) in div:
-                            t = div[ci, yi, xi]
-                            a.text(xi, yi, f"div\n{t:.1f}s" if t is not None else "div", ha="center",
-                                   va="center", fontsize=7, color="#b00000")
+                            t, nb, nr = div[ci, yi, xi]
+                            label = f"div\n{t:.1f}s" if t is not None else "div"
+                            if nr > 1:  # several seeds: how many diverged, and the first time
+                                label = f"div {nb}/{nr}\n{t:.1f}s" if t is not None else f"div {nb}/{nr}"
+                            a.text(xi, yi, label, ha="center", va="center", fontsize=7, color="#b00000")
                         elif math.isfinite(vals[ci, yi, xi]):
                             light = float(im.norm(vals[ci, yi, xi])) > 0.6  # dark text on yellow
                             a.text(xi, yi, f"{vals[ci, yi, xi]:.3g}", ha="center", va="center", fontsize=7,
@@ -610,7 +864,8 @@ def write_figures(grid: Grid, rows: list[dict], out: Path) -> list[str]:
                 if ci == 0 and y:
                     a.set_ylabel(y)
                 a.set_title(c.name, fontsize=9)
-            fig.suptitle(f"{title}" + (f" ({fixed})" if fixed else ""), fontsize=9)
+            fig.suptitle((f"p95 over {n_seeds} seeds of the {title}" if n_seeds > 1 else title)
+                         + (f" ({fixed})" if fixed else ""), fontsize=9)
             if im is not None:
                 fig.colorbar(im, ax=axs[0, :].tolist(), shrink=0.8)
             fig.savefig(out / fname, dpi=90, bbox_inches="tight")
@@ -623,7 +878,8 @@ def write_figures(grid: Grid, rows: list[dict], out: Path) -> list[str]:
     m = np.zeros((len(conds), len(ctrls)))
     for ci, c in enumerate(ctrls):
         for ki, cond in enumerate(conds):
-            rs = [r for r in rows if r["controller"] == c.name and r["condition"] == cond.name]
+            rs = [r for r in rows if r["controller"] == c.name and r["condition"] == cond.name
+                  and r.get("status") != "error"]
             bad = [r for r in rs if r.get("status") == "diverged"]
             m[ki, ci] = len(bad) / len(rs) if rs else np.nan
             if bad:
@@ -747,19 +1003,33 @@ def realtime_markdown(results: list[dict]) -> list[str]:
 # --------------------------------------------------------------------------- #
 # CLI
 # --------------------------------------------------------------------------- #
+# the options that shape a sweep: --resume takes them from DIR/sweep.json instead
+_SWEEP_OPTIONS = {"grid": "--grid", "duration_s": "--duration-s", "controllers": "--controllers",
+                  "seed": "--seed", "seeds": "--seeds", "scenario": "--scenario", "overrides": "--set",
+                  "out": "--out"}
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--grid", default="quick",
-                   help="built-in grid (quick, full) or a grid TOML file (default: quick)")
-    p.add_argument("--out", type=Path, default=Path("out/stress"), help="output directory (default: out/stress)")
+    p.add_argument("--grid", help="built-in grid (quick, full) or a grid TOML file (default: quick)")
+    p.add_argument("--out", type=Path, help="output directory (default: out/stress)")
     p.add_argument("--duration-s", type=float, help="simulated time per run (default: the grid's)")
     p.add_argument("--controllers", help=f"comma-separated subset of the grid's controllers "
                    f"(known: {', '.join(CONTROLLERS)})")
     p.add_argument("--seed", type=int, help="run every condition with this one seed (default: the grid's seeds)")
+    p.add_argument("--seeds", type=int, metavar="N",
+                   help="run every condition with seeds 0 .. N-1 (default: the grid's seeds)")
     p.add_argument("--scenario", help="base scenario instead of the grid's (built-in name or TOML); "
                    "`--scenario printed` runs the method as printed")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value in every run (repeatable)")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes (default: all cores)")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                   help="parallel processes of the local pool (default: all cores)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run on this Dask distributed scheduler instead of the local pool")
+    p.add_argument("--retries", type=int, default=2,
+                   help="times a run lost with its worker is run again (default: 2)")
+    p.add_argument("--resume", type=Path, metavar="DIR",
+                   help="finish the sweep in DIR (its sweep.json and runs.jsonl): only the runs not done yet")
     p.add_argument("--realtime", action="store_true",
                    help="also run the grid's [realtime] subset with the real processes (bilateral demo) "
                         "and compare with lockstep in the report")
@@ -767,49 +1037,114 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--list", action="store_true", help="print the grid's runs and exit")
 
 
-def run(args) -> int:
-    grid = load_grid(args.grid)
-    spec = grid.spec
-    if args.scenario:
-        spec.scenario = args.scenario
-    if args.controllers:
-        wanted = [c.strip() for c in args.controllers.split(",") if c.strip()]
-        grid.controllers = [resolve_controller(c, spec) for c in wanted]
-    if args.seed is not None:
-        spec.seeds = [args.seed]
+def _settings(args) -> dict:
+    """What the sweep is (sweep.json): from the options, or from DIR/sweep.json with --resume."""
+    if args.resume is not None:
+        given = [flag for key, flag in _SWEEP_OPTIONS.items() if getattr(args, key, None) not in (None, [])]
+        if given:
+            raise UserError(f"--resume takes the sweep from {args.resume}/sweep.json; drop {', '.join(given)}")
+        path = args.resume / "sweep.json"
+        if not path.exists():
+            raise UserError(f"--resume: {path} does not exist (not the output directory of a stress sweep)")
+        try:
+            settings = json.loads(path.read_text())
+            settings["grid"], settings["grid_name"]  # noqa: B018 - the keys a sweep needs
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise UserError(f"--resume: {path} is not a sweep file ({_short(exc)})") from None
+        return settings
+    if args.seed is not None and args.seeds is not None:
+        raise UserError("--seed and --seeds: give one of them")
+    if args.seeds is not None and args.seeds < 1:
+        raise UserError(f"--seeds must be >= 1, got {args.seeds}")
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise UserError(f"--duration-s must be > 0, got {args.duration_s}")
+    name, data = load_grid_data(args.grid or "quick")
+    seeds = [args.seed] if args.seed is not None else (list(range(args.seeds)) if args.seeds else None)
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()] if args.controllers else None
+    return {"version": 1, "grid_name": name, "grid": data, "scenario": args.scenario,
+            "controllers": controllers, "seeds": seeds, "duration_s": args.duration_s,
+            "overrides": list(args.overrides)}
+
+
+def _short(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
+
+
+def sweep_from(settings: dict) -> tuple[Grid, list[dict]]:
+    try:
+        grid = parse_grid(settings["grid"], settings["grid_name"])
+    except ConfigError as exc:
+        raise ConfigError(f"{settings['grid_name']}.toml: {exc.field}", exc.reason) from None
+    spec = grid.spec
+    if settings.get("scenario"):
+        spec.scenario = settings["scenario"]
+    if settings.get("controllers"):
+        grid.controllers = [resolve_controller(c, spec) for c in settings["controllers"]]
+    if settings.get("seeds"):
+        spec.seeds = list(settings["seeds"])
+    return grid, make_jobs(grid, settings.get("duration_s"), settings.get("overrides") or [])
+
+
+def run(args) -> int:
+    from common.tools.executor import make_executor
+
+    settings = _settings(args)
+    grid, jobs = sweep_from(settings)
+    spec = grid.spec
     if args.jobs < 1:
         raise UserError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.retries < 0:
+        raise UserError(f"--retries must be >= 0, got {args.retries}")
+    if args.resume is not None:  # the rest of the run (realtime, report) sees the stored options
+        args.duration_s, args.overrides = settings.get("duration_s"), list(settings.get("overrides") or [])
     if args.realtime:
         _demo_module()  # fail before the sweep, not after it
-    jobs = make_jobs(grid, args.duration_s, args.overrides)
-    build_scenario(jobs[0])  # a bad scenario or --set fails here, once, with its field
+    for j in {j["controller"]: j for j in jobs}.values():  # a bad scenario or --set fails here, with its field
+        build_scenario(j)
     if args.list:
         for j in jobs:
             print(f"{j['controller']:18s} seed {j['seed']}  {j['condition'].name}")
         print(f"{len(jobs)} runs")
         return 0
+    out: Path = args.resume if args.resume is not None else (args.out or Path("out/stress"))
+    out.mkdir(parents=True, exist_ok=True)
+    log = RunLog(out / "runs.jsonl")
+    keys = [job_key(j) for j in jobs]
+    stored = log.load() if args.resume is not None else {}
+    done = {k: stored[k] for k in keys if k in stored and stored[k].get("status") != "error"}
+    if args.resume is None:
+        (out / "sweep.json").write_text(json.dumps(settings, indent=1) + "\n")
+    todo = [j for j, k in zip(jobs, keys) if k not in done]
     dur = jobs[0]["duration_s"]
-    print(f"stress grid '{grid.name}': {len(grid.conditions)} conditions x {len(grid.controllers)} controllers"
-          f" x {len(spec.seeds)} seeds = {len(jobs)} runs of {dur:g} s on {args.jobs} processes",
-          file=sys.stderr, flush=True)
+    executor = make_executor(args.scheduler, min(args.jobs, max(len(todo), 1)), args.retries)
     t0 = time.perf_counter()
-    prog = Progress(len(jobs))
+    prog = Progress(len(todo))
+    log.start(fresh=args.resume is None)
     try:
-        rows = run_jobs(jobs, min(args.jobs, len(jobs)), prog)
+        with executor:
+            print(f"stress grid '{grid.name}': {len(grid.conditions)} conditions x {len(grid.controllers)} "
+                  f"controllers x {len(spec.seeds)} seeds = {len(jobs)} runs of {dur:g} s"
+                  + (f", {len(done)} done before" if args.resume is not None else "")
+                  + f"; {len(todo)} on {executor.description}", file=sys.stderr, flush=True)
+            new = run_jobs(todo, executor, prog, log) if todo else []
     finally:
         prog.close()
+        log.close()
     wall = time.perf_counter() - t0
-    out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
+    by_key = dict(done) | {job_key(j): r for j, r in zip(todo, new)}
+    rows = [by_key[k] for k in keys]
     write_csv(rows, out / "results.csv")
-    meta = {"duration_s": dur, "release_s": jobs[0]["release_s"], "jobs": args.jobs, "wall_s": wall}
+    meta = {"duration_s": dur, "release_s": jobs[0]["release_s"], "executor": executor.description,
+            "wall_s": wall, "resumed": len(done)}
+    if len(spec.seeds) > 1:
+        write_cells_csv(grid, _cells(grid, rows), out / "cells.csv")
     figures = [] if args.no_plots else write_figures(grid, rows, out)
     meta["figures"] = figures
     realtime = realtime_compare(grid, args, out) if args.realtime else None
     (out / "report.md").write_text(report_markdown(grid, rows, meta, realtime))
     n_div = sum(r.get("status") == "diverged" for r in rows)
-    print(f"{len(rows)} runs in {wall:.0f} s: {len(rows) - n_div} stable, {n_div} diverged; wrote "
-          f"{out}/results.csv, report.md" + (f" and {len(figures)} PNGs" if figures else ""))
+    n_err = sum(r.get("status") == "error" for r in rows)
+    print(f"{len(rows)} runs ({len(new)} now, in {wall:.0f} s): {len(rows) - n_div - n_err} stable, {n_div} "
+          f"diverged, {n_err} failed; wrote {out}/results.csv, report.md"
+          + (f" and {len(figures)} PNGs" if figures else ""))
     return 0
