@@ -60,6 +60,9 @@ CONTROLLERS: dict[str, str] = {
 # the condition columns always present in results.csv (more if the grid sweeps other fields)
 BASE_AXES = ("delay_ms", "jitter_ms", "loss_pct", "reorder_pct", "reorder_gap", "duplicate_pct", "corrupt_pct")
 
+# results.csv columns that time a run: the only ones two runs of the same sweep may differ in
+TIMING_COLUMNS = ("wall_time_s", "realtime_factor", "run_wall_s")
+
 REPORT_COLUMNS = [  # (metric key, header, format)
     ("sync_error_rms_m", "sync RMS (mm)", "mm"),
     ("sync_error_after_release_max_m", "sync max after release (mm)", "mm"),

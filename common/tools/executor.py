@@ -136,10 +136,12 @@ class LocalPool:
 class DaskCluster:
     """A Dask distributed scheduler at ``address`` and whatever workers it has."""
 
-    def __init__(self, address: str, retries: int = DEFAULT_RETRIES, worker_timeout_s: float = 60.0):
+    def __init__(self, address: str, retries: int = DEFAULT_RETRIES, worker_timeout_s: float = 60.0,
+                 connect_timeout_s: float = 10.0):
         if not address.startswith(("tcp://", "tls://", "inproc://", "ucx://", "ws://", "wss://")):
             raise UserError(f"--scheduler must be an address like tcp://HOST:PORT, got {address!r}")
         self.address, self.retries, self.worker_timeout_s = address, retries, worker_timeout_s
+        self.connect_timeout_s = connect_timeout_s
         self._client = None
 
     @property
@@ -153,7 +155,7 @@ class DaskCluster:
         except ModuleNotFoundError:  # pragma: no cover - a dependency
             raise UserError("--scheduler needs Dask distributed: pip install distributed") from None
         try:
-            self._client = Client(self.address, timeout="10s", set_as_default=False)
+            self._client = Client(self.address, timeout=f"{self.connect_timeout_s}s", set_as_default=False)
         except (OSError, TimeoutError) as exc:
             raise UserError(f"--scheduler {self.address}: cannot connect ({_describe(exc)})") from None
         try:

@@ -7,7 +7,6 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -78,7 +77,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compare", action="store_true",
                    help="run the ablation table at 300 and 500 ms and write DIR/compare.md")
     p.add_argument("--compare-delays-ms", default="300,500")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="--compare: local processes")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="--compare: run on this Dask distributed scheduler instead of local processes")
 
 
 def _flag_overrides(args) -> list[str]:
@@ -164,6 +165,10 @@ def _run_variant(job):
     return label, sc.network.m2s.delay_ms, m
 
 
+def _job_delay(overrides: list[str]) -> float:
+    return next(float(o.partition("=")[2]) for o in overrides if o.startswith("network.m2s.delay_ms="))
+
+
 def compare(args) -> int:
     base_overrides = _flag_overrides(args) + list(args.overrides)
     delays = [float(d) for d in args.compare_delays_ms.split(",") if d.strip()]
@@ -174,12 +179,17 @@ def compare(args) -> int:
             ov += [f"network.m2s.delay_ms={delay}", f"network.s2m.delay_ms={delay}"] + extra
             jobs.append((label, scen or args.scenario, ov))
     _resolve(jobs[0][1], jobs[0][2])  # fail fast on a bad config
-    print(f"running {len(jobs)} lockstep runs on {args.jobs} processes ...", file=sys.stderr)
+    from common.tools.executor import make_executor
+
     t0 = time.perf_counter()
-    results = []
-    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        for i, r in enumerate(pool.map(_run_variant, jobs), 1):
-            results.append(r)
+    results: list = [None] * len(jobs)
+    with make_executor(getattr(args, "scheduler", None), min(max(1, args.jobs), len(jobs))) as ex:
+        print(f"running {len(jobs)} lockstep runs on {ex.description} ...", file=sys.stderr)
+        for i, o in enumerate(ex.map(_run_variant, jobs), 1):
+            label, _, ov = jobs[o.index]
+            # a run that raised is a row of the table, not the end of it
+            r = o.value if o.ok else (label, _job_delay(ov), {"status": f"error: {o.error}"})
+            results[o.index] = r
             print(f"  [{i}/{len(jobs)}] {r[0]} @ {r[1]:g} ms: {r[2]['status']}", file=sys.stderr)
     md = compare_markdown(results)
     print(md)
