@@ -1110,6 +1110,7 @@ def run(args) -> int:
         print(f"{len(jobs)} runs")
         return 0
     out: Path = args.resume if args.resume is not None else (args.out or Path("out/stress"))
+    executor = make_executor(args.scheduler, args.jobs, args.retries)  # a bad address fails before any write
     out.mkdir(parents=True, exist_ok=True)
     log = RunLog(out / "runs.jsonl")
     keys = [job_key(j) for j in jobs]
@@ -1119,7 +1120,8 @@ def run(args) -> int:
         (out / "sweep.json").write_text(json.dumps(settings, indent=1) + "\n")
     todo = [j for j, k in zip(jobs, keys) if k not in done]
     dur = jobs[0]["duration_s"]
-    executor = make_executor(args.scheduler, min(args.jobs, max(len(todo), 1)), args.retries)
+    if not args.scheduler:
+        executor = make_executor(None, min(args.jobs, max(len(todo), 1)), args.retries)
     t0 = time.perf_counter()
     prog = Progress(len(todo))
     log.start(fresh=args.resume is None)

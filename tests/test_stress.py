@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import struct
 import tomllib
 from pathlib import Path
@@ -198,3 +199,137 @@ def test_quick_grid(tmp_path):
     printed = [r for r in rows if r["controller"] == "printed"]
     assert printed and all(r["status"] == "diverged" for r in printed)  # the grid can see divergence
     assert (out / "report.md").exists() and (out / "stability.png").exists()
+
+
+# ---- seeds: the statistics of a cell ----------------------------------------
+def _run(status="ok", **metrics):
+    return {"status": status, "diverged_at_s": 1.5 if status == "diverged" else None, **metrics}
+
+
+def test_cell_stats_wilson_interval_and_quantiles_with_a_diverged_run():
+    rows = [_run(sync_error_rms_m=v) for v in (1.0, 2.0, 3.0, 4.0)] + [_run("diverged", sync_error_rms_m=0.5)]
+    rows.append(_run("error"))
+    c = stress.cell_stats(rows, ["sync_error_rms_m"])
+    assert (c.runs, c.stable, c.failed, c.diverged_at_s) == (5, 4, 1, [1.5])
+    # Wilson score interval of 4/5 at 95 %, by its closed form
+    z, n, p = 1.959963984540054, 5, 0.8
+    mid, half = (p + z * z / (2 * n)) / (1 + z * z / n), z / (1 + z * z / n) * (p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5
+    assert c.stable_ci == pytest.approx((mid - half, mid + half), rel=1e-9)
+    e = c.metrics["sync_error_rms_m"]
+    assert e["median"] == 3.0  # the diverged run sorts above every stable one (its 0.5 is not used)
+    assert e["p95"] == float("inf") and e["p95_ci"][1] == float("inf")
+    lo, hi = e["median_ci"]
+    assert 1.0 <= lo <= 3.0 <= hi
+    again = stress.cell_stats(rows, ["sync_error_rms_m"])
+    assert again.metrics == c.metrics  # the bootstrap has a fixed seed
+
+
+def test_cell_stats_of_one_run_has_no_intervals_and_its_value_as_p95():
+    c = stress.cell_stats([_run(sync_error_rms_m=0.25)], ["sync_error_rms_m"])
+    e = c.metrics["sync_error_rms_m"]
+    assert e["median"] == e["p95"] == 0.25 and e["median_ci"] is None and e["p95_ci"] is None
+    assert c.stable == 1 and c.stable_ci[1] == 1.0
+
+
+# ---- seeds, failed runs and resume end to end ----------------------------------
+SMALL = """
+duration_s = 0.5
+release_s = 0.25
+controllers = ["default"]
+[network]
+delay_ms = [100.0]
+loss_pct = [0.0, 20.0]
+"""
+
+
+def test_seeds_report_per_cell_and_a_failed_run_is_a_row(tmp_path, monkeypatch):
+    from common.tools import sim
+
+    real = sim.simulate
+
+    def flaky(sc):
+        if sc.network.m2s.loss_pct > 0 and sc.sim.seed == 1:
+            raise FloatingPointError("boom")
+        return real(sc)
+
+    monkeypatch.setattr(sim, "simulate", flaky)  # --jobs 1 runs in this process
+    grid = tmp_path / "small.toml"
+    grid.write_text(SMALL)
+    out = tmp_path / "out"
+    assert stress.run(_args(grid, out, jobs=1, seeds=3)) == 0
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert len(rows) == 2 * 3 and [r["seed"] for r in rows] == ["0", "1", "2"] * 2
+    bad = [r for r in rows if r["status"] == "error"]
+    assert len(bad) == 1 and bad[0]["error"].startswith("FloatingPointError: boom")
+    assert bad[0]["loss_pct"] == "20.0" and bad[0]["seed"] == "1"
+    report = (out / "report.md").read_text()
+    assert "## Failed runs" in report and "FloatingPointError: boom" in report
+    assert "| delay 100 ms | 3/3 [0.44, 1.00] |" in report
+    assert "| delay 100 ms, loss 20 % | 2/2 [0.34, 1.00], 1 failed |" in report
+    cells = list(csv.DictReader((out / "cells.csv").open()))
+    assert [(c["runs"], c["failed"]) for c in cells] == [("3", "0"), ("2", "1")]
+    assert 0 < float(cells[0]["sync_error_rms_m_median_ci_low"]) <= float(cells[0]["sync_error_rms_m_median"])
+    assert (out / "runs.jsonl").read_text().count("\n") == 6
+    sweep = json.loads((out / "sweep.json").read_text())
+    assert sweep["seeds"] == [0, 1, 2] and sweep["grid_name"] == "small"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--resume", "{tmp}"], "sweep.json does not exist"),
+    (["--resume", "{tmp}", "--grid", "quick"], "drop --grid"),
+    (["--seeds", "0"], "--seeds must be >= 1"),
+    (["--seed", "1", "--seeds", "2"], "give one of them"),
+    (["--scheduler", "localhost:8786"], "tcp://HOST:PORT"),
+    (["--retries", "-1"], "--retries must be >= 0"),
+])
+def test_bad_sweep_options_are_user_errors(tmp_path, argv, message):
+    p = argparse.ArgumentParser()
+    stress.add_arguments(p)
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    with pytest.raises(UserError, match=message):
+        stress.run(p.parse_args(argv if "--resume" in argv else [*argv, "--out", str(tmp_path / "o")]))
+    assert not (tmp_path / "o").exists()  # nothing written
+
+
+def _without_timings(path: Path) -> list[dict]:
+    rows = list(csv.DictReader(path.open()))
+    return [{k: v for k, v in r.items() if k not in stress.TIMING_COLUMNS} for r in rows]
+
+
+@pytest.mark.integration
+def test_resume_after_a_kill_mid_sweep_gives_the_uninterrupted_results(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.proc_util import ROOT
+
+    grid = tmp_path / "small.toml"
+    grid.write_text(SMALL)
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    assert stress.run(_args(grid, whole, jobs=1, seeds=3)) == 0
+    proc = subprocess.Popen([sys.executable, "-m", "common.cli", "stress", "--grid", str(grid), "--seeds", "3",
+                             "--jobs", "2", "--no-plots", "--out", str(cut)], cwd=ROOT,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)), start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    runs = cut / "runs.jsonl"
+    try:
+        deadline = time.monotonic() + 120
+        while not (runs.exists() and runs.read_text().count("\n") >= 2):
+            assert proc.poll() is None and time.monotonic() < deadline, "the sweep ended before the kill"
+            time.sleep(0.02)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the CLI and its pool's workers
+        proc.wait()
+    kept = runs.read_text().count("\n")
+    assert 2 <= kept < 6 and not (cut / "results.csv").exists()
+    with runs.open("a") as fh:
+        fh.write('{"key": "cut mid-li')  # a kill can leave half a line
+    p = argparse.ArgumentParser()
+    stress.add_arguments(p)
+    assert stress.run(p.parse_args(["--resume", str(cut), "--jobs", "1", "--no-plots"])) == 0
+    assert _without_timings(cut / "results.csv") == _without_timings(whole / "results.csv")
+    assert runs.read_text().count("\n") == 6  # the cut line dropped, only the missing runs run
+    assert "of them from an earlier, interrupted sweep" in (cut / "report.md").read_text()
