@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+from common.tools.bench.executor import bench_executor
 from common.tools.bench.machine import ROOT, _child_env, log, machine_info
 from common.tools.bench.packet_path import bench_packet_path
 from common.tools.bench.realtime import bench_realtime, bench_realtime_floor
@@ -78,6 +79,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="out/bench", metavar="DIR", help="write DIR/bench.json and DIR/bench.md")
     parser.add_argument("--scenario", default="paper", metavar="NAME|FILE", help="scenario (default: paper)")
     parser.add_argument("--skip-stress", action="store_true", help="do not time the stress quick grid")
+    parser.add_argument("--skip-executor", action="store_true",
+                        help="do not compare the local pool with a loopback Dask cluster (skipped by --quick)")
     parser.add_argument("--skip-realtime", action="store_true", help="do not run the 1 kHz demo runs")
     parser.add_argument("--skip-latency", action="store_true", help="do not measure the packet path latency")
     parser.add_argument("--skip-lockstep", action="store_true", help="do not measure the lockstep speed")
@@ -153,6 +156,16 @@ def run(args: argparse.Namespace) -> int:
         d = out / "stress"
         d.mkdir(parents=True, exist_ok=True)
         r["stress"] = bench_stress(d)
+
+    if args.skip_executor or quick:
+        r["executor"] = None
+        r["skipped"].append("executor (local pool vs Dask cluster)")
+    else:
+        try:
+            r["executor"] = bench_executor()
+        except Exception as exc:  # keep the rest of the bench
+            log(f"  executor bench failed: {type(exc).__name__}: {exc}")
+            r["executor"] = None
 
     r["fuzz"] = None
     if fuzz_n > 0:

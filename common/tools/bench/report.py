@@ -43,6 +43,10 @@ def flat_results(r: dict) -> dict:
     out["relay_release_error_p99_us"] = src.get("relay_release_error_p99_us")
     out["stress_quick_wall_s"] = (r.get("stress") or {}).get("wall_s")
     out["fuzz_per_s"] = (r.get("fuzz") or {}).get("per_s")
+    ex = r.get("executor") or {}
+    out["executor_local_runs_per_s"] = ex.get("local_runs_per_s")
+    out["executor_cluster_runs_per_s"] = ex.get("cluster_runs_per_s")
+    out["executor_cluster_overhead"] = ex.get("cluster_overhead")
     return out
 
 
@@ -131,6 +135,15 @@ def render_markdown(r: dict) -> str:
                   f"{_fmt(p['p99_us'])} | {_fmt(p['max_us'])} | {p['n']} |",
                   f"| **ratio (p50)** | **{_fmt(pp['packet_path_latency_over_bare_zenoh'], 2)}** | "
                   f"{_fmt(pp['packet_path_latency_p99_over_bare_zenoh'], 2)} | | |", ""]
+    ex = r.get("executor")
+    if ex:
+        lines += [f"| sweep throughput, {ex['runs']} lockstep runs of {ex['duration_s']:g} s, best of {ex['rounds']} "
+                  f"| runs / s |", "|---|---:|",
+                  f"| local pool, {ex['workers']} processes | {_fmt(ex['local_runs_per_s'], 2)} |",
+                  f"| Dask cluster on loopback, {ex['workers']} workers x 1 thread | "
+                  f"{_fmt(ex['cluster_runs_per_s'], 2)} |",
+                  f"| **cluster overhead** (results identical: {ex['identical_results']}) | "
+                  f"**{_fmt(100 * ex['cluster_overhead'], 1)} %** |", ""]
     extra = []
     if r.get("stress"):
         extra.append(f"| stress quick grid wall time | {_fmt(r['stress']['wall_s'])} s |")

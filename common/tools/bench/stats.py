@@ -13,6 +13,7 @@ TARGETS = (
     ("realtime_normal_period_error_p99_us", "<=", 100.0, "p99 period error, normal scheduling (worst side, us)"),
     ("relay_release_error_p99_us", "<=", 250.0, "relay release error p99 (us, SCHED_FIFO run)"),
     ("packet_path_latency_over_bare_zenoh", "<=", 1.2, "our packet path p50 / bare zenoh p50"),
+    ("executor_cluster_overhead", "<=", 0.10, "sweep runs/s lost on a loopback Dask cluster vs the local pool"),
 )
 
 
