@@ -118,6 +118,24 @@ def test_cluster_reruns_a_lost_workers_task_and_reports_a_raise(cluster, tmp_pat
 
 
 @pytest.mark.integration
+def test_cluster_with_other_code_is_refused(cluster, monkeypatch):
+    monkeypatch.setattr(ex.DaskCluster, "_local_fingerprint", lambda self: "not this code")
+    with pytest.raises(UserError, match=r"\d of \d workers run other bilateral code"):
+        with ex.DaskCluster(cluster):
+            pass
+
+
+def test_code_fingerprint_changes_with_a_source_file(tmp_path):
+    for pkg in ex.PACKAGES:
+        (tmp_path / pkg).mkdir()
+        (tmp_path / pkg / "__init__.py").write_text("")
+    before = ex.code_fingerprint(tmp_path)
+    (tmp_path / "netem" / "core.py").write_text("X = 1\n")
+    assert ex.code_fingerprint(tmp_path) != before
+    assert ex.code_fingerprint() == ex.code_fingerprint()
+
+
+@pytest.mark.integration
 def test_compare_on_the_cluster_equals_local(cluster, monkeypatch, capsys):
     import argparse
 

@@ -10,8 +10,8 @@ never the end of the sweep.
   A worker process that dies takes the pool with it: the unfinished tasks run again in a new pool,
   up to ``retries`` times each.
 - :class:`DaskCluster`: any Dask distributed scheduler (``tcp://HOST:PORT``). The workers must
-  import the same ``bilateral`` code. A lost worker's tasks are rescheduled by Dask, then retried
-  ``retries`` times.
+  import the same ``bilateral`` code (checked on connecting, by :func:`code_fingerprint`). A lost
+  worker's tasks are rescheduled by Dask, then retried ``retries`` times.
 - :func:`loopback_cluster`: the stock ``dask scheduler`` and ``dask worker`` processes on
   127.0.0.1, for the tests and the bench.
 """
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
 import os
 import signal
 import socket
@@ -36,6 +37,18 @@ from typing import Any
 from common.errors import UserError
 
 DEFAULT_RETRIES = 2
+ROOT = Path(__file__).resolve().parents[2]
+PACKAGES = ("common", "master", "slave", "netem")
+
+
+def code_fingerprint(root: Path = ROOT) -> str:
+    """A hash of the project's sources (.py, .toml) as this process imports them: two processes
+    with the same fingerprint run the same code, so a task gives them the same result."""
+    h = hashlib.sha256()
+    for pkg in PACKAGES:
+        for f in sorted(p for ext in ("*.py", "*.toml") for p in (root / pkg).rglob(ext)):
+            h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
 
 
 @dataclass(frozen=True)
@@ -164,7 +177,22 @@ class DaskCluster:
             self._client.close()
             raise UserError(f"--scheduler {self.address}: no worker joined within {self.worker_timeout_s:g} s "
                             "(start one: dask worker ADDRESS)") from None
+        self._check_code()
         return self
+
+    def _local_fingerprint(self) -> str:
+        return code_fingerprint()
+
+    def _check_code(self) -> None:
+        """Every worker present must run this checkout's code, or its results would differ."""
+        mine = self._local_fingerprint()
+        theirs = self._client.run(code_fingerprint)
+        other = sorted(w for w, f in theirs.items() if f != mine)
+        if other:
+            self.__exit__(None, None, None)
+            raise UserError(f"--scheduler {self.address}: {len(other)} of {len(theirs)} workers run other "
+                            f"bilateral code than this one ({', '.join(other[:3])}"
+                            f"{', ...' if len(other) > 3 else ''}); install the same commit on every host")
 
     def __exit__(self, *exc) -> None:
         if self._client is not None:
