@@ -413,7 +413,8 @@ class RunLog:
         if not self.path.exists():
             return {}
         done: dict[str, dict] = {}
-        lines = self.path.read_text().splitlines()
+        text = self.path.read_text()
+        lines = text.splitlines()
         good = []
         for line in lines:
             try:
@@ -422,7 +423,7 @@ class RunLog:
                 good.append(line)
             except (json.JSONDecodeError, KeyError, TypeError):
                 continue
-        if len(good) != len(lines) or (lines and not self.path.read_text().endswith("\n")):
+        if len(good) != len(lines) or (lines and not text.endswith("\n")):
             self.path.write_text("".join(g + "\n" for g in good))
         return done
 
@@ -497,8 +498,9 @@ class Progress:
             print(text, file=self.stream, flush=True)
 
     def close(self) -> None:
-        if self.tty:
+        if self.tty and self.done >= 0:
             print(file=self.stream, flush=True)
+        self.done = -1  # closed: a second close prints nothing
 
 
 def run_jobs(jobs: list[dict], executor, progress: Progress | None = None,
@@ -1132,6 +1134,11 @@ def run(args) -> int:
                   + (f", {len(done)} done before" if args.resume is not None else "")
                   + f"; {len(todo)} on {executor.description}", file=sys.stderr, flush=True)
             new = run_jobs(todo, executor, prog, log) if todo else []
+    except KeyboardInterrupt:
+        prog.close()
+        print(f"interrupted: the finished runs are in {out}/runs.jsonl; finish with "
+              f"`bilateral stress --resume {out}`", file=sys.stderr)
+        raise
     finally:
         prog.close()
         log.close()
