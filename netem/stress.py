@@ -498,9 +498,9 @@ class Progress:
             print(text, file=self.stream, flush=True)
 
     def close(self) -> None:
-        if self.tty and self.done >= 0:
+        if self.tty and not getattr(self, "_closed", False):
             print(file=self.stream, flush=True)
-        self.done = -1  # closed: a second close prints nothing
+        self._closed = True
 
 
 def run_jobs(jobs: list[dict], executor, progress: Progress | None = None,
