@@ -93,3 +93,78 @@ def compute(trace: dict, h_s: float, delay_m2s_s: float, release_s: float,
         "growth_ratio": growth_ratio(u_both),
         "sim_time_s": float(t[-1] + h_s) if n else 0.0,
     }
+
+
+# -- contact (CONTACT.md 'Metrics') ---------------------------------------------------
+STEADY_CONTACT_S = 0.5     # steady contact: the slave in contact for the last 0.5 s ...
+STEADY_SPEED_MPS = 0.01    # ... and the master slower than 1 cm/s
+HOLD_MIN_S = 1.0           # a hold: a run of steady-contact samples at least this long
+PUSHING_N = 0.5            # the operator still pushes: F_h . n above this
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) of the runs of True in ``mask``."""
+    if not mask.size:
+        return []
+    d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
+
+
+def contact_metrics(trace: dict, h_s: float, normal, point, release_s: float) -> dict:
+    """Contact metrics of a run against the wall n . (p - p0) > 0 (``normal`` unit, ``point`` p0).
+
+    Trace keys: t_s, chi_m, chi_s, chi_dot_m, f_h_m (F_h on the master), force_ext_s (F_e on
+    the slave, pointing out of the wall); optional channel energies ``energy_*_j`` (J).
+    - felt stiffness: median(F_h . n) / median(master depth) over steady contact (N/m; inf
+      when the master stays outside while pushing);
+    - force tracking error: median |F_h.n + F_e.n| / |F_e.n| over steady contact;
+    - ripple: std(F_e.n) / |mean(F_e.n)| per hold, the worst hold;
+    - contact losses: slave leaving the wall while F_h . n > PUSHING_N;
+    - slave penetration: max depth; drift after release: max master-slave offset (x, y)
+      over the last RELEASE_WINDOW_S after release_s;
+    - channel energy: the minimum over the run of each ``energy_*`` trace (J)."""
+    n = np.asarray(normal, dtype=float)[:2]
+    p0 = np.asarray(point, dtype=float)[:2]
+    t = trace["t_s"]
+    cm, cs = trace["chi_m"][:, :2], trace["chi_s"][:, :2]
+    dm, ds = (cm - p0) @ n, (cs - p0) @ n
+    fh = trace["f_h_m"][:, :2] @ n
+    fe = trace["force_ext_s"][:, :2] @ n
+    vm = np.linalg.norm(trace["chi_dot_m"][:, :2], axis=1)
+    inside = ds > 0
+    k = max(int(round(STEADY_CONTACT_S / h_s)), 1)
+    # in contact for the last k samples: a running count of consecutive contact samples
+    run = np.zeros(len(t), dtype=np.int64)
+    for a, b in _runs(inside):
+        run[a:b] = np.arange(1, b - a + 1)
+    steady = (run >= k) & (vm < STEADY_SPEED_MPS) & (fh > PUSHING_N)
+    out: dict = {"steady_contact_s": float(steady.sum() * h_s)}
+    if steady.any():
+        depth_m, f_op = float(np.median(dm[steady])), float(np.median(fh[steady]))
+        out["felt_stiffness_npm"] = f_op / depth_m if depth_m > 0 else math.inf
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err = np.abs(fh[steady] + fe[steady]) / np.abs(fe[steady])
+        out["force_tracking_error"] = float(np.median(err))
+        out["operator_force_n"] = f_op
+        out["master_depth_m"] = depth_m
+    else:
+        out.update(felt_stiffness_npm=math.nan, force_tracking_error=math.nan, operator_force_n=math.nan,
+                   master_depth_m=math.nan)
+    ripples = [float(np.std(fe[a:b]) / abs(np.mean(fe[a:b]))) for a, b in _runs(steady)
+               if (b - a) * h_s >= HOLD_MIN_S and np.mean(fe[a:b]) != 0]
+    out["ripple"] = max(ripples) if ripples else math.nan
+    out["holds"] = len(ripples)
+    leave = np.flatnonzero(inside[:-1] & ~inside[1:]) + 1
+    out["contact_losses"] = int(np.sum(fh[leave] > PUSHING_N)) if leave.size else 0
+    out["contacts"] = len(_runs(inside))
+    out["slave_penetration_max_m"] = float(ds.max()) if ds.size else math.nan
+    out["master_penetration_max_m"] = float(dm.max()) if dm.size else math.nan
+    end = t[-1] if len(t) else 0.0
+    after = t >= max(release_s, end - RELEASE_WINDOW_S)
+    out["drift_after_release_m"] = (_max(np.linalg.norm(cm[after] - cs[after], axis=1))
+                                    if end > release_s else math.nan)
+    for key in sorted(k for k in trace if k.startswith("energy_")):
+        e = trace[key]
+        ok = np.isfinite(e)
+        out[f"{key}_min"] = float(np.min(e[ok])) if ok.any() else math.nan
+    return out

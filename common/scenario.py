@@ -10,10 +10,12 @@ and ``slave.environment``.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from common.control.architecture import ArchitectureConfig
 from common.control.config import ControllerConfig, ObserverConfig
 from common.errors import ConfigError, positive
 from common.plant.config import ArmConfig, Vec3
@@ -25,8 +27,14 @@ from netem.network import NetworkConfig
 
 @dataclass
 class OperatorConfig:
-    """Operator force F_h on the master's end effector (task space, N, N, N m)."""
-    profile: Literal["sine", "none"] = "sine"
+    """Operator force F_h on the master's end effector (task space, N, N, N m), ``master.operator``.
+
+    profile sine: F_h = a sin(w t) (the paper's); push: a force along ``direction`` following
+    ``push_profile_n``; hand: a human arm, F_h = K_h (x_hand - x_m) + B_h (v_hand - v_m) in
+    (x, y), with x_hand = x_m(0) + offset(t) direction, offset from ``hand_path_m``; none: 0.
+    Profiles are [[t_s, value], ...] waypoints, eased (cosine) between them, held after the
+    last. Every profile gives F_h = 0 from release_s on (the operator lets go)."""
+    profile: Literal["sine", "push", "hand", "none"] = "sine"
     # F_h = a sin(w t) for 0 <= t < release_s, then 0
     amplitude_n: Vec3 = (5.0, 3.0, 0.0)
     freq_radps: Vec3 = (0.5, 0.3, 0.0)
@@ -34,18 +42,50 @@ class OperatorConfig:
     # measured: a force sensor feeds F_h to the observer as a known input and the
     # controller does not cancel it; lumped: as printed, F_h is part of Theta
     force_input: Literal["measured", "lumped"] = "measured"
+    # push / hand: the direction of the push (x, y; normalised)
+    direction: tuple[float, float] = (1.0, 0.0)
+    push_profile_n: list[tuple[float, float]] = field(default_factory=lambda: [(0.0, 0.0)])
+    hand_path_m: list[tuple[float, float]] = field(default_factory=lambda: [(0.0, 0.0)])
+    # human arm impedance (Hogan; Kuchenbecker et al.: K_h 200-1000 N/m, B_h 5-20 N s/m)
+    hand_stiffness_npm: float = 500.0
+    hand_damping_nspm: float = 10.0
 
     def __post_init__(self):
         positive("release_s", self.release_s, allow_zero=True)
+        if not all(math.isfinite(v) for v in self.direction) or math.hypot(*self.direction) < 1e-9:
+            raise ConfigError("direction", f"must be a finite non-zero 2D vector, got {self.direction}")
+        for name in ("push_profile_n", "hand_path_m"):
+            pts = getattr(self, name)
+            if not pts:
+                raise ConfigError(name, "needs at least one [t_s, value] point")
+            ts = [p[0] for p in pts]
+            if not all(math.isfinite(t) and math.isfinite(v) for t, v in pts) or ts[0] < 0 \
+                    or any(b <= a for a, b in zip(ts, ts[1:])):
+                raise ConfigError(name, f"times must be finite, >= 0 and increasing, got {ts}")
+        positive("hand_stiffness_npm", self.hand_stiffness_npm, allow_zero=True)
+        positive("hand_damping_nspm", self.hand_damping_nspm, allow_zero=True)
 
 
 @dataclass
 class EnvironmentConfig:
-    """Environment force F_e on the slave: free space, or a wall x <= wall_x_m."""
+    """Environment force F_e on the slave: free space, or a wall (``slave.environment``):
+    the half-plane n . (p - p0) > 0 with n = ``normal`` (into the wall, normalised) and
+    p0 = (wall_x_m, wall_y_m); the defaults make it the wall x >= wall_x_m."""
     kind: Literal["free", "wall"] = "free"
     wall_x_m: float = 3.0
+    wall_y_m: float = 0.0
+    normal: tuple[float, float] = (1.0, 0.0)
     stiffness_npm: float = 2000.0
     damping_nspm: float = 20.0
+
+    def __post_init__(self):
+        if not all(math.isfinite(v) for v in self.normal) or math.hypot(*self.normal) < 1e-9:
+            raise ConfigError("normal", f"must be a finite non-zero 2D vector, got {self.normal}")
+        for name in ("wall_x_m", "wall_y_m"):
+            if not math.isfinite(getattr(self, name)):
+                raise ConfigError(name, f"must be finite, got {getattr(self, name)}")
+        positive("stiffness_npm", self.stiffness_npm, allow_zero=True)
+        positive("damping_nspm", self.damping_nspm, allow_zero=True)
 
 
 @dataclass
@@ -77,6 +117,7 @@ class Scenario:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
+    architecture: ArchitectureConfig = field(default_factory=ArchitectureConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     link: LinkConfig = field(default_factory=LinkConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)

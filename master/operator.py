@@ -1,6 +1,8 @@
 """Operator force sources F_h on the master's end effector.
 
-- ``script``: the scenario's profile ``scripted_force(scenario.operator, t)`` on the script's
+- ``script``: the scenario's profile (``[operator] profile``: ``sine`` and ``push`` are force
+  profiles ``scripted_force(cfg, t)``; ``hand`` is a human-arm impedance around the scripted
+  hand path ``hand_target(cfg, t)``, ``HandArm``) on the script's
   own clock (t = n h over the steps spent in script mode, so it matches the lockstep
   run exactly when nothing else is commanded);
 - ``pause``: F_h = 0 and the script's clock frozen (``script`` resumes where it was);
@@ -25,10 +27,59 @@ MODES = ("script", "pause", "drag")
 PHI_SCALE = 0.01
 
 
+def eased(points, t_s: float) -> tuple[float, float]:
+    """(value, rate) at t of waypoints [[t, value], ...]: a cosine ease between consecutive
+    points (C1: zero rate at every waypoint), the first value before, the last after."""
+    if t_s <= points[0][0]:
+        return float(points[0][1]), 0.0
+    for (t0, v0), (t1, v1) in zip(points, points[1:]):
+        if t_s < t1:
+            a = math.pi * (t_s - t0) / (t1 - t0)
+            return v0 + (v1 - v0) * 0.5 * (1.0 - math.cos(a)), (v1 - v0) * 0.5 * math.sin(a) * math.pi / (t1 - t0)
+    return float(points[-1][1]), 0.0
+
+
+def _unit(d) -> tuple[float, float]:
+    n = math.hypot(d[0], d[1])
+    return d[0] / n, d[1] / n
+
+
+def hand_target(cfg, t_s: float, start) -> tuple[np.ndarray, np.ndarray]:
+    """The scripted hand's (position, velocity) in (x, y): start + offset(t) direction."""
+    off, rate = eased(cfg.hand_path_m, t_s)
+    nx, ny = _unit(cfg.direction)
+    return (np.array([start[0] + off * nx, start[1] + off * ny]), np.array([rate * nx, rate * ny]))
+
+
+class HandArm:
+    """Human-arm impedance around the scripted hand path (CONTACT.md 'Operator models'):
+    F_h = K_h (x_hand - x_m) + B_h (v_hand - v_m) in (x, y), no torque on phi; 0 from
+    release_s on. Pure: ``force(t, chi, chi_dot)``; ``start`` is x_m(0)."""
+
+    def __init__(self, cfg, start):
+        self.cfg = cfg
+        self.start = (float(start[0]), float(start[1]))
+
+    def force(self, t_s: float, chi, chi_dot) -> np.ndarray:
+        cfg = self.cfg
+        if t_s >= cfg.release_s:
+            return np.zeros(3)
+        x, v = hand_target(cfg, t_s, self.start)
+        k, b = cfg.hand_stiffness_npm, cfg.hand_damping_nspm
+        return np.array([k * (x[0] - chi[0]) + b * (v[0] - chi_dot[0]),
+                         k * (x[1] - chi[1]) + b * (v[1] - chi_dot[1]), 0.0])
+
+
 def scripted_force(cfg, t_s: float) -> np.ndarray:
-    """F_h(t) of the scenario's profile (``[operator]``): a sin(w t) for 0 <= t < release_s, then 0."""
-    if cfg.profile == "none" or t_s >= cfg.release_s:
+    """F_h(t) of a force profile (``[operator]``) for 0 <= t < release_s, then 0: ``sine``,
+    a sin(w t); ``push``, ``push_profile_n`` along ``direction``. 0 for ``none`` and ``hand``
+    (the hand's force depends on the arm: ``HandArm``)."""
+    if cfg.profile in ("none", "hand") or t_s >= cfg.release_s:
         return np.zeros(3)
+    if cfg.profile == "push":
+        f, _ = eased(cfg.push_profile_n, t_s)
+        nx, ny = _unit(cfg.direction)
+        return np.array([f * nx, f * ny, 0.0])
     # math.sin on the 3 components (numpy's per-call overhead dominates at size 3;
     # same values as np.sin)
     a, w = cfg.amplitude_n, cfg.freq_radps
@@ -49,6 +100,7 @@ class OperatorSource:
         self.invalid = 0
         self.accepted = 0
         self.last_error: str | None = None
+        self._hand: HandArm | None = None  # built at the first script step (x_m(0))
 
     @property
     def script_time_s(self) -> float:
@@ -58,13 +110,19 @@ class OperatorSource:
         self.mode = "script"
         self.script_steps = 0
         self.target = None
+        self._hand = None
 
     def force(self, arm) -> np.ndarray:
         """F_h for this step (advances the script clock in script mode)."""
         if self.mode == "script":
-            f = scripted_force(self.cfg, self.script_steps * self.h_s)
+            t = self.script_steps * self.h_s
             self.script_steps += 1
-            return f
+            if self.cfg.profile == "hand":
+                st = arm.state()
+                if self._hand is None:
+                    self._hand = HandArm(self.cfg, st.chi)
+                return self._hand.force(t, st.chi, st.chi_dot)
+            return scripted_force(self.cfg, t)
         if self.mode == "pause":
             return np.zeros(3)
         st = arm.state()

@@ -41,15 +41,23 @@ def pkt(**kw) -> StatePacket:
     return StatePacket(**base)
 
 
+F = (1.5, -20.25, 0.125)
+WAVE = (3.5, -0.75)
+
+
 def hand_built(side=2, flags=0, seq=7, session=0, j=1234, t_ns=1_234_000_000, x=X, magic=b"BLT1",
-               version=1, key=None, crc_delta=0) -> bytes:
-    """Bytes per the docstring table, independent of the codec."""
+               version=2, key=None, crc_delta=0, force=(0.0, 0.0, 0.0), wave=(0.0, 0.0), energy_j=0.0,
+               v1=False) -> bytes:
+    """Bytes per the docstring table, independent of the codec (``v1``: the 84-byte
+    version-1 layout, without the force channel)."""
     if key is not None:
         flags |= 1
     body = (magic + struct.pack("<B", version) + struct.pack("<B", side) + struct.pack("<H", flags)
             + struct.pack("<I", seq) + struct.pack("<I", session) + struct.pack("<Q", j)
             + struct.pack("<q", t_ns) + struct.pack("<6d", *x))
-    assert len(body) == 80
+    if not v1:
+        body += struct.pack("<3d", *force) + struct.pack("<2d", *wave) + struct.pack("<d", energy_j)
+    assert len(body) == (80 if v1 else 128)
     data = body + struct.pack("<I", (zlib.crc32(body) + crc_delta) & 0xFFFFFFFF)
     if key is not None:
         data += hmac.new(key, data, hashlib.sha256).digest()[:16]
@@ -76,6 +84,26 @@ def test_hand_built_bytes_decode_per_documented_table():
     assert (q.side, q.flags, q.seq, q.session, q.sample_index, q.sample_time_ns, q.x) == \
         (Side.MASTER, FLAG_SAFE_STATE, 0xFFFFFFFF, 42, 2**64 - 1, -(2**63), X)
     assert decode(hand_built(key=KEY), KEY).x == X
+    q = decode(hand_built(force=F, wave=WAVE, energy_j=2.5))
+    assert (q.force, q.wave, q.energy_j) == (F, WAVE, 2.5)
+
+
+@pytest.mark.parametrize("key", [None, KEY])
+def test_version_1_packet_is_bad_version(key):
+    """A version-1 sender (84 bytes, no force channel) is rejected by its version, not its length."""
+    with pytest.raises(PacketError) as info:
+        decode(hand_built(version=1, v1=True, key=key), key)
+    assert info.value.reason == "bad_version"
+
+
+def test_force_channel_round_trip_and_non_finite():
+    p = pkt(force=F, wave=WAVE, energy_j=0.75)
+    assert decode(encode(p)) == p
+    assert encode(p) == hand_built(force=F, wave=WAVE, energy_j=0.75)
+    for bad in (dict(force=(0.0, math.inf, 0.0)), dict(wave=(math.nan, 0.0)), dict(energy_j=math.nan)):
+        with pytest.raises(PacketError) as info:
+            decode(hand_built(**bad))
+        assert info.value.reason == "non_finite"
 
 
 @pytest.mark.parametrize("key", [None, KEY])
@@ -121,7 +149,7 @@ REASON_CASES = {
     "short": lambda: (encode(pkt())[:-1], None),
     "long": lambda: (encode(pkt()) + b"\0", None),
     "bad_magic": lambda: (hand_built(magic=b"BLT2"), None),
-    "bad_version": lambda: (hand_built(version=2), None),
+    "bad_version": lambda: (hand_built(version=3), None),
     "bad_crc": lambda: (hand_built(crc_delta=1), None),
     "bad_side": lambda: (hand_built(side=3), None),
     "missing_tag": lambda: (encode(pkt()), KEY),

@@ -145,6 +145,10 @@ class SideCore:
         self.noise_std_m = scenario.sim.noise_std_m
         self.rng = rng
         self.force_known = scenario.operator.force_input == "measured"
+        if side == "slave" and scenario.architecture.slave_force_input == "lumped":
+            # F_e in the slave's Theta: its disturbance compensation holds the master's
+            # position against the wall (a stiff servo at low frequency; common.control.architecture)
+            self.force_known = False
         # one row of zeros without noise; with noise, blocks drawn as they are used
         self._noise_buf = np.zeros((0 if self.noise_std_m > 0 else 1, 3))
         self._noise_i = 0

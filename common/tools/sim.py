@@ -13,9 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.control.architecture import MasterCoupling, SlaveCoupling
 from common.control.side import RECORD_SIZE, ROW_LAYOUT, SideCore, compile_kernels
 from common.control.sliding_mode import switching_band
-from common.metrics import compute
+from common.metrics import compute, contact_metrics
 from common.parts import ForceSource, side_parts
 from common.scenario import Scenario
 from common.seeds import derive_seeds as _seeds
@@ -27,6 +28,10 @@ from netem.timeline import ScheduledEmulator
 
 TRACE_VECTORS = ("chi", "chi_dot", "chi_hat", "chi_dot_hat", "theta_hat", "theta_true", "s", "u", "tau",
                  "force_ext", "x_d")
+# the force channel's per-step trace (beyond the records): name, width
+EXTRA_LAYOUT = (("f_h_m", 3), ("f_render_m", 3), ("f_e_sent_s", 3), ("energy_right_j", 1),
+                ("energy_left_j", 1))
+_ZERO3 = (0.0, 0.0, 0.0)
 
 
 @dataclass
@@ -71,6 +76,17 @@ class Lockstep:
         self.slave_force = slave_force or side_parts("slave").force_source(sc)
         self._master_arm = self.master.arm
         self._slave_arm = self.slave.arm
+        # the force channel: the slave's sensed F_e (its own noise stream), the couplings of
+        # the architectures beyond the paper's (common.control.architecture)
+        arch = sc.architecture
+        self._sensor_rng = np.random.default_rng(_seeds(sc.sim.seed, 5)[4])
+        self._sensor_std = arch.force_noise_std_n
+        self._sensor_bias = arch.force_bias_n
+        self.coupled = arch.kind != "position-position"
+        self.master_coupling = MasterCoupling(arch, sc.h_s) if self.coupled else None
+        self.slave_coupling = SlaveCoupling(arch, sc.h_s, self._initial_s) if self.coupled else None
+        self._extra = {Side.MASTER: (_ZERO3, (0.0, 0.0), 0.0), Side.SLAVE: (_ZERO3, (0.0, 0.0), 0.0)}
+        self.last_extra: tuple = ()
         self.j = 0
         compile_kernels(sc)  # not in the first step's (or the run's measured) time
 
@@ -78,7 +94,15 @@ class Lockstep:
         return hold_reference(link, self.initial[own], now_ns)  # start pose until the first packet
 
     def _send(self, side: Side, em: Emulator, x_hat, safe: bool, now_ns: int) -> None:
-        em.send(self._senders[side].encode(self.j, now_ns, x_hat, safe), now_ns)
+        force, wave, energy = self._extra[side]  # the force channel of this step
+        em.send(self._senders[side].encode(self.j, now_ns, x_hat, safe, force, wave, energy), now_ns)
+
+    def _sensed(self, f_e) -> tuple:
+        """The slave's reported F_e: a force sensor with white noise and a constant bias."""
+        if self._sensor_std > 0:
+            n = self._sensor_rng.normal(0.0, self._sensor_std, 2)
+            return (f_e[0] + n[0] + self._sensor_bias[0], f_e[1] + n[1] + self._sensor_bias[1], 0.0)
+        return (f_e[0] + self._sensor_bias[0], f_e[1] + self._sensor_bias[1], 0.0)
 
     def step(self):
         j = self.j
@@ -90,8 +114,26 @@ class Lockstep:
             link_m.receive(data, now)
         xd_m, xdn_m, safe_m = link_m.hold(self._initial_m, now)
         xd_s, xdn_s, safe_s = link_s.hold(self._initial_s, now)
-        rec_m = self.master.step(xd_m, xdn_m, self.master_force.force(self._master_arm), safe_m)
-        rec_s = self.slave.step(xd_s, xdn_s, self.slave_force.force(self._slave_arm), safe_s)
+        f_h = self.master_force.force(self._master_arm)
+        f_e = self.slave_force.force(self._slave_arm)
+        f_sent = self._sensed(f_e)
+        if self.coupled:
+            mc, scp = self.master_coupling, self.slave_coupling
+            xd_m, f_r = mc.step(self.master.own_state_estimate_tuple(), link_m.peer_force, link_m.peer_wave,
+                                link_m.peer_energy_j, safe_m)
+            xdn_m = xd_m
+            xd_s, xdn_s = scp.step(xd_s, link_s.peer_wave, link_s.peer_energy_j, f_sent, safe_s)
+            f_m = np.array((f_h[0] + f_r[0], f_h[1] + f_r[1], f_h[2] + f_r[2]))
+            self._extra[Side.MASTER] = (tuple(f_h.tolist()), mc.u, mc.send_energy_j)
+            self._extra[Side.SLAVE] = (f_sent, scp.w, scp.send_energy_j)
+            self.last_extra = (f_h, f_r, f_sent, scp.energy_j, mc.energy_j)
+        else:
+            f_m = f_h
+            self._extra[Side.MASTER] = (tuple(f_h.tolist()), (0.0, 0.0), 0.0)
+            self._extra[Side.SLAVE] = (f_sent, (0.0, 0.0), 0.0)
+            self.last_extra = (f_h, _ZERO3, f_sent, np.nan, np.nan)
+        rec_m = self.master.step(xd_m, xdn_m, f_m, safe_m)
+        rec_s = self.slave.step(xd_s, xdn_s, f_e, safe_s)
         send = self._send  # an instance attribute may replace it (tests hook it)
         send(Side.MASTER, self.m2s, rec_m.x_hat_tuple, safe_m, now)
         send(Side.SLAVE, self.s2m, rec_s.x_hat_tuple, safe_s, now)
@@ -111,11 +153,13 @@ class Lockstep:
         rows_m: list = []
         rows_s: list = []
         safes: list = []
-        add_m, add_s, add_safe = rows_m.append, rows_s.append, safes.append
+        extras: list = []
+        add_m, add_s, add_safe, add_extra = rows_m.append, rows_s.append, safes.append, extras.append
         step = self.step
         t0 = time.perf_counter()
         for j in range(n):
             rec_m, rec_s, safe_m, safe_s = step()
+            add_extra(self.last_extra)
             add_m(rec_m.data)
             add_s(rec_s.data)
             add_safe((safe_m, safe_s))
@@ -131,10 +175,18 @@ class Lockstep:
             for name, c, w in ROW_LAYOUT:
                 trace[f"{name}_{side}"][:stopped] = a[:, c:c + w]
             trace[f"safe_{side}"][:stopped] = safe_flags[:, k]
+        for k, (name, w) in enumerate(EXTRA_LAYOUT):
+            col = [e[k] for e in extras]
+            trace[name] = np.array(col, dtype=float).reshape(stopped, w) if w > 1 else np.array(col, dtype=float)
         if stopped < n:
             trace = {k: v[:stopped] for k, v in trace.items()}
         release = sc.operator.release_s if sc.operator.profile != "none" else 0.0
         metrics = compute(trace, sc.h_s, sc.network.m2s.delay_ms / 1e3, release, bound)
+        env = sc.environment
+        if env.kind == "wall":  # the wall n . (p - p0) > 0 of slave.environment
+            norm = float(np.hypot(*env.normal))
+            metrics.update(contact_metrics(trace, sc.h_s, (env.normal[0] / norm, env.normal[1] / norm),
+                                           (env.wall_x_m, env.wall_y_m), release))
         metrics["wall_time_s"] = wall
         metrics["realtime_factor"] = metrics["sim_time_s"] / wall if wall > 0 else float("nan")
         if sc.controller.kind == "dsmc":

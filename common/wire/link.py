@@ -18,6 +18,11 @@ interpolation towards the next buffered sample over a gap of lost indices
 (``interpolated``), else the one-step extrapolation [chi + h chi_dot, chi_dot]
 (``extrapolated``).
 
+Force channel (packet version 2): ``peer_force``, ``peer_wave``, ``peer_energy_j`` are
+those of the newest accepted sample (by index), without playout: the lowest delay, and
+for the cumulative energy the largest total (a lost packet loses nothing). |force|,
+|wave| > max_abs_state or an energy outside [0, max_abs_state] is ``out_of_range``.
+
 Each received packet ends up in exactly one of ``accepted`` or ``dropped[reason]``
 (so ``received == accepted + sum(dropped.values())``). Event counters on top:
 ``lost`` (sequence gaps net of later reordered arrivals), ``reordered`` (arrived
@@ -238,6 +243,10 @@ class Link:
         self.peer_restarts = 0
         self.safe_state_entries = 0
         self.next_sources: dict[str, int] = {"buffer": 0, "interpolated": 0, "extrapolated": 0, "none": 0}
+        # the force channel of the newest sample (packet version 2): no playout, newest wins
+        self.peer_force: tuple = (0.0, 0.0, 0.0)
+        self.peer_wave: tuple = (0.0, 0.0)
+        self.peer_energy_j = 0.0
 
         # peer session: newest (time, index) seen, sequence tracking
         self._have_peer = False
@@ -295,11 +304,19 @@ class Link:
             self.dropped[exc.reason] += 1
             return False
         try:
-            reason = self._admit_fields(now_ns, *fields)
+            force, wave, energy = fields[7:]
+            m = self._max_abs
+            if not (-m <= force[0] <= m and -m <= force[1] <= m and -m <= force[2] <= m
+                    and -m <= wave[0] <= m and -m <= wave[1] <= m and 0.0 <= energy <= m):
+                reason = "out_of_range"
+            else:
+                reason = self._admit_fields(now_ns, *fields[:7])
         except Exception:  # a bug must not stop a control loop; tests assert this stays 0
             reason = "internal_error"
         if reason is None:
             self.accepted += 1
+            if fields[2] == self._newest_j:  # the newest sample: its force channel wins
+                self.peer_force, self.peer_wave, self.peer_energy_j = force, wave, energy
             return True
         self.dropped[reason] += 1
         return False

@@ -1,12 +1,13 @@
 """Wire format of the state packet: one per control step per side.
 
-All fields little-endian, no padding. 84 bytes, or 100 with the auth tag.
+All fields little-endian, no padding. 132 bytes, or 148 with the auth tag (version 2;
+version 1 was bytes 0..79 of this table with the CRC at 80: 84 bytes, no force channel).
 
 ======  ====  =======  ==========================================================
 offset  size  type     field
 ======  ====  =======  ==========================================================
 0       4     bytes    magic ``b"BLT1"`` (0x42 0x4C 0x54 0x31)
-4       1     u8       version = 1
+4       1     u8       version = 2
 5       1     u8       side: 1 master, 2 slave
 6       2     u16      flags: bit 0 TAG (tag appended), bit 1 SAFE_STATE (sender
                        is in its safe state); other bits reserved, sent as 0,
@@ -18,16 +19,23 @@ offset  size  type     field
 24      8     i64      sample time, ns, on the sender's clock
 32      48    6 x f64  X = (chi_x, chi_y, chi_phi, chi_dot_x, chi_dot_y,
                        chi_dot_phi): task position (m, m, rad) then velocity
-80      4     u32      CRC-32 (zlib / IEEE 802.3, as ``zlib.crc32``) of bytes 0..79
-84      16    bytes    only if flags bit 0: HMAC-SHA256(key, bytes 0..83)
+80      24    3 x f64  force: the sender's interaction force (N, N, N m): the
+                       slave's F_e (sensed or estimated), the master's F_h
+104     16    2 x f64  wave: the wave variable (x, y) the sender transmits (u from
+                       the master, w from the slave; 0 unless architecture wave)
+120     8     f64      energy_j: the sender's cumulative energy input at its port
+                       (J, time-domain passivity; non-decreasing within a session)
+128     4     u32      CRC-32 (zlib / IEEE 802.3, as ``zlib.crc32``) of bytes 0..127
+132     16    bytes    only if flags bit 0: HMAC-SHA256(key, bytes 0..131)
                        truncated to its first 16 bytes
 ======  ====  =======  ==========================================================
 
 A receiver checks, in this order, and rejects with the first failing reason:
-length >= 84 (``short``), magic (``bad_magic``), version (``bad_version``),
+length >= 8 (``short``), magic (``bad_magic``), version (``bad_version``: a version-1
+packet is counted here and dropped),
 exact length for the TAG flag (``short``/``long``), CRC (``bad_crc``), side
 (``bad_side``), tag (``missing_tag`` with a key and no tag, ``unexpected_tag``
-with a tag and no key, ``bad_tag``), all six values finite (``non_finite``).
+with a tag and no key, ``bad_tag``), all twelve values finite (``non_finite``).
 The CRC catches every single-bit error; the HMAC guards against forgery
 (the CRC alone does not). Replays are the link layer's job (``common.wire.link``).
 """
@@ -44,19 +52,23 @@ from dataclasses import dataclass
 from common.errors import ConfigError
 
 MAGIC = b"BLT1"
-VERSION = 1
+VERSION = 2
 FLAG_TAG = 0x0001
 FLAG_SAFE_STATE = 0x0002
 TAG_SIZE = 16  # bytes of HMAC-SHA256 kept
 MIN_KEY_SIZE = 16  # bytes
 
-_LAYOUT = struct.Struct("<4sBBHIIQq6dI")  # everything up to and including the CRC
-_BODY = struct.Struct("<4sBBHIIQq6d")  # the bytes the CRC covers
+_LAYOUT = struct.Struct("<4sBBHIIQq6d3d2ddI")  # everything up to and including the CRC
+_BODY = struct.Struct("<4sBBHIIQq6d3d2dd")  # the bytes the CRC covers
+_HEAD = struct.Struct("<4sB")  # magic and version: checked before the length
 _CRC = struct.Struct("<I")
-CRC_OFFSET = 80
-PACKET_SIZE = _LAYOUT.size  # 84
-TAGGED_PACKET_SIZE = PACKET_SIZE + TAG_SIZE  # 100
-assert PACKET_SIZE == 84 and CRC_OFFSET == PACKET_SIZE - 4
+CRC_OFFSET = 128
+PACKET_SIZE = _LAYOUT.size  # 132
+TAGGED_PACKET_SIZE = PACKET_SIZE + TAG_SIZE  # 148
+HEADER_SIZE = 8
+assert PACKET_SIZE == 132 and CRC_OFFSET == PACKET_SIZE - 4
+_ZERO3 = (0.0, 0.0, 0.0)
+_ZERO2 = (0.0, 0.0)
 
 # Reasons decode() raises.
 DECODE_REASONS = (
@@ -96,6 +108,11 @@ class StatePacket:
     flags: int = 0
     # u32 nonce, new at each sender start; lets a receiver tell a restart from a replay
     session: int = 0
+    # the force channel (version 2): interaction force (3), wave variable (x, y), and the
+    # cumulative energy input at the sender's port (J)
+    force: tuple[float, ...] = _ZERO3
+    wave: tuple[float, ...] = _ZERO2
+    energy_j: float = 0.0
 
     @property
     def safe_state(self) -> bool:
@@ -130,21 +147,23 @@ class Codec:
 
     def encode(self, pkt: StatePacket) -> bytes:
         return self.encode_fields(pkt.side, pkt.seq, pkt.session, pkt.sample_index, pkt.sample_time_ns,
-                                  pkt.x, pkt.flags, pkt)
+                                  pkt.x, pkt.flags, pkt, pkt.force, pkt.wave, pkt.energy_j)
 
     def encode_fields(self, side: int, seq: int, session: int, sample_index: int, sample_time_ns: int,
-                      x, flags: int = 0, _pkt=None) -> bytes:
-        """``encode(StatePacket(side, seq, sample_index, sample_time_ns, x, flags, session))``
-        without building the packet object."""
+                      x, flags: int = 0, _pkt=None, force=_ZERO3, wave=_ZERO2, energy_j: float = 0.0) -> bytes:
+        """``encode(StatePacket(side, seq, sample_index, sample_time_ns, x, flags, session,
+        force, wave, energy_j))`` without building the packet object."""
         key = self.key
         flags = (flags & ~FLAG_TAG) | (FLAG_TAG if key is not None else 0)
         try:
             x0, x1, x2, x3, x4, x5 = x
+            f0, f1, f2 = force
+            w0, w1 = wave
             body = _BODY.pack(MAGIC, VERSION, side, flags, seq & 0xFFFFFFFF, session & 0xFFFFFFFF,
-                              sample_index, sample_time_ns, x0, x1, x2, x3, x4, x5)
+                              sample_index, sample_time_ns, x0, x1, x2, x3, x4, x5, f0, f1, f2, w0, w1, energy_j)
         except (struct.error, TypeError, ValueError) as exc:
             what = _pkt if _pkt is not None else StatePacket(side, seq, sample_index, sample_time_ns, x, flags,
-                                                              session)
+                                                              session, force, wave, energy_j)
             raise ValueError(f"cannot encode {what!r}: {exc}") from None
         data = body + _CRC.pack(zlib.crc32(body))
         if key is not None:
@@ -157,13 +176,13 @@ class Codec:
 
     def decode_fields(self, data: bytes) -> tuple:
         """``decode`` as the tuple of StatePacket's fields in order (side, seq,
-        sample_index, sample_time_ns, x, flags, session), without the packet object."""
+        sample_index, sample_time_ns, x, flags, session, force, wave, energy_j), without
+        the packet object."""
         try:
             n = len(data)
-            if n < PACKET_SIZE:
+            if n < HEADER_SIZE:
                 raise PacketError("short")
-            (magic, version, side, flags, seq, session, j, t_ns,
-             x0, x1, x2, x3, x4, x5, crc) = _LAYOUT.unpack_from(data)
+            magic, version = _HEAD.unpack_from(data)
         except PacketError:
             raise
         except Exception:  # no len(), no buffer protocol, ...
@@ -172,6 +191,10 @@ class Codec:
             raise PacketError("bad_magic")
         if version != VERSION:
             raise PacketError("bad_version")
+        if n < PACKET_SIZE:
+            raise PacketError("short")
+        (magic, version, side, flags, seq, session, j, t_ns,
+         x0, x1, x2, x3, x4, x5, f0, f1, f2, w0, w1, e, crc) = _LAYOUT.unpack_from(data)
         tagged = flags & FLAG_TAG
         expected = TAGGED_PACKET_SIZE if tagged else PACKET_SIZE
         if n != expected:
@@ -192,9 +215,10 @@ class Codec:
         elif tagged:
             raise PacketError("unexpected_tag")
         # x * 0 is 0.0 for finite x and NaN for inf/NaN (no overflow for huge finite x)
-        if (x0 * 0.0 + x1 * 0.0 + x2 * 0.0 + x3 * 0.0 + x4 * 0.0 + x5 * 0.0) != 0.0:
+        if (x0 * 0.0 + x1 * 0.0 + x2 * 0.0 + x3 * 0.0 + x4 * 0.0 + x5 * 0.0 + f0 * 0.0 + f1 * 0.0 + f2 * 0.0
+                + w0 * 0.0 + w1 * 0.0 + e * 0.0) != 0.0:
             raise PacketError("non_finite")
-        return side_enum, seq, j, t_ns, (x0, x1, x2, x3, x4, x5), flags, session
+        return side_enum, seq, j, t_ns, (x0, x1, x2, x3, x4, x5), flags, session, (f0, f1, f2), (w0, w1), e
 
 
 _PLAIN = Codec(None)

@@ -1,0 +1,170 @@
+"""Bilateral architectures (Lawrence, IEEE TRA 1993) and the passivity layer, per side.
+
+- ``position-position`` (the paper's): each side tracks the other's delayed state; the
+  packets' force channel is carried but unused (``MasterCoupling``/``SlaveCoupling`` are not
+  built: the step is exactly the paper's).
+- ``position-force``: the slave tracks the master's delayed motion; the master has no
+  position reference (its controller compensates its dynamics and damps it) and renders
+  the slave's interaction force F_e (received, newest) on top of the operator's F_h.
+  ``passivity = "tdpa"``: the time-domain passivity approach (``common.control.passivity``)
+  at both ports: an impedance-type controller on the rendered force at the master, an
+  admittance-type one on the slave's commanded velocity, each with its own flow's observer.
+- ``wave``: wave variables (Niemeyer and Slotine) with impedance b on (x, y): the master
+  renders -F_m, the slave integrates the commanded velocity; passive for any constant delay.
+
+Ports (x, y): master flow v_m (its velocity estimate), effort F_r (the force rendered on
+it); power into the channel P_m = -F_r . v_m. Slave flow v_sd (its commanded velocity),
+effort f_s = -F_e (its push on the environment); power into the channel P_s = -f_s . v_sd.
+The right flow (master -> slave) enters at the master (P_m > 0) and leaves at the slave;
+the left flow the other way. Channel energy of a flow: W = reserve + E_in(remote, newest)
+- E_out(local) (J), recorded on and off; the controllers act only with ``tdpa``.
+Drift: the slave's commanded velocity adds drift_gain (x_m - x_sd) (Chawda and O'Malley;
+Coelho et al.), which the admittance controller limits like the rest.
+Pure objects: ``step`` takes the side's inputs and returns its outputs; no I/O, no clock.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from common.control.passivity import (
+    PortEnergy,
+    limit_output_force,
+    limit_output_velocity,
+    wave_decode_slave,
+    wave_encode_master,
+)
+from common.errors import ConfigError, positive
+
+Kind = Literal["position-position", "position-force", "wave"]
+
+
+@dataclass
+class ArchitectureConfig:
+    """The ``[architecture]`` section: what crosses the channel and what each side does with it."""
+    kind: Kind = "position-position"
+    passivity: Literal["off", "tdpa"] = "off"
+    # the slave's F_e: measured (a force sensor feeds it to its observer as a known input,
+    # so the controller does not fight it: the paper's slave, a soft servo at the wall, about
+    # 20 N/m) or lumped (F_e is part of the slave's Theta and its disturbance compensation
+    # pushes back: the slave holds the master's position, a disturbance-observer servo)
+    slave_force_input: Literal["measured", "lumped"] = "measured"
+    # the slave's reported interaction force: F_e + white noise + a constant bias (a sensor)
+    force_noise_std_n: float = 0.0
+    force_bias_n: tuple[float, float] = (0.0, 0.0)
+    # rendered force = force_scale * received F_e, each component bounded by render_limit_n
+    force_scale: float = 1.0
+    render_limit_n: float = 100.0
+    # tdpa: initial energy of each flow's tank (J); 0 = strict (the slave starves at contact)
+    energy_reserve_j: float = 0.5
+    # slave drift compensation towards the master's received position (1/s)
+    drift_gain_per_s: float = 2.0
+    # wave variables: impedance b (N s/m)
+    wave_impedance_nspm: float = 100.0
+
+    def __post_init__(self):
+        positive("force_noise_std_n", self.force_noise_std_n, allow_zero=True)
+        if not all(math.isfinite(b) for b in self.force_bias_n):
+            raise ConfigError("force_bias_n", f"must be finite, got {self.force_bias_n}")
+        positive("force_scale", self.force_scale, allow_zero=True)
+        positive("render_limit_n", self.render_limit_n)
+        positive("energy_reserve_j", self.energy_reserve_j, allow_zero=True)
+        positive("drift_gain_per_s", self.drift_gain_per_s, allow_zero=True)
+        positive("wave_impedance_nspm", self.wave_impedance_nspm)
+        if self.passivity == "tdpa" and self.kind != "position-force":
+            raise ConfigError("passivity", f"tdpa is for kind = 'position-force', got kind = {self.kind!r}")
+
+
+def _clip(x: float, m: float) -> float:
+    return -m if x < -m else m if x > m else x
+
+
+class MasterCoupling:
+    """The master's port: what it tracks and what it renders (see the module docstring)."""
+
+    def __init__(self, cfg: ArchitectureConfig, h_s: float):
+        self.cfg = cfg
+        self.h_s = h_s
+        self.port = PortEnergy(h_s)
+        self.tdpa = cfg.passivity == "tdpa"
+        self.wave = cfg.kind == "wave"
+        self.u = (0.0, 0.0)
+        self.f_r = (0.0, 0.0)
+        self.energy_j = cfg.energy_reserve_j  # W of the left flow (at the master)
+        self.alpha = 0.0
+
+    def step(self, x_hat, peer_force, peer_wave, peer_energy_j: float, safe: bool):
+        """-> (x_d, rendered force F_r (3)). x_hat: own (chi^, chi_dot^); the rest from the link."""
+        cfg = self.cfg
+        v = (x_hat[3], x_hat[4])
+        if safe:  # no fresh packet: render nothing
+            f = (0.0, 0.0)
+            self.u = (0.0, 0.0)
+        elif self.wave:
+            fm, self.u = wave_encode_master(v, peer_wave, cfg.wave_impedance_nspm)
+            f = (-fm[0], -fm[1])
+        else:
+            f = (cfg.force_scale * peer_force[0], cfg.force_scale * peer_force[1])
+        m = cfg.render_limit_n
+        f = (_clip(f[0], m), _clip(f[1], m))
+        # left flow: W = reserve + E_in(slave) - E_out(master); output this step h F_r . v
+        w = cfg.energy_reserve_j + peer_energy_j - self.port.e_out_j
+        if self.tdpa:
+            f, self.alpha = limit_output_force(f, v, w, self.h_s)
+        self.port.add(-(f[0] * v[0] + f[1] * v[1]))
+        self.energy_j = cfg.energy_reserve_j + peer_energy_j - self.port.e_out_j
+        self.f_r = f
+        return tuple(x_hat), (f[0], f[1], 0.0)
+
+    @property
+    def send_energy_j(self) -> float:
+        return self.port.e_in_j
+
+
+class SlaveCoupling:
+    """The slave's port: the reference it tracks from the master's (see the module docstring)."""
+
+    def __init__(self, cfg: ArchitectureConfig, h_s: float, x0):
+        self.cfg = cfg
+        self.h_s = h_s
+        self.port = PortEnergy(h_s)
+        self.tdpa = cfg.passivity == "tdpa"
+        self.wave = cfg.kind == "wave"
+        self.x_sd = [float(x0[0]), float(x0[1])]
+        self.w = (0.0, 0.0)
+        self.v_sd = (0.0, 0.0)
+        self.energy_j = cfg.energy_reserve_j  # W of the right flow (at the slave)
+        self.beta = 0.0
+
+    def step(self, x_d, peer_wave, peer_energy_j: float, force_e, safe: bool):
+        """-> (x_d, x_d_next) for the slave's controller. x_d: the master's state from the
+        link; force_e: the slave's (sensed) F_e."""
+        cfg, h = self.cfg, self.h_s
+        fs = (-force_e[0], -force_e[1])  # the slave's push on its environment
+        k = cfg.drift_gain_per_s
+        drift = (k * (x_d[0] - self.x_sd[0]), k * (x_d[1] - self.x_sd[1]))
+        if safe:
+            v = (0.0, 0.0)
+            self.w = (0.0, 0.0)
+        elif self.wave:
+            v, self.w = wave_decode_slave(peer_wave, fs, cfg.wave_impedance_nspm)
+            v = (v[0] + drift[0], v[1] + drift[1])
+        else:
+            v = (x_d[3] + drift[0], x_d[4] + drift[1])
+        # right flow: W = reserve + E_in(master) - E_out(slave); output this step h f_s . v
+        w = cfg.energy_reserve_j + peer_energy_j - self.port.e_out_j
+        if self.tdpa:
+            v, self.beta = limit_output_velocity(v, fs, w, h)
+        self.port.add(-(fs[0] * v[0] + fs[1] * v[1]))
+        self.energy_j = cfg.energy_reserve_j + peer_energy_j - self.port.e_out_j
+        self.v_sd = v
+        self.x_sd[0] += h * v[0]
+        self.x_sd[1] += h * v[1]
+        xd = (self.x_sd[0], self.x_sd[1], x_d[2], v[0], v[1], x_d[5])
+        xdn = (self.x_sd[0] + h * v[0], self.x_sd[1] + h * v[1], x_d[2] + h * x_d[5], v[0], v[1], x_d[5])
+        return xd, xdn
+
+    @property
+    def send_energy_j(self) -> float:
+        return self.port.e_in_j
