@@ -100,6 +100,7 @@ STEADY_CONTACT_S = 0.5     # steady contact: the slave in contact for the last 0
 STEADY_SPEED_MPS = 0.01    # ... and the master slower than 1 cm/s
 HOLD_MIN_S = 1.0           # a hold: a run of steady-contact samples at least this long
 PUSHING_N = 0.5            # the operator still pushes: F_h . n above this
+SPEED_WINDOW_S = 0.1       # the master's speed: mean over this window
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -115,11 +116,14 @@ def contact_metrics(trace: dict, h_s: float, normal, point, release_s: float) ->
 
     Trace keys: t_s, chi_m, chi_s, chi_dot_m, f_h_m (F_h on the master), force_ext_s (F_e on
     the slave, pointing out of the wall); optional channel energies ``energy_*_j`` (J).
+    Steady contact: the slave in contact for the last STEADY_CONTACT_S, the master slower than
+    STEADY_SPEED_MPS (mean over SPEED_WINDOW_S), the operator pushing.
     - felt stiffness: median(F_h . n) / median(master depth) over steady contact (N/m; inf
       when the master stays outside while pushing);
     - force tracking error: median |F_h.n + F_e.n| / |F_e.n| over steady contact;
     - ripple: std(F_e.n) / |mean(F_e.n)| per hold, the worst hold;
-    - contact losses: slave leaving the wall while F_h . n > PUSHING_N;
+    - contact losses: the slave leaving the wall while the operator still pushes (F_h . n >
+      PUSHING_N) with the master still inside (a withdrawal is not a loss);
     - slave penetration: max depth; drift after release: max master-slave offset (x, y)
       over the last RELEASE_WINDOW_S after release_s;
     - channel energy: the minimum over the run of each ``energy_*`` trace (J)."""
@@ -130,7 +134,11 @@ def contact_metrics(trace: dict, h_s: float, normal, point, release_s: float) ->
     dm, ds = (cm - p0) @ n, (cs - p0) @ n
     fh = trace["f_h_m"][:, :2] @ n
     fe = trace["force_ext_s"][:, :2] @ n
-    vm = np.linalg.norm(trace["chi_dot_m"][:, :2], axis=1)
+    # master speed over the last 0.1 s (position difference: the arm's vibration averages out)
+    lag = max(int(round(SPEED_WINDOW_S / h_s)), 1)
+    vm = np.full(len(t), np.inf)
+    if len(t) > lag:
+        vm[lag:] = np.linalg.norm(cm[lag:] - cm[:-lag], axis=1) / (lag * h_s)
     inside = ds > 0
     k = max(int(round(STEADY_CONTACT_S / h_s)), 1)
     # in contact for the last k samples: a running count of consecutive contact samples
@@ -155,7 +163,7 @@ def contact_metrics(trace: dict, h_s: float, normal, point, release_s: float) ->
     out["ripple"] = max(ripples) if ripples else math.nan
     out["holds"] = len(ripples)
     leave = np.flatnonzero(inside[:-1] & ~inside[1:]) + 1
-    out["contact_losses"] = int(np.sum(fh[leave] > PUSHING_N)) if leave.size else 0
+    out["contact_losses"] = int(np.sum((fh[leave] > PUSHING_N) & (dm[leave] > 0))) if leave.size else 0
     out["contacts"] = len(_runs(inside))
     out["slave_penetration_max_m"] = float(ds.max()) if ds.size else math.nan
     out["master_penetration_max_m"] = float(dm.max()) if dm.size else math.nan

@@ -38,6 +38,36 @@ COMPARE_VARIANTS: list[tuple[str, str | None, list[str]]] = [
     ("PD baseline", None, ["controller.kind=pd"]),
 ]
 
+# --compare on a contact scenario (environment.kind = wall): the architectures, each on top
+# of the chosen scenario (README 'Contact')
+CONTACT_VARIANTS: list[tuple[str, str | None, list[str]]] = [
+    ("position-position (paper: its slave, F_e measured)", None, [
+        "architecture.kind=position-position", "architecture.passivity=off",
+        "architecture.slave_force_input=measured"]),
+    ("position-position, F_e lumped (stiff slave)", None, [
+        "architecture.kind=position-position", "architecture.passivity=off"]),
+    ("position-force, no passivity", None, ["architecture.kind=position-force", "architecture.passivity=off"]),
+    ("position-force + TDPA", None, ["architecture.kind=position-force", "architecture.passivity=tdpa"]),
+    ("wave variables (b = 100 N s/m)", None, ["architecture.kind=wave", "architecture.passivity=off"]),
+    ("delayed PD (position-position)", None, [
+        "controller.kind=pd", "architecture.kind=position-position", "architecture.passivity=off"]),
+]
+
+CONTACT_KEYS = [
+    ("status", "status", "{}"),
+    ("diverged_at_s", "diverged at (s)", "{:.3f}"),
+    ("felt_stiffness_npm", "felt stiffness (N/m)", "{:.4g}"),
+    ("force_tracking_error", "force error", "{:.1%}"),
+    ("ripple", "ripple", "{:.1%}"),
+    ("contact_losses", "contact losses", "{}"),
+    ("slave_penetration_max_m", "slave penetration (mm)", "mm"),
+    ("master_penetration_max_m", "master penetration (mm)", "mm"),
+    ("drift_after_release_m", "drift after release (mm)", "mm"),
+    ("energy_left_j_min", "min W left (J)", "{:.3g}"),
+    ("energy_right_j_min", "min W right (J)", "{:.3g}"),
+    ("chattering_index", "chattering (N/step)", "{:.3g}"),
+]
+
 SUMMARY_KEYS = [
     ("status", "status", "{}"),
     ("diverged_at_s", "diverged at (s)", "{:.3f}"),
@@ -56,6 +86,8 @@ SUMMARY_KEYS = [
 def _fmt(value, fmt: str) -> str:
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return "-"
+    if fmt.startswith("{:.") and fmt.endswith("%}") and value == math.inf:
+        return "inf"
     if fmt == "mm":
         return f"{value * 1e3:.3g}"
     return fmt.format(value)
@@ -115,7 +147,7 @@ def print_summary(m: dict, sc: Scenario, file=sys.stdout) -> None:
     print(f"scenario {sc.name}: {sc.controller.kind} + AESO[{sc.observer.form}], "
           f"delay {sc.network.m2s.delay_ms:g}/{sc.network.s2m.delay_ms:g} ms, noise "
           f"{sc.sim.noise_std_m * 1e3:g} mm, {sc.sim.duration_s:g} s, seed {sc.sim.seed}", file=file)
-    for key, label, fmt in SUMMARY_KEYS:
+    for key, label, fmt in SUMMARY_KEYS + (CONTACT_KEYS[2:] if "felt_stiffness_npm" in m else []):
         print(f"  {label:34s} {_fmt(m.get(key), fmt)}", file=file)
     print(f"  {'simulated / wall':34s} {m['sim_time_s']:.1f} s / {m['wall_time_s']:.1f} s "
           f"({m['realtime_factor']:.1f}x real time)", file=file)
@@ -168,8 +200,10 @@ def compare(args) -> int:
     base_overrides = _flag_overrides(args) + list(args.overrides)
     delays = [float(d) for d in args.compare_delays_ms.split(",") if d.strip()]
     jobs = []
+    contact = _resolve(args.scenario, base_overrides).environment.kind == "wall"
+    variants = CONTACT_VARIANTS if contact else COMPARE_VARIANTS
     for delay in delays:
-        for label, scen, extra in COMPARE_VARIANTS:
+        for label, scen, extra in variants:
             ov = [o for o in base_overrides if not o.startswith("network.")]
             ov += [f"network.m2s.delay_ms={delay}", f"network.s2m.delay_ms={delay}"] + extra
             jobs.append((label, scen or args.scenario, ov))
@@ -181,7 +215,7 @@ def compare(args) -> int:
         for i, r in enumerate(pool.map(_run_variant, jobs), 1):
             results.append(r)
             print(f"  [{i}/{len(jobs)}] {r[0]} @ {r[1]:g} ms: {r[2]['status']}", file=sys.stderr)
-    md = compare_markdown(results)
+    md = compare_markdown(results, CONTACT_KEYS if contact else None)
     print(md)
     print(f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
     if args.out:
@@ -192,8 +226,8 @@ def compare(args) -> int:
     return 0
 
 
-def compare_markdown(results) -> str:
-    cols = [k for k in SUMMARY_KEYS if k[0] not in ("peak_force_n",)]
+def compare_markdown(results, keys=None) -> str:
+    cols = keys or [k for k in SUMMARY_KEYS if k[0] not in ("peak_force_n",)]
     head = "| variant | delay (ms) | " + " | ".join(c[1] for c in cols) + " |"
     sep = "|" + "---|" * (len(cols) + 2)
     rows = [head, sep]
