@@ -122,8 +122,9 @@ def contact_metrics(trace: dict, h_s: float, normal, point, release_s: float) ->
       when the master stays outside while pushing);
     - force tracking error: median |F_h.n + F_e.n| / |F_e.n| over steady contact;
     - ripple: std(F_e.n) / |mean(F_e.n)| per hold, the worst hold;
-    - contact losses: the slave leaving the wall while the operator still pushes (F_h . n >
-      PUSHING_N) with the master still inside (a withdrawal is not a loss);
+    - contact losses: the slave leaving the wall after a hold (STEADY_CONTACT_S in contact)
+      while the operator still pushes (F_h . n > PUSHING_N) with the master still inside (a
+      withdrawal is not a loss); impact bounces: contacts shorter than STEADY_CONTACT_S;
     - slave penetration: max depth; drift after release: max master-slave offset (x, y)
       over the last RELEASE_WINDOW_S after release_s;
     - channel energy: the minimum over the run of each ``energy_*`` trace (J)."""
@@ -162,8 +163,18 @@ def contact_metrics(trace: dict, h_s: float, normal, point, release_s: float) ->
                if (b - a) * h_s >= HOLD_MIN_S and np.mean(fe[a:b]) != 0]
     out["ripple"] = max(ripples) if ripples else math.nan
     out["holds"] = len(ripples)
-    leave = np.flatnonzero(inside[:-1] & ~inside[1:]) + 1
-    out["contact_losses"] = int(np.sum((fh[leave] > PUSHING_N) & (dm[leave] > 0))) if leave.size else 0
+    # a loss: leaving after at least STEADY_CONTACT_S in contact (a hold) while still pushed in;
+    # a bounce: a contact shorter than that (the impact)
+    losses = bounces = 0
+    for a, b in _runs(inside):
+        if b >= len(t):
+            continue
+        if b - a < k:
+            bounces += 1
+        elif fh[b] > PUSHING_N and dm[b] > 0:
+            losses += 1
+    out["contact_losses"] = losses
+    out["impact_bounces"] = bounces
     out["contacts"] = len(_runs(inside))
     out["slave_penetration_max_m"] = float(ds.max()) if ds.size else math.nan
     out["master_penetration_max_m"] = float(dm.max()) if dm.size else math.nan

@@ -154,6 +154,14 @@ def test_contact_metrics_of_a_synthetic_hold():
     assert m["felt_stiffness_npm"] == pytest.approx(10000.0, rel=1e-6)
     assert m["force_tracking_error"] == pytest.approx(1.0 / 19.0)
     assert m["contact_losses"] == 0 and m["holds"] == 1 and m["ripple"] == 0.0
+    # a bounce at the impact, then a loss in the hold while still pushed in
+    cs2 = cs.copy()
+    cs2[500:520, 0] = 1.0005
+    cs2[520:530, 0] = 0.99
+    cs2[2500:, 0] = 0.99
+    m = contact_metrics({"t_s": t, "chi_m": cm, "chi_s": cs2, "f_h_m": fh, "force_ext_s": fe}, h,
+                        (1.0, 0.0), (1.0, 0.0), 10.0)
+    assert (m["impact_bounces"], m["contact_losses"]) == (1, 1)
     assert m["slave_penetration_max_m"] == pytest.approx(0.0019)
 
 
@@ -168,6 +176,7 @@ def test_contact_position_force_tdpa_feels_the_wall_and_keeps_energy():
     assert m["felt_stiffness_npm"] >= 2000.0
     assert m["force_tracking_error"] <= 0.10
     assert m["slave_penetration_max_m"] <= 0.005
+    assert m["contact_losses"] == 0
     assert m["energy_left_j_min"] >= 0.0 and m["energy_right_j_min"] >= 0.0
     pp = simulate(load_scenario("contact", ["sim.duration_s=12", "architecture.kind=position-position",
                                             "architecture.passivity=off",

@@ -4,7 +4,8 @@
   packets' force channel is carried but unused (``MasterCoupling``/``SlaveCoupling`` are not
   built: the step is exactly the paper's).
 - ``position-force``: the slave tracks the master's delayed motion; the master has no
-  position reference (its controller compensates its dynamics and damps it) and renders
+  position reference in (x, y) (its controller compensates its dynamics and damps it; phi
+  stays position-coupled) and renders
   the slave's interaction force F_e (received, newest) on top of the operator's F_h.
   ``passivity = "tdpa"``: the time-domain passivity approach (``common.control.passivity``)
   at both ports: an impedance-type controller on the rendered force at the master, an
@@ -17,7 +18,8 @@ it); power into the channel P_m = -F_r . v_m. Slave flow v_sd (its commanded vel
 effort f_s = -F_e (its push on the environment); power into the channel P_s = -f_s . v_sd.
 The right flow (master -> slave) enters at the master (P_m > 0) and leaves at the slave;
 the left flow the other way. Channel energy of a flow: W = reserve + E_in(remote, newest)
-- E_out(local) (J), recorded on and off; the controllers act only with ``tdpa``.
+- E_out(local) (J; the left flow also + what the master's damping dissipated, with
+``refill_from_damping``), recorded on and off; the controllers act only with ``tdpa``.
 Drift: the slave's commanded velocity adds drift_gain (x_m - x_sd) (Chawda and O'Malley;
 Coelho et al.), which the admittance controller limits like the rest.
 Pure objects: ``step`` takes the side's inputs and returns its outputs; no I/O, no clock.
@@ -58,10 +60,23 @@ class ArchitectureConfig:
     render_limit_n: float = 100.0
     # tdpa: initial energy of each flow's tank (J); 0 = strict (the slave starves at contact)
     energy_reserve_j: float = 0.5
+    # tdpa: credit the energy the master's own damping injection dissipates (h B |v_m|^2,
+    # B = controller.master.damping) to the left flow's tank (Franken et al.'s two-layer
+    # refill by local dissipation): energy the master's controller takes out of the operator
+    # may be returned by the rendered force
+    refill_from_damping: bool = True
     # slave drift compensation towards the master's received position (1/s)
     drift_gain_per_s: float = 2.0
-    # wave variables: impedance b (N s/m)
-    wave_impedance_nspm: float = 100.0
+    # wave variables: impedance b (N s/m); the master renders b v_m locally at 1 kHz through
+    # its velocity estimate, which its light coupled mode (0.014 kg, x-phi) limits to about 40
+    wave_impedance_nspm: float = 40.0
+    # first-order low-pass on the velocities at the ports: the master's estimate (the wave's
+    # b v_m, the passivity controller's alpha v_m) and the slave's commanded velocity from the
+    # master's received one (noise splits into E_in and E_out and drains the tanks); 0 = off
+    port_velocity_cutoff_hz: float = 20.0
+    # wave: first-order low-pass on the slave's force in its wave transform (0 = off): the
+    # undelayed loop f_s -> v_sd = (sqrt(2b) u - f_s)/b -> slave -> wall has gain K_wall/b
+    wave_force_cutoff_hz: float = 0.0
 
     def __post_init__(self):
         positive("force_noise_std_n", self.force_noise_std_n, allow_zero=True)
@@ -72,6 +87,8 @@ class ArchitectureConfig:
         positive("energy_reserve_j", self.energy_reserve_j, allow_zero=True)
         positive("drift_gain_per_s", self.drift_gain_per_s, allow_zero=True)
         positive("wave_impedance_nspm", self.wave_impedance_nspm)
+        positive("wave_force_cutoff_hz", self.wave_force_cutoff_hz, allow_zero=True)
+        positive("port_velocity_cutoff_hz", self.port_velocity_cutoff_hz, allow_zero=True)
         if self.passivity == "tdpa" and self.kind != "position-force":
             raise ConfigError("passivity", f"tdpa is for kind = 'position-force', got kind = {self.kind!r}")
 
@@ -83,10 +100,17 @@ def _clip(x: float, m: float) -> float:
 class MasterCoupling:
     """The master's port: what it tracks and what it renders (see the module docstring)."""
 
-    def __init__(self, cfg: ArchitectureConfig, h_s: float):
+    def __init__(self, cfg: ArchitectureConfig, h_s: float, damping_nspm=(0.0, 0.0)):
         self.cfg = cfg
         self.h_s = h_s
         self.port = PortEnergy(h_s)
+        # the master's local damping (x, y), whose dissipation refills the left flow
+        self.damping = (float(damping_nspm[0]), float(damping_nspm[1])) if cfg.refill_from_damping \
+            else (0.0, 0.0)
+        self.refill_j = 0.0
+        fc = cfg.port_velocity_cutoff_hz
+        self._v_a = 1.0 - math.exp(-2.0 * math.pi * fc * h_s) if fc > 0 else 1.0
+        self._v = [0.0, 0.0]
         self.tdpa = cfg.passivity == "tdpa"
         self.wave = cfg.kind == "wave"
         self.u = (0.0, 0.0)
@@ -94,10 +118,14 @@ class MasterCoupling:
         self.energy_j = cfg.energy_reserve_j  # W of the left flow (at the master)
         self.alpha = 0.0
 
-    def step(self, x_hat, peer_force, peer_wave, peer_energy_j: float, safe: bool):
-        """-> (x_d, rendered force F_r (3)). x_hat: own (chi^, chi_dot^); the rest from the link."""
+    def step(self, x_hat, x_peer, peer_force, peer_wave, peer_energy_j: float, safe: bool):
+        """-> (x_d, rendered force F_r (3)). x_hat: own (chi^, chi_dot^); x_peer: the slave's
+        state from the link (its phi stays position-coupled); the rest from the link."""
         cfg = self.cfg
-        v = (x_hat[3], x_hat[4])
+        a = self._v_a
+        self._v[0] += a * (x_hat[3] - self._v[0])
+        self._v[1] += a * (x_hat[4] - self._v[1])
+        v = (self._v[0], self._v[1])
         if safe:  # no fresh packet: render nothing
             f = (0.0, 0.0)
             self.u = (0.0, 0.0)
@@ -108,14 +136,16 @@ class MasterCoupling:
             f = (cfg.force_scale * peer_force[0], cfg.force_scale * peer_force[1])
         m = cfg.render_limit_n
         f = (_clip(f[0], m), _clip(f[1], m))
-        # left flow: W = reserve + E_in(slave) - E_out(master); output this step h F_r . v
-        w = cfg.energy_reserve_j + peer_energy_j - self.port.e_out_j
+        # left flow: W = reserve + E_in(slave) + refill - E_out(master); output this step h F_r . v
+        self.refill_j += self.h_s * (self.damping[0] * v[0] * v[0] + self.damping[1] * v[1] * v[1])
+        w = cfg.energy_reserve_j + peer_energy_j + self.refill_j - self.port.e_out_j
         if self.tdpa:
             f, self.alpha = limit_output_force(f, v, w, self.h_s)
         self.port.add(-(f[0] * v[0] + f[1] * v[1]))
-        self.energy_j = cfg.energy_reserve_j + peer_energy_j - self.port.e_out_j
+        self.energy_j = cfg.energy_reserve_j + peer_energy_j + self.refill_j - self.port.e_out_j
         self.f_r = f
-        return tuple(x_hat), (f[0], f[1], 0.0)
+        # no position reference in (x, y): the controller compensates and damps; phi tracks the slave's
+        return (x_hat[0], x_hat[1], x_peer[2], x_hat[3], x_hat[4], x_peer[5]), (f[0], f[1], 0.0)
 
     @property
     def send_energy_j(self) -> float:
@@ -132,6 +162,12 @@ class SlaveCoupling:
         self.tdpa = cfg.passivity == "tdpa"
         self.wave = cfg.kind == "wave"
         self.x_sd = [float(x0[0]), float(x0[1])]
+        fc = cfg.wave_force_cutoff_hz
+        self._fs_a = 1.0 - math.exp(-2.0 * math.pi * fc * h_s) if fc > 0 else 1.0
+        self._fs = [0.0, 0.0]
+        fc = cfg.port_velocity_cutoff_hz
+        self._v_a = 1.0 - math.exp(-2.0 * math.pi * fc * h_s) if fc > 0 else 1.0
+        self._vm = [0.0, 0.0]  # the received master velocity, low-passed
         self.w = (0.0, 0.0)
         self.v_sd = (0.0, 0.0)
         self.energy_j = cfg.energy_reserve_j  # W of the right flow (at the slave)
@@ -148,10 +184,16 @@ class SlaveCoupling:
             v = (0.0, 0.0)
             self.w = (0.0, 0.0)
         elif self.wave:
-            v, self.w = wave_decode_slave(peer_wave, fs, cfg.wave_impedance_nspm)
+            a = self._fs_a
+            self._fs[0] += a * (fs[0] - self._fs[0])
+            self._fs[1] += a * (fs[1] - self._fs[1])
+            v, self.w = wave_decode_slave(peer_wave, self._fs, cfg.wave_impedance_nspm)
             v = (v[0] + drift[0], v[1] + drift[1])
         else:
-            v = (x_d[3] + drift[0], x_d[4] + drift[1])
+            a = self._v_a
+            self._vm[0] += a * (x_d[3] - self._vm[0])
+            self._vm[1] += a * (x_d[4] - self._vm[1])
+            v = (self._vm[0] + drift[0], self._vm[1] + drift[1])
         # right flow: W = reserve + E_in(master) - E_out(slave); output this step h f_s . v
         w = cfg.energy_reserve_j + peer_energy_j - self.port.e_out_j
         if self.tdpa:

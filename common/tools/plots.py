@@ -70,3 +70,29 @@ def write_all(trace: dict, out: Path, title: str = "") -> list[Path]:
     ax[-1].set_xlabel("t (s)")
     paths.append(_save(fig, out / "trajectories.png"))
     return paths
+
+
+def contact_plot(trace: dict, path: Path, normal, point, title: str = "") -> Path:
+    """Contact along the wall normal: master and slave depth, the forces F_h, -F_e and the
+    rendered -F_r, and each flow's channel energy W (common.control.architecture)."""
+    t = trace["t_s"]
+    n = np.asarray(normal, dtype=float)[:2]
+    p0 = np.asarray(point, dtype=float)[:2]
+    fig, ax = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    ax[0].plot(t, 1e3 * ((trace["chi_m"][:, :2] - p0) @ n), label="master")
+    ax[0].plot(t, 1e3 * ((trace["chi_s"][:, :2] - p0) @ n), label="slave", ls="--")
+    ax[0].axhline(0.0, color="0.3", lw=0.8, label="wall")
+    ax[0].set_ylabel("depth (mm)")
+    ax[1].plot(t, trace["f_h_m"][:, :2] @ n, lw=0.8, label="F_h (operator)")
+    ax[1].plot(t, -(trace["force_ext_s"][:, :2] @ n), lw=0.8, label="-F_e (wall on slave)")
+    ax[1].plot(t, -(trace["f_render_m"][:, :2] @ n), lw=0.8, ls="--", label="-F_r (rendered on master)")
+    ax[1].set_ylabel("force along n (N)")
+    ax[2].plot(t, trace["energy_left_j"], lw=0.8, label="W left (slave -> master)")
+    ax[2].plot(t, trace["energy_right_j"], lw=0.8, label="W right (master -> slave)")
+    ax[2].axhline(0.0, color="0.3", lw=0.8)
+    ax[2].set_ylabel("channel energy (J)")
+    for a in ax:
+        a.legend(loc="upper right", fontsize=8)
+    ax[0].set_title(f"{title} contact")
+    ax[-1].set_xlabel("t (s)")
+    return _save(fig, path)

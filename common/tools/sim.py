@@ -83,7 +83,8 @@ class Lockstep:
         self._sensor_std = arch.force_noise_std_n
         self._sensor_bias = arch.force_bias_n
         self.coupled = arch.kind != "position-position"
-        self.master_coupling = MasterCoupling(arch, sc.h_s) if self.coupled else None
+        damping = sc.controller.master.damping if sc.controller.kind == "dsmc" else sc.controller.pd.damping
+        self.master_coupling = MasterCoupling(arch, sc.h_s, damping[:2]) if self.coupled else None
         self.slave_coupling = SlaveCoupling(arch, sc.h_s, self._initial_s) if self.coupled else None
         self._extra = {Side.MASTER: (_ZERO3, (0.0, 0.0), 0.0), Side.SLAVE: (_ZERO3, (0.0, 0.0), 0.0)}
         self.last_extra: tuple = ()
@@ -119,8 +120,8 @@ class Lockstep:
         f_sent = self._sensed(f_e)
         if self.coupled:
             mc, scp = self.master_coupling, self.slave_coupling
-            xd_m, f_r = mc.step(self.master.own_state_estimate_tuple(), link_m.peer_force, link_m.peer_wave,
-                                link_m.peer_energy_j, safe_m)
+            xd_m, f_r = mc.step(self.master.own_state_estimate_tuple(), xd_m, link_m.peer_force,
+                                link_m.peer_wave, link_m.peer_energy_j, safe_m)
             xdn_m = xd_m
             xd_s, xdn_s = scp.step(xd_s, link_s.peer_wave, link_s.peer_energy_j, f_sent, safe_s)
             f_m = np.array((f_h[0] + f_r[0], f_h[1] + f_r[1], f_h[2] + f_r[2]))

@@ -48,7 +48,11 @@ CONTACT_VARIANTS: list[tuple[str, str | None, list[str]]] = [
         "architecture.kind=position-position", "architecture.passivity=off"]),
     ("position-force, no passivity", None, ["architecture.kind=position-force", "architecture.passivity=off"]),
     ("position-force + TDPA", None, ["architecture.kind=position-force", "architecture.passivity=tdpa"]),
-    ("wave variables (b = 100 N s/m)", None, ["architecture.kind=wave", "architecture.passivity=off"]),
+    ("position-force, no passivity, push (force-source operator)", None, [
+        "architecture.kind=position-force", "architecture.passivity=off", "operator.profile=push"]),
+    ("position-force + TDPA, push (force-source operator)", None, [
+        "architecture.kind=position-force", "architecture.passivity=tdpa", "operator.profile=push"]),
+    ("wave variables (b = 40 N s/m)", None, ["architecture.kind=wave", "architecture.passivity=off"]),
     ("delayed PD (position-position)", None, [
         "controller.kind=pd", "architecture.kind=position-position", "architecture.passivity=off"]),
 ]
@@ -59,7 +63,8 @@ CONTACT_KEYS = [
     ("felt_stiffness_npm", "felt stiffness (N/m)", "{:.4g}"),
     ("force_tracking_error", "force error", "{:.1%}"),
     ("ripple", "ripple", "{:.1%}"),
-    ("contact_losses", "contact losses", "{}"),
+    ("contact_losses", "contact losses in holds", "{}"),
+    ("impact_bounces", "impact bounces", "{}"),
     ("slave_penetration_max_m", "slave penetration (mm)", "mm"),
     ("master_penetration_max_m", "master penetration (mm)", "mm"),
     ("drift_after_release_m", "drift after release (mm)", "mm"),
@@ -172,6 +177,12 @@ def write_outputs(result, out: Path, plots: bool = True) -> None:
     np.savez_compressed(out / "trace.npz", **result.trace)
     if plots:
         write_all(result.trace, out, result.scenario.name)
+        env = result.scenario.environment
+        if env.kind == "wall":
+            from common.tools.plots import contact_plot
+
+            contact_plot(result.trace, out / "contact.png", tuple(np.asarray(env.normal) / np.hypot(*env.normal)),
+                         (env.wall_x_m, env.wall_y_m), result.scenario.name)
 
 
 def json_safe(v):
