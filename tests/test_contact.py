@@ -182,3 +182,31 @@ def test_contact_position_force_tdpa_feels_the_wall_and_keeps_energy():
                                             "architecture.passivity=off",
                                             "architecture.slave_force_input=measured"])).metrics
     assert pp["felt_stiffness_npm"] < 100.0   # the issue's finding: a wall feels like free space
+
+
+def test_real_time_side_loops_carry_and_render_the_force_channel():
+    """The real-time side loop runs the same force channel as the lockstep: the slave
+    publishes its sensed F_e and energy; a master running position-force renders a received
+    F_e on top of F_h."""
+    from common.parts import side_parts
+    from common.runtime.loop import FakeClock
+    from common.runtime.side_loop import SideLoop
+    from common.wire.packet import decode
+
+    sc = load_scenario("contact", ["environment.wall_x_m=2.0", "link.mode=latest"])  # the slave starts in the wall
+    out = []
+    slave = SideLoop(sc, side_parts("slave"), clock=FakeClock(), publish_state=out.append)
+    slave.step()
+    slave.step()
+    p = decode(out[-1])
+    assert p.force[0] < -1000.0   # 764 mm into a 10 kN/m wall: pushed back along -x
+    out.clear()
+    master = SideLoop(sc, side_parts("master"), clock=FakeClock(), publish_state=out.append)
+    peer = StateSender(Side.SLAVE, Codec(None), 9)
+    master.step()
+    t = master.clock.now_ns()
+    master.inbox.append((t, peer.encode(0, t, tuple(master.x0.tolist()), False, (-7.0, 0.0, 0.0), (0.0, 0.0), 0.1)))
+    rec = master.step()
+    assert master.link.peer_force == (-7.0, 0.0, 0.0)
+    f_h = decode(out[-1]).force   # the master's packet carries F_h
+    assert rec.force_ext[0] == pytest.approx(f_h[0] - 7.0)

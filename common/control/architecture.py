@@ -30,6 +30,8 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
+
 from common.control.passivity import (
     PortEnergy,
     limit_output_force,
@@ -210,3 +212,59 @@ class SlaveCoupling:
     @property
     def send_energy_j(self) -> float:
         return self.port.e_in_j
+
+
+class ForceChannel:
+    """One side's force channel per step, shared by the lockstep and the real-time side loop:
+    the slave senses its F_e (noise, bias) and reports it; under position-force or wave the
+    side's coupling (``MasterCoupling``/``SlaveCoupling``) sets its reference and, on the
+    master, the rendered force. ``extra`` is what the side's packet carries (force, wave,
+    energy_j); ``record`` is (F_r (3), W of the flow this side observes) for traces."""
+
+    def __init__(self, scenario, side: str, x0, rng=None):
+        arch = scenario.architecture
+        self.side = side
+        self.coupled = arch.kind != "position-position"
+        self._std = arch.force_noise_std_n
+        self._bias = arch.force_bias_n
+        self._rng = rng
+        self.coupling = None
+        if self.coupled and side == "master":
+            ctrl = scenario.controller
+            damping = ctrl.master.damping if ctrl.kind == "dsmc" else ctrl.pd.damping
+            self.coupling = MasterCoupling(arch, scenario.h_s, damping[:2])
+        elif self.coupled:
+            self.coupling = SlaveCoupling(arch, scenario.h_s, x0)
+        self.extra: tuple = ((0.0, 0.0, 0.0), (0.0, 0.0), 0.0)
+        self.record: tuple = ((0.0, 0.0, 0.0), math.nan)
+        self.sent_force: tuple = (0.0, 0.0, 0.0)
+
+    def sensed(self, f_e) -> tuple:
+        """The slave's reported F_e: a force sensor with white noise and a constant bias."""
+        if self._std > 0:
+            n = self._rng.normal(0.0, self._std, 2)
+            return (f_e[0] + n[0] + self._bias[0], f_e[1] + n[1] + self._bias[1], 0.0)
+        return (f_e[0] + self._bias[0], f_e[1] + self._bias[1], 0.0)
+
+    def step(self, own_x_hat, x_d, x_d_next, link, f_ext, safe: bool):
+        """-> (x_d, x_d_next, force applied to this side's arm). f_ext: F_h (master) or F_e (slave)."""
+        c = self.coupling
+        if self.side == "master":
+            f_h = (float(f_ext[0]), float(f_ext[1]), float(f_ext[2]))
+            self.sent_force = f_h
+            if c is None:
+                self.extra = (f_h, (0.0, 0.0), 0.0)
+                return x_d, x_d_next, f_ext
+            xd, f_r = c.step(own_x_hat, x_d, link.peer_force, link.peer_wave, link.peer_energy_j, safe)
+            self.extra = (f_h, c.u, c.send_energy_j)
+            self.record = (f_r, c.energy_j)
+            return xd, xd, np.array((f_h[0] + f_r[0], f_h[1] + f_r[1], f_h[2] + f_r[2]))
+        f_sent = self.sensed(f_ext)
+        self.sent_force = f_sent
+        if c is None:
+            self.extra = (f_sent, (0.0, 0.0), 0.0)
+            return x_d, x_d_next, f_ext
+        xd, xdn = c.step(x_d, link.peer_wave, link.peer_energy_j, f_sent, safe)
+        self.extra = (f_sent, c.w, c.send_energy_j)
+        self.record = ((0.0, 0.0, 0.0), c.energy_j)
+        return xd, xdn, f_ext

@@ -3,8 +3,10 @@
 ``SideLoop`` runs one side with an injected clock, injected outputs (``publish_state``,
 ``publish_telemetry`` callables) and the side's own pieces (``common.parts.SideParts``:
 the force source and its command key). Per step, exactly as ``common.tools.sim.Lockstep``:
-drain what arrived into the Link, take the reference, compute the external force,
-``SideCore.step``, encode and publish X^(j). Telemetry every ``telemetry_every`` steps.
+drain what arrived into the Link, take the reference, compute the external force, apply the
+force channel and the architecture (``common.control.architecture.ForceChannel``),
+``SideCore.step``, encode and publish X^(j) with its force channel. Telemetry every
+``telemetry_every`` steps.
 No Zenoh: unit tests drive it with ``FakeClock``; ``common.runtime.shell`` is the process.
 
 Time: the sample time of step j is the monotonic clock when the step starts
@@ -71,6 +73,7 @@ class SideLoop:
                                   else (secrets.randbits(32) or 1))
         self.x0 = self.core.own_state_estimate()
         self.force_source = force_source if force_source is not None else parts.force_source(sc)
+        self.channel = self._new_channel()
         self.clock = clock if clock is not None else MonotonicClock()
         # a short window keeps the live loop.stats() cheap (it sorts the window); the whole
         # run's period errors are kept in period_errors_ns for summary()
@@ -140,8 +143,18 @@ class SideLoop:
         self.inbox.clear()
         self.x0 = self.core.own_state_estimate()
         self.force_source.reset()
+        self.channel = self._new_channel()
         self._first_step = True
         self.resets += 1
+
+    def _new_channel(self):
+        """The side's force channel and architecture coupling (as the lockstep's)."""
+        from common.control.architecture import ForceChannel
+        from common.seeds import derive_seeds
+
+        sc = self.scenario
+        return ForceChannel(sc, self.side_name, tuple(self.x0.tolist()),
+                            np.random.default_rng(derive_seeds(sc.sim.seed, 5)[4]))
 
     def _drain(self) -> None:
         inbox = self.inbox
@@ -172,6 +185,9 @@ class SideLoop:
         j = core.j
         x_d, x_d_next, safe = hold_reference(self.link, self.x0, now)
         f = self.force_source.force(core.arm)
+        ch = self.channel
+        x_d, x_d_next, f = ch.step(core.own_state_estimate_tuple() if ch.coupled else None, x_d, x_d_next,
+                                   self.link, f, safe)
         q = core.arm.skel.getPositions() if self.steps % self.telemetry_every == 0 else None
         # X^(j) is the observer's estimate before this step's update, so once the observer
         # runs it is known before the physics step: publish it first (the peer gets it a
@@ -210,10 +226,11 @@ class SideLoop:
     def _publish(self, j: int, now: int, x_hat, safe: bool) -> None:
         sender = self.sender
         pkt = None
+        extra = self.channel.extra  # force, wave, energy_j of this step
         if self.on_state_packet is None:
-            data = sender.encode(j, now, x_hat, safe)
+            data = sender.encode(j, now, x_hat, safe, *extra)
         else:
-            pkt = sender.packet(j, now, x_hat, safe)
+            pkt = sender.packet(j, now, x_hat, safe, *extra)
             data = sender.codec.encode(pkt)
         try:
             self.publish_state(data)

@@ -93,6 +93,6 @@ def contact_plot(trace: dict, path: Path, normal, point, title: str = "") -> Pat
     ax[2].set_ylabel("channel energy (J)")
     for a in ax:
         a.legend(loc="upper right", fontsize=8)
-    ax[0].set_title(f"{title} contact")
+    ax[0].set_title(title or "contact")
     ax[-1].set_xlabel("t (s)")
     return _save(fig, path)

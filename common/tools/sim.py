@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.control.architecture import MasterCoupling, SlaveCoupling
+from common.control.architecture import ForceChannel
 from common.control.side import RECORD_SIZE, ROW_LAYOUT, SideCore, compile_kernels
 from common.control.sliding_mode import switching_band
 from common.metrics import compute, contact_metrics
@@ -31,7 +31,6 @@ TRACE_VECTORS = ("chi", "chi_dot", "chi_hat", "chi_dot_hat", "theta_hat", "theta
 # the force channel's per-step trace (beyond the records): name, width
 EXTRA_LAYOUT = (("f_h_m", 3), ("f_render_m", 3), ("f_e_sent_s", 3), ("energy_right_j", 1),
                 ("energy_left_j", 1))
-_ZERO3 = (0.0, 0.0, 0.0)
 
 
 @dataclass
@@ -76,17 +75,12 @@ class Lockstep:
         self.slave_force = slave_force or side_parts("slave").force_source(sc)
         self._master_arm = self.master.arm
         self._slave_arm = self.slave.arm
-        # the force channel: the slave's sensed F_e (its own noise stream), the couplings of
-        # the architectures beyond the paper's (common.control.architecture)
-        arch = sc.architecture
-        self._sensor_rng = np.random.default_rng(_seeds(sc.sim.seed, 5)[4])
-        self._sensor_std = arch.force_noise_std_n
-        self._sensor_bias = arch.force_bias_n
-        self.coupled = arch.kind != "position-position"
-        damping = sc.controller.master.damping if sc.controller.kind == "dsmc" else sc.controller.pd.damping
-        self.master_coupling = MasterCoupling(arch, sc.h_s, damping[:2]) if self.coupled else None
-        self.slave_coupling = SlaveCoupling(arch, sc.h_s, self._initial_s) if self.coupled else None
-        self._extra = {Side.MASTER: (_ZERO3, (0.0, 0.0), 0.0), Side.SLAVE: (_ZERO3, (0.0, 0.0), 0.0)}
+        # the force channel (common.control.architecture): the slave's sensed F_e (its own
+        # noise stream), the couplings of the architectures beyond the paper's
+        self.channel_m = ForceChannel(sc, "master", self._initial_m)
+        self.channel_s = ForceChannel(sc, "slave", self._initial_s,
+                                      np.random.default_rng(_seeds(sc.sim.seed, 5)[4]))
+        self._channels = {Side.MASTER: self.channel_m, Side.SLAVE: self.channel_s}
         self.last_extra: tuple = ()
         self.j = 0
         compile_kernels(sc)  # not in the first step's (or the run's measured) time
@@ -95,15 +89,8 @@ class Lockstep:
         return hold_reference(link, self.initial[own], now_ns)  # start pose until the first packet
 
     def _send(self, side: Side, em: Emulator, x_hat, safe: bool, now_ns: int) -> None:
-        force, wave, energy = self._extra[side]  # the force channel of this step
+        force, wave, energy = self._channels[side].extra  # the force channel of this step
         em.send(self._senders[side].encode(self.j, now_ns, x_hat, safe, force, wave, energy), now_ns)
-
-    def _sensed(self, f_e) -> tuple:
-        """The slave's reported F_e: a force sensor with white noise and a constant bias."""
-        if self._sensor_std > 0:
-            n = self._sensor_rng.normal(0.0, self._sensor_std, 2)
-            return (f_e[0] + n[0] + self._sensor_bias[0], f_e[1] + n[1] + self._sensor_bias[1], 0.0)
-        return (f_e[0] + self._sensor_bias[0], f_e[1] + self._sensor_bias[1], 0.0)
 
     def step(self):
         j = self.j
@@ -117,22 +104,10 @@ class Lockstep:
         xd_s, xdn_s, safe_s = link_s.hold(self._initial_s, now)
         f_h = self.master_force.force(self._master_arm)
         f_e = self.slave_force.force(self._slave_arm)
-        f_sent = self._sensed(f_e)
-        if self.coupled:
-            mc, scp = self.master_coupling, self.slave_coupling
-            xd_m, f_r = mc.step(self.master.own_state_estimate_tuple(), xd_m, link_m.peer_force,
-                                link_m.peer_wave, link_m.peer_energy_j, safe_m)
-            xdn_m = xd_m
-            xd_s, xdn_s = scp.step(xd_s, link_s.peer_wave, link_s.peer_energy_j, f_sent, safe_s)
-            f_m = np.array((f_h[0] + f_r[0], f_h[1] + f_r[1], f_h[2] + f_r[2]))
-            self._extra[Side.MASTER] = (tuple(f_h.tolist()), mc.u, mc.send_energy_j)
-            self._extra[Side.SLAVE] = (f_sent, scp.w, scp.send_energy_j)
-            self.last_extra = (f_h, f_r, f_sent, scp.energy_j, mc.energy_j)
-        else:
-            f_m = f_h
-            self._extra[Side.MASTER] = (tuple(f_h.tolist()), (0.0, 0.0), 0.0)
-            self._extra[Side.SLAVE] = (f_sent, (0.0, 0.0), 0.0)
-            self.last_extra = (f_h, _ZERO3, f_sent, np.nan, np.nan)
+        cm, cs = self.channel_m, self.channel_s
+        xd_m, xdn_m, f_m = cm.step(self.master.own_state_estimate_tuple(), xd_m, xdn_m, link_m, f_h, safe_m)
+        xd_s, xdn_s, _ = cs.step(None, xd_s, xdn_s, link_s, f_e, safe_s)
+        self.last_extra = (f_h, cm.record[0], cs.sent_force, cs.record[1], cm.record[1])
         rec_m = self.master.step(xd_m, xdn_m, f_m, safe_m)
         rec_s = self.slave.step(xd_s, xdn_s, f_e, safe_s)
         send = self._send  # an instance attribute may replace it (tests hook it)

@@ -182,7 +182,9 @@ def write_outputs(result, out: Path, plots: bool = True) -> None:
             from common.tools.plots import contact_plot
 
             contact_plot(result.trace, out / "contact.png", tuple(np.asarray(env.normal) / np.hypot(*env.normal)),
-                         (env.wall_x_m, env.wall_y_m), result.scenario.name)
+                         (env.wall_x_m, env.wall_y_m),
+                         f"{result.scenario.name}: {result.scenario.architecture.kind}, "
+                         f"passivity {result.scenario.architecture.passivity}")
 
 
 def json_safe(v):
