@@ -95,7 +95,7 @@ def compute(trace: dict, h_s: float, delay_m2s_s: float, release_s: float,
     }
 
 
-# -- contact (CONTACT.md 'Metrics') ---------------------------------------------------
+# -- contact (README 'Contact and force feedback') ---------------------------------
 STEADY_CONTACT_S = 0.5     # steady contact: the slave in contact for the last 0.5 s ...
 STEADY_SPEED_MPS = 0.01    # ... and the master slower than 1 cm/s
 HOLD_MIN_S = 1.0           # a hold: a run of steady-contact samples at least this long

@@ -52,7 +52,7 @@ def hand_target(cfg, t_s: float, start) -> tuple[np.ndarray, np.ndarray]:
 
 
 class HandArm:
-    """Human-arm impedance around the scripted hand path (CONTACT.md 'Operator models'):
+    """Human-arm impedance around the scripted hand path (Hogan; Kuchenbecker et al.):
     F_h = K_h (x_hand - x_m) + B_h (v_hand - v_m) in (x, y), no torque on phi; 0 from
     release_s on. Pure: ``force(t, chi, chi_dot)``; ``start`` is x_m(0)."""
 
