@@ -61,4 +61,7 @@ class EnvironmentSource:
         return False  # the environment takes no live commands
 
     def telemetry(self) -> dict:
-        return {"environment": self.env.kind}
+        if self._free:
+            return {"environment": self.env.kind}
+        nx, ny, px, py = wall_geometry(self.env)
+        return {"environment": self.env.kind, "wall": {"normal": [nx, ny], "point_m": [px, py]}}

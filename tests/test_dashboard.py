@@ -357,3 +357,23 @@ def test_cli_dashboard_prints_url_and_runs(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     assert f"bilateral dashboard: http://127.0.0.1:{port}" in r.stdout
     assert "ticks, tick p50" in r.stdout
+
+
+def test_contact_telemetry_rows_and_the_wall_segment():
+    """The force channel's telemetry lands in the contact and energy plots; the slave's wall
+    is a segment through its point along its surface."""
+    from common.dashboard import model as dm
+
+    slave = {"v": 1, "side": "slave", "chi": [2.8, 3.3, 1.5], "wall": {"normal": [1.0, 0.0], "point_m": [2.8, 0.0]},
+             "force_channel": {"force_sent": [-19.0, 0.0, 0.0], "force_rendered": [0, 0, 0], "energy_j": 0.4}}
+    master = {"v": 1, "side": "master", "chi": [2.81, 3.3, 1.5],
+              "force_channel": {"force_sent": [20.0, 0.0, 0.0], "force_rendered": [-18.5, 0.0, 0.0],
+                                "energy_j": None}}
+    row = dm.derive_row(master, slave, None, 0.3)
+    assert row[dm.COL["f_sent_s_x"]] == -19.0 and row[dm.COL["f_sent_m_x"]] == 20.0
+    assert row[dm.COL["f_render_m_x"]] == -18.5 and row[dm.COL["energy_s"]] == 0.4
+    assert np.isnan(row[dm.COL["energy_m"]])
+    seg = dm.wall_segment(slave, 1.0)
+    np.testing.assert_allclose(seg, [[2.8, -1.0], [2.8, 1.0]])
+    assert dm.wall_segment({"side": "slave"}) is None
+    assert dm.wall_segment({"wall": {"normal": [0, 0], "point_m": [1, 2]}}) is None

@@ -382,6 +382,13 @@ class Dashboard:
         self._tick_ms.append(now, [(time.perf_counter() - t_start) * 1e3])
 
     def _update_scene(self, now: float, gizmo_to_master: bool, gizmo_target) -> None:
+        if not getattr(self, "_wall_drawn", False):
+            seg = dm.wall_segment(self.model.latest["slave"])
+            if seg is not None:  # the slave's wall, drawn once in its frame
+                off = np.asarray(BASE_OFFSET["slave"])
+                self.server.scene.add_line_segments(
+                    "/slave/wall", points=self._link_points(seg, off), colors=(200, 60, 60), thickness=0.08)
+                self._wall_drawn = True
         for side in dm.SIDES:
             arm = self.model.arm(side)
             if arm is None:

@@ -192,6 +192,8 @@ def _columns() -> list[str]:
         for name in ("chi", "x_d", "s", "band", "theta_hat", "theta_true", "u"):
             cols += [f"{name}_{k}_{a}" for a in AXES]
         cols += [f"pos_est_err_{k}", f"safe_{k}"]
+        cols += [f"f_sent_{k}_{a}" for a in AXES] + [f"energy_{k}"]
+    cols += ["f_render_m_" + a for a in AXES]
     cols += ["sync_err", "track_err", "track_delay_s"]
     return cols
 
@@ -211,6 +213,25 @@ def _vec3(msg: Mapping[str, Any] | None, key: str) -> np.ndarray:
             if isinstance(x, (int, float)) and not isinstance(x, bool):
                 out[i] = float(x)
     return out
+
+
+def wall_segment(slave: Mapping[str, Any] | None, half_length_m: float = 1.5) -> np.ndarray | None:
+    """The slave's wall surface as a (2, 2) segment in its task plane (through the wall's
+    point, along its surface), from its telemetry's ``wall``; None without a wall."""
+    wall = slave.get("wall") if slave is not None else None
+    if not isinstance(wall, Mapping):
+        return None
+    try:
+        nx, ny = (float(v) for v in wall["normal"])
+        px, py = (float(v) for v in wall["point_m"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    if not all(math.isfinite(v) for v in (nx, ny, px, py)) or math.hypot(nx, ny) == 0:
+        return None
+    n = math.hypot(nx, ny)
+    tx, ty = -ny / n, nx / n
+    return np.array([[px - half_length_m * tx, py - half_length_m * ty],
+                     [px + half_length_m * tx, py + half_length_m * ty]])
 
 
 def position_error(a: np.ndarray, b: np.ndarray) -> float:
@@ -255,6 +276,16 @@ def derive_row(master: Mapping[str, Any] | None, slave: Mapping[str, Any] | None
         row[COL[f"pos_est_err_{k}"]] = position_error(chi, _vec3(msg, "chi_hat"))
         if msg is not None:
             row[COL[f"safe_{k}"]] = 1.0 if msg.get("safe") else 0.0
+            fc = msg.get("force_channel")
+            if isinstance(fc, Mapping):
+                i = COL[f"f_sent_{k}_x"]
+                row[i:i + 3] = _vec3(fc, "force_sent")
+                e = fc.get("energy_j")
+                if isinstance(e, (int, float)) and not isinstance(e, bool):
+                    row[COL[f"energy_{k}"]] = float(e)
+                if side == "master":
+                    i = COL["f_render_m_x"]
+                    row[i:i + 3] = _vec3(fc, "force_rendered")
     row[COL["sync_err"]] = position_error(chis["master"], chis["slave"])
     if chi_m_delayed is not None:
         row[COL["track_err"]] = position_error(chis["slave"], np.asarray(chi_m_delayed, dtype=float))
@@ -306,6 +337,13 @@ PLOTS: tuple[PlotSpec, ...] = (
     )),
     PlotSpec("force", "control force u ({a}; N or N m)", "N", (
         SeriesSpec("u_m", "u_m_{a}", "master"), SeriesSpec("u_s", "u_s_{a}", "slave"),
+    )),
+    PlotSpec("contact", "contact forces ({a}): operator F_h, wall F_e (slave, as sent), rendered F_r (N)", "N", (
+        SeriesSpec("F_h", "f_sent_m_{a}", "master"), SeriesSpec("F_e", "f_sent_s_{a}", "slave"),
+        SeriesSpec("F_r", "f_render_m_{a}", "master", dash=True),
+    )),
+    PlotSpec("energy", "channel energy W (TDPA observer): left flow at the master, right at the slave (J)", "J", (
+        SeriesSpec("W_left", "energy_m", "master"), SeriesSpec("W_right", "energy_s", "slave"),
     )),
     PlotSpec("errors", "sync error and delayed tracking error (m)", "m", (
         SeriesSpec("sync", "sync_err", "sync"), SeriesSpec("track", "track_err", "track"),

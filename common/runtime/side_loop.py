@@ -262,6 +262,11 @@ class SideLoop:
         msg["divergences"] = self.divergences
         msg["invalid_control"] = self.invalid_control
         msg.update(self.force_source.telemetry())
+        ch = self.channel
+        arch = self.scenario.architecture
+        msg["force_channel"] = {"architecture": arch.kind, "passivity": arch.passivity,
+                                "force_sent": list(ch.sent_force), "force_rendered": list(ch.record[0]),
+                                "energy_j": ch.record[1]}
         return msg
 
     def _telemetry(self, j, now, rec, q, safe) -> None:

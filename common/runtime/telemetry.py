@@ -28,7 +28,11 @@ Added by the real-time sides (common.runtime.side_loop.SideLoop), beyond ``build
   resets, divergences, invalid_control   run-level counters
   operator           master: {mode, script_time_s, target, stiffness_npm, damping_nspm,
                      accepted, invalid, last_error}
-  environment        slave: the environment kind
+  environment        slave: the environment kind; wall: slave, with a wall, its geometry
+                     {normal: [nx, ny] (unit, into the wall), point_m: [x, y]}
+  force_channel      {architecture, passivity, force_sent: the packet's force (master F_h,
+                     slave F_e as sensed), force_rendered: master F_r (3), energy_j: W of the
+                     flow this side observes (null under position-position)}
 """
 from __future__ import annotations
 
