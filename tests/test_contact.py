@@ -210,3 +210,29 @@ def test_real_time_side_loops_carry_and_render_the_force_channel():
     assert master.link.peer_force == (-7.0, 0.0, 0.0)
     f_h = decode(out[-1]).force   # the master's packet carries F_h
     assert rec.force_ext[0] == pytest.approx(f_h[0] - 7.0)
+
+
+def test_real_time_traces_give_the_lockstep_contact_metrics():
+    """Two side loops stepped together (FakeClock, no delay) record the force channel, and
+    the demo's combined trace yields the contact metrics as the lockstep does."""
+    from common.metrics import contact_metrics
+    from common.parts import side_parts
+    from common.runtime.loop import FakeClock
+    from common.runtime.side_loop import SideLoop
+    from common.runtime.trace import combined_trace
+
+    sc = load_scenario("contact", ["sim.duration_s=10", "link.mode=latest"])
+    clock = FakeClock()
+    sides = {}
+    for name in ("master", "slave"):
+        peer = "slave" if name == "master" else "master"
+        sides[name] = SideLoop(sc, side_parts(name), clock=clock, record_trace=True,
+                               publish_state=lambda b, peer=peer: sides[peer].inbox.append((clock.now_ns(), b)))
+    for _ in range(10000):
+        sides["master"].step()
+        sides["slave"].step()
+    tr = combined_trace(sides["master"].trace.arrays(), sides["slave"].trace.arrays(), sc.h_s)
+    m = contact_metrics(tr, sc.h_s, (1.0, 0.0), (2.8, 0.0), 25.0)
+    assert m["contacts"] >= 1 and m["steady_contact_s"] > 0.5
+    assert m["felt_stiffness_npm"] >= 2000.0   # position-force renders the wall (P-P: about 16 N/m)
+    assert m["energy_left_j_min"] >= 0.0 and m["energy_right_j_min"] >= 0.0

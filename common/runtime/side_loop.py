@@ -205,7 +205,7 @@ class SideLoop:
         self.safe = safe
         self.last_record = rec
         if self.trace is not None:
-            self.trace.append(rec, j, now, safe)
+            self.trace.append(rec, j, now, safe, self.channel)
         if q is not None:
             self._tel_pending = (j, now, rec, q, safe)   # newest wins
         if self._tel_pending is not None:

@@ -8,7 +8,10 @@ from pathlib import Path
 import numpy as np
 
 TRACE_FIELDS = {"chi": 3, "chi_dot": 3, "chi_hat": 3, "chi_dot_hat": 3, "theta_hat": 3, "theta_true": 3,
-                "s": 3, "u": 3, "tau": 3, "force_ext": 3, "x_d": 6}
+                "s": 3, "u": 3, "tau": 3, "force_ext": 3, "x_d": 6,
+                # the force channel (common.control.architecture.ForceChannel): the packet's
+                # force, the master's rendered F_r, W of the flow the side observes
+                "force_sent": 3, "force_rendered": 3, "energy_j": 1}
 
 
 class TraceBuffer:
@@ -34,7 +37,7 @@ class TraceBuffer:
         self._i = 0
         return c
 
-    def append(self, rec, j: int, sample_ns: int, safe: bool) -> None:
+    def append(self, rec, j: int, sample_ns: int, safe: bool, channel=None) -> None:
         c = self.chunks[-1] if self._i < self.CHUNK else self._new_chunk()
         i = self._i
         c["chi"][i] = rec.chi
@@ -48,6 +51,10 @@ class TraceBuffer:
         c["tau"][i] = rec.tau
         c["force_ext"][i] = rec.force_ext
         c["x_d"][i] = rec.x_d
+        if channel is not None:
+            c["force_sent"][i] = channel.sent_force
+            c["force_rendered"][i] = channel.record[0]
+            c["energy_j"][i] = channel.record[1]
         c["safe"][i] = safe
         c["sample_ns"][i] = sample_ns
         c["j"][i] = j
@@ -83,12 +90,18 @@ def combined_trace(master: dict, slave: dict, h_s: float) -> dict:
     grid = lo + np.arange(n) * h_s
     out = {"t_s": grid}
     for side, tr, t in (("m", master, tm), ("s", slave, ts)):
-        for k in TRACE_FIELDS:
-            a = tr[k]
+        for k, w in TRACE_FIELDS.items():
+            a = tr[k] if k in tr else np.full((len(t), w), np.nan)  # a trace from before the field
             out[f"{k}_{side}"] = np.column_stack([np.interp(grid, t, a[:, c]) for c in range(a.shape[1])]) \
                 if n else np.zeros((0, a.shape[1]))
         idx = np.clip(np.searchsorted(t, grid), 0, len(t) - 1)
         out[f"safe_{side}"] = tr["safe"][idx] if n else np.zeros(0, bool)
+    # the lockstep's names for the force channel (common.tools.sim EXTRA_LAYOUT)
+    out["f_h_m"] = out["force_sent_m"]
+    out["f_render_m"] = out["force_rendered_m"]
+    out["f_e_sent_s"] = out["force_sent_s"]
+    out["energy_left_j"] = out["energy_j_m"][:, 0]
+    out["energy_right_j"] = out["energy_j_s"][:, 0]
     return out
 
 

@@ -110,6 +110,14 @@ def summarize(out_dir: Path, sc) -> dict:
             release = sc.operator.release_s if sc.operator.profile != "none" else 0.0
             delay = sc.network.m2s.delay_ms / 1e3 if sc.realtime.use_netem else 0.0
             summary["metrics"] = compute(trace, sc.h_s, delay, release, sc.sim.divergence_force_n)
+            env = sc.environment
+            if env.kind == "wall":  # as the lockstep (common.tools.sim)
+                from common.metrics import contact_metrics
+
+                norm = math.hypot(*env.normal)
+                summary["metrics"].update(contact_metrics(
+                    trace, sc.h_s, (env.normal[0] / norm, env.normal[1] / norm), (env.wall_x_m, env.wall_y_m),
+                    release))
             summary["metrics"]["trace_grid"] = "master sample time - master start, h steps"
         else:
             summary["metrics"] = None
