@@ -236,3 +236,30 @@ def test_real_time_traces_give_the_lockstep_contact_metrics():
     assert m["contacts"] >= 1 and m["steady_contact_s"] > 0.5
     assert m["felt_stiffness_npm"] >= 2000.0   # position-force renders the wall (P-P: about 16 N/m)
     assert m["energy_left_j_min"] >= 0.0 and m["energy_right_j_min"] >= 0.0
+
+
+def test_reaction_force_observer_recovers_a_known_contact_force():
+    """With Theta^ = the true Theta of the nominal model (masses x k) for an arm pushed by
+    F_e, the reaction force observer returns F_e (closed form, any pose and torque)."""
+    from common.control.architecture import reaction_force
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(3, 3))
+    M = A @ A.T + 3 * np.eye(3)
+    g, dq, tau = rng.normal(size=3), rng.normal(size=3), rng.normal(size=3)
+    J = rng.normal(size=(3, 3)) + 2 * np.eye(3)
+    k, d = 0.8, 0.5
+    F = np.array([-19.0, 4.0, 0.0])
+    Mi = np.linalg.inv(M)
+    # Theta = chi'' - f - H u: the J' q' and C q' terms cancel between chi'' and f
+    theta = J @ Mi @ (tau - g - d * dq + J.T @ F) - J @ Mi @ tau / k
+    np.testing.assert_allclose(reaction_force(M, g, dq, J, theta, tau, k, d), F, atol=1e-9)
+
+
+def test_sensorless_contact_feels_the_wall():
+    from common.tools.sim import simulate
+
+    m = simulate(load_scenario("contact", ["sim.duration_s=12", "architecture.force_source=observer"])).metrics
+    assert m["status"] == "ok" and m["felt_stiffness_npm"] >= 2000.0 and m["force_tracking_error"] <= 0.10
+    with pytest.raises(ConfigError, match="force_source"):
+        load_scenario("contact", ["architecture.force_source=observer", "architecture.slave_force_input=measured"])

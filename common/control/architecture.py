@@ -54,7 +54,10 @@ class ArchitectureConfig:
     # 20 N/m) or lumped (F_e is part of the slave's Theta and its disturbance compensation
     # pushes back: the slave holds the master's position, a disturbance-observer servo)
     slave_force_input: Literal["measured", "lumped"] = "measured"
-    # the slave's reported interaction force: F_e + white noise + a constant bias (a sensor)
+    # the slave's reported interaction force: sensor = F_e + white noise + a constant bias;
+    # observer = sensorless, the reaction force observer on the slave's lumped disturbance
+    # estimate (``reaction_force``; needs slave_force_input = lumped)
+    force_source: Literal["sensor", "observer"] = "sensor"
     force_noise_std_n: float = 0.0
     force_bias_n: tuple[float, float] = (0.0, 0.0)
     # rendered force = force_scale * received F_e, each component bounded by render_limit_n
@@ -91,8 +94,27 @@ class ArchitectureConfig:
         positive("wave_impedance_nspm", self.wave_impedance_nspm)
         positive("wave_force_cutoff_hz", self.wave_force_cutoff_hz, allow_zero=True)
         positive("port_velocity_cutoff_hz", self.port_velocity_cutoff_hz, allow_zero=True)
+        if self.force_source == "observer" and self.slave_force_input != "lumped":
+            raise ConfigError("force_source", "observer needs slave_force_input = 'lumped' (F_e must be in "
+                              "the slave's Theta to be estimated from it)")
         if self.passivity == "tdpa" and self.kind != "position-force":
             raise ConfigError("passivity", f"tdpa is for kind = 'position-force', got kind = {self.kind!r}")
+
+
+def reaction_force(M, g, dq, J, theta_hat, tau_prev, k: float, joint_damping: float) -> tuple:
+    """Sensorless F_e: the reaction force observer (Ohnishi, Shibata, Murakami, IEEE/ASME TMech
+    1996; Katsura, Matsumoto, Ohnishi, IEEE TIE 2007): the lumped disturbance estimate minus its
+    identified free-space part, through the identified task inertia. With Theta = chi'' - f - H u
+    for the nominal model (masses x k: f = J' q' - J M^-1 C q', H u = J M^-1 J^T u / k) and the
+    identified arm M q'' + C q' + g = tau - d q' + J^T F_e:
+    Theta_free = J M^-1 ((1 - 1/k) tau - g - d q'), and
+    F_e^ = J^-T M J^-1 (Theta^ - Theta_free) = J^-T (M J^-1 Theta^ - (1 - 1/k) tau + g + d q').
+    M, g: joint mass matrix and gravity forces (3x3, 3); J task Jacobian (3x3); tau_prev: the
+    controller's joint torque of the last step. Returns (F_x, F_y, 0): the wall acts in (x, y)."""
+    Ji = np.linalg.inv(J)
+    w = M @ (Ji @ np.asarray(theta_hat)) - (1.0 - 1.0 / k) * np.asarray(tau_prev) + g + joint_damping * dq
+    f = Ji.T @ w
+    return (float(f[0]), float(f[1]), 0.0)
 
 
 def _clip(x: float, m: float) -> float:
@@ -225,6 +247,10 @@ class ForceChannel:
         arch = scenario.architecture
         self.side = side
         self.coupled = arch.kind != "position-position"
+        self._observer = arch.force_source == "observer" and side == "slave"
+        self._k = scenario.arm.nominal_mass_factor
+        self._joint_damping = scenario.arm.joint_damping_nms_per_rad
+        self.estimate: tuple = (0.0, 0.0, 0.0)
         self._std = arch.force_noise_std_n
         self._bias = arch.force_bias_n
         self._rng = rng
@@ -246,6 +272,18 @@ class ForceChannel:
             return (f_e[0] + n[0] + self._bias[0], f_e[1] + n[1] + self._bias[1], 0.0)
         return (f_e[0] + self._bias[0], f_e[1] + self._bias[1], 0.0)
 
+    def observe(self, core, prev_tau) -> None:
+        """The slave's sensorless F_e^ before its step (``force_source = "observer"``): from its
+        arm (the identified model), its observer's Theta^ and the last step's joint torque."""
+        if not self._observer or prev_tau is None:
+            return
+        arm = core.arm
+        sk = arm.skel
+        _, dq = arm.joint_state()
+        st = arm.state()
+        self.estimate = reaction_force(sk.getMassMatrix(), sk.getGravityForces(), dq, st.J,
+                                       core.observer._z[6:9], prev_tau, self._k, self._joint_damping)
+
     def step(self, own_x_hat, x_d, x_d_next, link, f_ext, safe: bool):
         """-> (x_d, x_d_next, force applied to this side's arm). f_ext: F_h (master) or F_e (slave)."""
         c = self.coupling
@@ -259,7 +297,7 @@ class ForceChannel:
             self.extra = (f_h, c.u, c.send_energy_j)
             self.record = (f_r, c.energy_j)
             return xd, xd, np.array((f_h[0] + f_r[0], f_h[1] + f_r[1], f_h[2] + f_r[2]))
-        f_sent = self.sensed(f_ext)
+        f_sent = self.estimate if self._observer else self.sensed(f_ext)
         self.sent_force = f_sent
         if c is None:
             self.extra = (f_sent, (0.0, 0.0), 0.0)

@@ -186,6 +186,8 @@ class SideLoop:
         x_d, x_d_next, safe = hold_reference(self.link, self.x0, now)
         f = self.force_source.force(core.arm)
         ch = self.channel
+        if self.last_record is not None:
+            ch.observe(core, self.last_record.tau)
         x_d, x_d_next, f = ch.step(core.own_state_estimate_tuple() if ch.coupled else None, x_d, x_d_next,
                                    self.link, f, safe)
         q = core.arm.skel.getPositions() if self.steps % self.telemetry_every == 0 else None

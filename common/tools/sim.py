@@ -81,6 +81,7 @@ class Lockstep:
         self.channel_s = ForceChannel(sc, "slave", self._initial_s,
                                       np.random.default_rng(_seeds(sc.sim.seed, 5)[4]))
         self._channels = {Side.MASTER: self.channel_m, Side.SLAVE: self.channel_s}
+        self._tau_s = None  # the slave's last joint torque (its sensorless force estimate)
         self.last_extra: tuple = ()
         self.j = 0
         compile_kernels(sc)  # not in the first step's (or the run's measured) time
@@ -106,10 +107,12 @@ class Lockstep:
         f_e = self.slave_force.force(self._slave_arm)
         cm, cs = self.channel_m, self.channel_s
         xd_m, xdn_m, f_m = cm.step(self.master.own_state_estimate_tuple(), xd_m, xdn_m, link_m, f_h, safe_m)
+        cs.observe(self.slave, self._tau_s)
         xd_s, xdn_s, _ = cs.step(None, xd_s, xdn_s, link_s, f_e, safe_s)
         self.last_extra = (f_h, cm.record[0], cs.sent_force, cs.record[1], cm.record[1])
         rec_m = self.master.step(xd_m, xdn_m, f_m, safe_m)
         rec_s = self.slave.step(xd_s, xdn_s, f_e, safe_s)
+        self._tau_s = rec_s.tau
         send = self._send  # an instance attribute may replace it (tests hook it)
         send(Side.MASTER, self.m2s, rec_m.x_hat_tuple, safe_m, now)
         send(Side.SLAVE, self.s2m, rec_s.x_hat_tuple, safe_s, now)
