@@ -263,3 +263,22 @@ def test_sensorless_contact_feels_the_wall():
     assert m["status"] == "ok" and m["felt_stiffness_npm"] >= 2000.0 and m["force_tracking_error"] <= 0.10
     with pytest.raises(ConfigError, match="force_source"):
         load_scenario("contact", ["architecture.force_source=observer", "architecture.slave_force_input=measured"])
+
+
+@pytest.mark.slow
+def test_contact_stable_for_120_s_with_jitter_and_loss():
+    """The issue's stability target, one case: 120 s, delay 300 ms +- 30 ms, 5 % loss, the
+    hand path cycled (10 holds); position-force + TDPA keeps W >= 0 and loses no hold."""
+    import json
+
+    from common.tools.sim import simulate
+
+    cyc = [(1.0, 0.0), (4.0, 0.076), (10.0, 0.076), (12.0, 0.0), (14.0, 0.0), (16.0, 0.076), (21.0, 0.076),
+           (23.0, 0.0)]
+    path = [(0.0, 0.0)] + [(t + 23.0 * c, v) for c in range(5) for t, v in cyc]
+    m = simulate(load_scenario("contact", [
+        "sim.duration_s=120", "operator.release_s=117", f"operator.hand_path_m={json.dumps(path)}",
+        'network.m2s="delay 300ms 30ms loss 5%"', 'network.s2m="delay 300ms 30ms loss 5%"'])).metrics
+    assert m["status"] == "ok" and m["holds"] == 10 and m["contact_losses"] == 0
+    assert m["felt_stiffness_npm"] >= 2000.0
+    assert m["energy_left_j_min"] >= 0.0 and m["energy_right_j_min"] >= 0.0

@@ -48,6 +48,8 @@ CONTACT_VARIANTS: list[tuple[str, str | None, list[str]]] = [
         "architecture.kind=position-position", "architecture.passivity=off"]),
     ("position-force, no passivity", None, ["architecture.kind=position-force", "architecture.passivity=off"]),
     ("position-force + TDPA", None, ["architecture.kind=position-force", "architecture.passivity=tdpa"]),
+    ("position-force + TDPA, sensorless F_e (reaction force observer)", None, [
+        "architecture.kind=position-force", "architecture.passivity=tdpa", "architecture.force_source=observer"]),
     ("position-force, no passivity, push (force-source operator)", None, [
         "architecture.kind=position-force", "architecture.passivity=off", "operator.profile=push"]),
     ("position-force + TDPA, push (force-source operator)", None, [
