@@ -11,7 +11,8 @@
   at both ports: an impedance-type controller on the rendered force at the master, an
   admittance-type one on the slave's commanded velocity, each with its own flow's observer.
 - ``wave``: wave variables (Niemeyer and Slotine) with impedance b on (x, y): the master
-  renders -F_m, the slave integrates the commanded velocity; passive for any constant delay.
+  renders -F_m but its b v_m part (that is its own damping injection), the slave integrates
+  the commanded velocity; passive for any constant delay when implemented exactly.
 
 Ports (x, y): master flow v_m (its velocity estimate), effort F_r (the force rendered on
 it); power into the channel P_m = -F_r . v_m. Slave flow v_sd (its commanded velocity),
@@ -72,8 +73,10 @@ class ArchitectureConfig:
     refill_from_damping: bool = True
     # slave drift compensation towards the master's received position (1/s)
     drift_gain_per_s: float = 2.0
-    # wave variables: impedance b (N s/m); the master renders b v_m locally at 1 kHz through
-    # its velocity estimate, which its light coupled mode (0.014 kg, x-phi) limits to about 40
+    # wave variables: impedance b (N s/m). The b v_m part of the master's wave force is its
+    # own damping injection (controller.master.damping, 40: keep them equal); rendered
+    # explicitly through the velocity estimate it drove the master's light x-phi mode
+    # (0.014 kg) unstable
     wave_impedance_nspm: float = 40.0
     # first-order low-pass on the velocities at the ports: the master's estimate (the wave's
     # b v_m, the passivity controller's alpha v_m) and the slave's commanded velocity from the
@@ -155,7 +158,9 @@ class MasterCoupling:
             self.u = (0.0, 0.0)
         elif self.wave:
             fm, self.u = wave_encode_master(v, peer_wave, cfg.wave_impedance_nspm)
-            f = (-fm[0], -fm[1])
+            b = cfg.wave_impedance_nspm
+            # the b v_m part of -F_m is the master's own damping injection (in its controller)
+            f = (-fm[0] - b * v[0], -fm[1] - b * v[1])
         else:
             f = (cfg.force_scale * peer_force[0], cfg.force_scale * peer_force[1])
         m = cfg.render_limit_n
