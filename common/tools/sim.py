@@ -13,9 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.control.architecture import ForceChannel
 from common.control.side import RECORD_SIZE, ROW_LAYOUT, SideCore, compile_kernels
 from common.control.sliding_mode import switching_band
-from common.metrics import compute
+from common.metrics import compute, contact_metrics
 from common.parts import ForceSource, side_parts
 from common.scenario import Scenario
 from common.seeds import derive_seeds as _seeds
@@ -27,6 +28,9 @@ from netem.timeline import ScheduledEmulator
 
 TRACE_VECTORS = ("chi", "chi_dot", "chi_hat", "chi_dot_hat", "theta_hat", "theta_true", "s", "u", "tau",
                  "force_ext", "x_d")
+# the force channel's per-step trace (beyond the records): name, width
+EXTRA_LAYOUT = (("f_h_m", 3), ("f_render_m", 3), ("f_e_sent_s", 3), ("energy_right_j", 1),
+                ("energy_left_j", 1))
 
 
 @dataclass
@@ -71,6 +75,14 @@ class Lockstep:
         self.slave_force = slave_force or side_parts("slave").force_source(sc)
         self._master_arm = self.master.arm
         self._slave_arm = self.slave.arm
+        # the force channel (common.control.architecture): the slave's sensed F_e (its own
+        # noise stream), the couplings of the architectures beyond the paper's
+        self.channel_m = ForceChannel(sc, "master", self._initial_m)
+        self.channel_s = ForceChannel(sc, "slave", self._initial_s,
+                                      np.random.default_rng(_seeds(sc.sim.seed, 5)[4]))
+        self._channels = {Side.MASTER: self.channel_m, Side.SLAVE: self.channel_s}
+        self._tau_s = None  # the slave's last joint torque (its sensorless force estimate)
+        self.last_extra: tuple = ()
         self.j = 0
         compile_kernels(sc)  # not in the first step's (or the run's measured) time
 
@@ -78,7 +90,8 @@ class Lockstep:
         return hold_reference(link, self.initial[own], now_ns)  # start pose until the first packet
 
     def _send(self, side: Side, em: Emulator, x_hat, safe: bool, now_ns: int) -> None:
-        em.send(self._senders[side].encode(self.j, now_ns, x_hat, safe), now_ns)
+        force, wave, energy = self._channels[side].extra  # the force channel of this step
+        em.send(self._senders[side].encode(self.j, now_ns, x_hat, safe, force, wave, energy), now_ns)
 
     def step(self):
         j = self.j
@@ -90,8 +103,16 @@ class Lockstep:
             link_m.receive(data, now)
         xd_m, xdn_m, safe_m = link_m.hold(self._initial_m, now)
         xd_s, xdn_s, safe_s = link_s.hold(self._initial_s, now)
-        rec_m = self.master.step(xd_m, xdn_m, self.master_force.force(self._master_arm), safe_m)
-        rec_s = self.slave.step(xd_s, xdn_s, self.slave_force.force(self._slave_arm), safe_s)
+        f_h = self.master_force.force(self._master_arm)
+        f_e = self.slave_force.force(self._slave_arm)
+        cm, cs = self.channel_m, self.channel_s
+        xd_m, xdn_m, f_m = cm.step(self.master.own_state_estimate_tuple(), xd_m, xdn_m, link_m, f_h, safe_m)
+        cs.observe(self.slave, self._tau_s)
+        xd_s, xdn_s, _ = cs.step(None, xd_s, xdn_s, link_s, f_e, safe_s)
+        self.last_extra = (f_h, cm.record[0], cs.sent_force, cs.record[1], cm.record[1])
+        rec_m = self.master.step(xd_m, xdn_m, f_m, safe_m)
+        rec_s = self.slave.step(xd_s, xdn_s, f_e, safe_s)
+        self._tau_s = rec_s.tau
         send = self._send  # an instance attribute may replace it (tests hook it)
         send(Side.MASTER, self.m2s, rec_m.x_hat_tuple, safe_m, now)
         send(Side.SLAVE, self.s2m, rec_s.x_hat_tuple, safe_s, now)
@@ -111,11 +132,13 @@ class Lockstep:
         rows_m: list = []
         rows_s: list = []
         safes: list = []
-        add_m, add_s, add_safe = rows_m.append, rows_s.append, safes.append
+        extras: list = []
+        add_m, add_s, add_safe, add_extra = rows_m.append, rows_s.append, safes.append, extras.append
         step = self.step
         t0 = time.perf_counter()
         for j in range(n):
             rec_m, rec_s, safe_m, safe_s = step()
+            add_extra(self.last_extra)
             add_m(rec_m.data)
             add_s(rec_s.data)
             add_safe((safe_m, safe_s))
@@ -131,10 +154,18 @@ class Lockstep:
             for name, c, w in ROW_LAYOUT:
                 trace[f"{name}_{side}"][:stopped] = a[:, c:c + w]
             trace[f"safe_{side}"][:stopped] = safe_flags[:, k]
+        for k, (name, w) in enumerate(EXTRA_LAYOUT):
+            col = [e[k] for e in extras]
+            trace[name] = np.array(col, dtype=float).reshape(stopped, w) if w > 1 else np.array(col, dtype=float)
         if stopped < n:
             trace = {k: v[:stopped] for k, v in trace.items()}
         release = sc.operator.release_s if sc.operator.profile != "none" else 0.0
         metrics = compute(trace, sc.h_s, sc.network.m2s.delay_ms / 1e3, release, bound)
+        env = sc.environment
+        if env.kind == "wall":  # the wall n . (p - p0) > 0 of slave.environment
+            norm = float(np.hypot(*env.normal))
+            metrics.update(contact_metrics(trace, sc.h_s, (env.normal[0] / norm, env.normal[1] / norm),
+                                           (env.wall_x_m, env.wall_y_m), release))
         metrics["wall_time_s"] = wall
         metrics["realtime_factor"] = metrics["sim_time_s"] / wall if wall > 0 else float("nan")
         if sc.controller.kind == "dsmc":
