@@ -23,7 +23,9 @@ def _max(a: np.ndarray) -> float:
 
 
 def divergence(trace: dict, force_bound_n: float) -> tuple[str, float | None]:
-    """('diverged', t) at the first non-finite state or |u| above the bound, else ('ok', None)."""
+    """('diverged', t) at the first non-finite state or |u| above the bound, else ('ok', None).
+    |u| is what the law asked for before the actuator limits (``u_demand_*``) where the
+    trace has it (the applied u never exceeds the limits)."""
     t = trace["t_s"]
     bad = np.zeros(len(t), dtype=bool)
     for key in ("u_m", "u_s", "chi_m", "chi_s"):
@@ -31,7 +33,9 @@ def divergence(trace: dict, force_bound_n: float) -> tuple[str, float | None]:
         bad |= ~np.all(np.isfinite(a), axis=1)
     for key in ("u_m", "u_s"):
         with np.errstate(invalid="ignore"):
-            bad |= np.nan_to_num(np.max(np.abs(trace[key]), axis=1), nan=np.inf) > force_bound_n
+            demand = trace.get(key.replace("u_", "u_demand_"))
+            a = np.max(np.abs(trace[key]), axis=1) if demand is None else demand
+            bad |= np.nan_to_num(a, nan=np.inf) > force_bound_n
     if bad.any():
         return "diverged", float(t[np.argmax(bad)])
     return "ok", None

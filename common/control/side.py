@@ -35,7 +35,8 @@ ROW_LAYOUT = (("chi", 0, 3), ("chi_dot", 3, 3), ("chi_hat", 6, 3), ("chi_dot_hat
 ROW_WIDTH = 36
 R_CHI, R_CHI_DOT, R_X_HAT, R_THETA_HAT, R_THETA_TRUE, R_S, R_U, R_TAU, R_FORCE_EXT, R_X_D, R_Y = (
     0, 3, 6, 12, 15, 18, 21, 24, 27, 30, 36)
-R_U_ABS_MAX = 39  # max |u_k|, NaN when u or chi is not finite (the divergence check's input)
+R_U_ABS_MAX = 39  # max |u_k| the law asked for before the actuator limits, NaN when u or chi is
+# not finite (the divergence check's input)
 RECORD_SIZE = 40
 _SLICES = {"chi": (R_CHI, 3), "chi_dot": (R_CHI_DOT, 3), "y": (R_Y, 3), "x_hat": (R_X_HAT, 6),
            "x_d": (R_X_D, 6), "theta_hat": (R_THETA_HAT, 3), "theta_true": (R_THETA_TRUE, 3), "s": (R_S, 3),
@@ -58,7 +59,8 @@ class StepRecord:
     chi, chi_dot: true task state before the step; y: measured position; x_hat: the
     published estimate (chi^, chi_dot^) at j; x_d: the reference tracked at j;
     theta_hat; theta_true: ground-truth lumped disturbance at j; s; u: task force
-    (N, N, N m); tau: joint torque (N m); force_ext: F_h on the master, -F_e on the slave.
+    (N, N, N m) after its limit; tau: joint torque (N m) after its limit (``arm.max_*``);
+    force_ext: F_h on the master, -F_e on the slave.
     """
 
     __slots__ = ("data",)
@@ -104,7 +106,8 @@ class StepRecord:
         return self.data[:ROW_WIDTH]
 
     def within(self, bound: float) -> bool:
-        """|u_k| <= bound for all k (False for NaN) and chi finite: the divergence check."""
+        """|u_k| <= bound for all k as the law asked for it, before the actuator limits (False for
+        NaN), and chi finite: the divergence check."""
         return bool(self.data[R_U_ABS_MAX] <= bound)
 
     def __repr__(self) -> str:
@@ -112,9 +115,9 @@ class StepRecord:
 
 
 # SideCore.params: link lengths (3), nominal mass factor, F known to the observer, safe-state
-# damping (3), controller (0 DSMC, 1 PD)
-P_L, P_K, P_FORCE_KNOWN, P_SAFE_DAMPING, P_PD = 0, 3, 4, 5, 8
-P_SIZE = 9
+# damping (3), controller (0 DSMC, 1 PD), actuator limits: task force (3), joint torque (3)
+P_L, P_K, P_FORCE_KNOWN, P_SAFE_DAMPING, P_PD, P_U_MAX, P_TAU_MAX = 0, 3, 4, 5, 8, 9, 12
+P_SIZE = 15
 # SideCore.state: the safe state's held reference (6) and whether it is held; J (9), J' q' (3)
 # and v (3) of the step, for the ground truth after DART's step
 S_HOLD, S_HOLDING, S_J, S_JD, S_V = 0, 6, 7, 16, 19
@@ -155,6 +158,8 @@ class SideCore:
         P[P_FORCE_KNOWN] = self.force_known
         P[P_SAFE_DAMPING:P_SAFE_DAMPING + 3] = self.safe_damping
         P[P_PD] = self._pd
+        P[P_U_MAX:P_U_MAX + 3] = scenario.arm.max_task_force_n
+        P[P_TAU_MAX:P_TAU_MAX + 3] = scenario.arm.max_joint_torque_nm
         self.params = P
         self.state = np.zeros(S_SIZE)
         self._torque = np.zeros(3)
@@ -300,14 +305,26 @@ def side_control(q, dq, M_joint, Cdq_joint, g_joint, noise, noise_row, x_d, x_d_
     if safe:
         b = P_SAFE_DAMPING
         u0, u1, u2 = u0 - P[b] * x_hat[3], u1 - P[b + 1] * x_hat[4], u2 - P[b + 2] * x_hat[5]
-    # tau = J^T u
+    # what the law asked for, before the actuator limits: the divergence check's input
+    finite = u0 * 0.0 + u1 * 0.0 + u2 * 0.0 + chi[0] * 0.0 + chi[1] * 0.0 + chi[2] * 0.0 == 0.0
+    u_demand = max(abs(u0), abs(u1), abs(u2)) if finite else np.nan
+    # actuator limits: the task force, then the joint torque tau = J^T u
+    u0, u1, u2 = _clamp(u0, P[P_U_MAX]), _clamp(u1, P[P_U_MAX + 1]), _clamp(u2, P[P_U_MAX + 2])
     tau0, tau1, tau2 = j0 * u0 + j3 * u1 + j6 * u2, j1 * u0 + j4 * u1 + j7 * u2, j2 * u0 + j5 * u1 + j8 * u2
+    ts0, ts1, ts2 = _clamp(tau0, P[P_TAU_MAX]), _clamp(tau1, P[P_TAU_MAX + 1]), _clamp(tau2, P[P_TAU_MAX + 2])
+    tau_saturated = ts0 != tau0 or ts1 != tau1 or ts2 != tau2
+    tau0, tau1, tau2 = ts0, ts1, ts2
     F0, F1, F2 = F[0], F[1], F[2]
     has_f = F0 != 0.0 or F1 != 0.0 or F2 != 0.0
     torque[0], torque[1], torque[2] = applied_torque(tau0, tau1, tau2, t_s, disturbance_params,
                                                      has_disturbance, J, (F0, F1, F2), has_f)
-    # H w = J M^-1 J^T w with w = u (+ F_h when it is measured)
-    if P[P_FORCE_KNOWN] and has_f:
+    # H w = J M^-1 J^T w with w = u (+ F_h when it is measured): the observer is fed the
+    # saturated input, the torque the arm really gets, so its Theta^ does not wind up
+    if P[P_FORCE_KNOWN] and has_f and tau_saturated:
+        t0 = tau0 + (j0 * F0 + j3 * F1 + j6 * F2)
+        t1 = tau1 + (j1 * F0 + j4 * F1 + j7 * F2)
+        t2 = tau2 + (j2 * F0 + j5 * F1 + j8 * F2)
+    elif P[P_FORCE_KNOWN] and has_f:
         w0, w1, w2 = u0 + F0, u1 + F1, u2 + F2
         t0 = j0 * w0 + j3 * w1 + j6 * w2
         t1 = j1 * w0 + j4 * w1 + j7 * w2
@@ -337,8 +354,17 @@ def side_control(q, dq, M_joint, Cdq_joint, g_joint, noise, noise_row, x_d, x_d_
     rec[R_U], rec[R_U + 1], rec[R_U + 2] = u0, u1, u2
     rec[R_TAU], rec[R_TAU + 1], rec[R_TAU + 2] = tau0, tau1, tau2
     rec[R_Y], rec[R_Y + 1], rec[R_Y + 2] = y0, y1, y2
-    finite = u0 * 0.0 + u1 * 0.0 + u2 * 0.0 + chi[0] * 0.0 + chi[1] * 0.0 + chi[2] * 0.0 == 0.0
-    rec[R_U_ABS_MAX] = max(abs(u0), abs(u1), abs(u2)) if finite else np.nan
+    rec[R_U_ABS_MAX] = u_demand
+
+
+@kernel
+def _clamp(v, limit):
+    """v saturated to [-limit, limit]; v itself (bit for bit, NaN too) inside."""
+    if v > limit:
+        return limit
+    if v < -limit:
+        return -limit
+    return v
 
 
 @kernel

@@ -25,9 +25,17 @@ class ArmConfig:
     disturbance_phase_rad: Vec3 = (0.0, math.pi / 2, 0.0)
     # the controller's model has these masses times this factor (model error)
     nominal_mass_factor: float = 0.8
+    # actuator limits, the command is saturated to these before it reaches the arm. The
+    # paper scenario peaks at |u| = (14, 31, 4.2) and |tau| = (67, 24, 2.9); with 2 mm of
+    # sensor noise at (45, 63, 10) and (221, 115, 18). Task force (N, N, N m):
+    max_task_force_n: Vec3 = (150.0, 150.0, 20.0)
+    # joint torque (N m per joint)
+    max_joint_torque_nm: Vec3 = (300.0, 150.0, 25.0)
 
     def __post_init__(self):
         positive_all("link_lengths_m", self.link_lengths_m)
         positive_all("link_masses_kg", self.link_masses_kg)
         positive("joint_damping_nms_per_rad", self.joint_damping_nms_per_rad, allow_zero=True)
         positive("nominal_mass_factor", self.nominal_mass_factor)
+        positive_all("max_task_force_n", self.max_task_force_n)
+        positive_all("max_joint_torque_nm", self.max_joint_torque_nm)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.control.side import RECORD_SIZE, ROW_LAYOUT, SideCore, compile_kernels
+from common.control.side import R_U_ABS_MAX, RECORD_SIZE, ROW_LAYOUT, SideCore, compile_kernels
 from common.control.sliding_mode import switching_band
 from common.metrics import compute
 from common.parts import ForceSource, side_parts
@@ -130,6 +130,7 @@ class Lockstep:
             a = np.array(rows, dtype=float).reshape(-1, RECORD_SIZE)
             for name, c, w in ROW_LAYOUT:
                 trace[f"{name}_{side}"][:stopped] = a[:, c:c + w]
+            trace[f"u_demand_{side}"] = a[:, R_U_ABS_MAX]  # |u| asked for, before the actuator limits
             trace[f"safe_{side}"][:stopped] = safe_flags[:, k]
         if stopped < n:
             trace = {k: v[:stopped] for k, v in trace.items()}

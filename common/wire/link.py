@@ -49,6 +49,11 @@ Receiver stalls: ``receiver_stalled(from_ns, to_ns)`` (the side calls it when it
 missed deadlines) keeps the backlog stamped at the end of the stall out of the delay
 estimate: it is the receiver's stall, not the network's delay (``delay_unmeasured``).
 
+Limits: the reference returned is limited in speed and acceleration
+(``common.wire.limiter``, ``max_speed_mps`` ...): the identity inside the limits;
+``implausible`` counts input steps the peer could not have made, ``limited`` the
+references changed.
+
 Watchdog: stale when ``now - last accepted arrival > watchdog_timeout_ms`` (and
 before the first packet); fresh again on the next accepted packet. The side, not
 the link, applies the safe state.
@@ -64,6 +69,7 @@ from typing import Literal
 import numpy as np
 
 from common.errors import ConfigError
+from common.wire.limiter import ReferenceLimiter
 from common.wire.packet import FLAG_SAFE_STATE, REASONS, Codec, PacketError, Side
 
 NextSource = Literal["buffer", "interpolated", "extrapolated", "none"]
@@ -111,6 +117,15 @@ class LinkConfig:
     seq_window: int = 4096
     # arrivals kept for the delay quantiles
     delay_window: int = 4096
+    # the reference the controller gets is limited to what the peer's arm could do
+    # (common.wire.limiter): per axis, speed and acceleration of x and y, then of phi. The
+    # paper scenario's received reference peaks at 0.96 m/s and 1350 m/s^2 (its 0.2 mm
+    # sensor noise through the peer's observer; the arm itself at 0.2 m/s). A step beyond
+    # the speed in the time since the previous sample is counted as "implausible".
+    max_speed_mps: float = 3.0
+    max_accel_mps2: float = 5000.0
+    max_rate_radps: float = 3.0
+    max_angular_accel_radps2: float = 5000.0
 
     def __post_init__(self):
         if self.mode not in ("latest", "playout"):
@@ -126,6 +141,8 @@ class LinkConfig:
         _check_count("playout_buffer_size", self.playout_buffer_size, 1)
         _check_count("seq_window", self.seq_window, 2)
         _check_count("delay_window", self.delay_window, 1)
+        for name in ("max_speed_mps", "max_accel_mps2", "max_rate_radps", "max_angular_accel_radps2"):
+            _check_ms(name, getattr(self, name), allow_zero=False)
 
 
 class Reference:
@@ -270,6 +287,11 @@ class Link:
         self._stall_to_ns = -1
         self._stall_guard_ns = round(config.stall_guard_ms * 1e6)
         self.delay_unmeasured = 0
+
+        c = config
+        self.limiter = ReferenceLimiter((c.max_speed_mps, c.max_speed_mps, c.max_rate_radps),
+                                        (c.max_accel_mps2, c.max_accel_mps2, c.max_angular_accel_radps2),
+                                        self.h_s, ("link.max_speed_mps", "link.max_accel_mps2"))
 
         # reference() cache: arrays rebuilt only when (cur, next) change
         self._cache_cur: tuple | None = None
@@ -545,6 +567,7 @@ class Link:
         if cur is None:
             return Reference(_ZEROS, _ZEROS, "none", 0, 0, 0, False, stale, False, self.peer_restarts)
         x_d, x_next, source = self._cache
+        x_d, x_next = self.limiter.step(x_d, x_next, now_ns)
         t = cur[_T]
         return Reference(x_d, x_next, source, cur[_J], t, now_ns - t, True, stale,
                          bool(cur[_F] & FLAG_SAFE_STATE), self.peer_restarts)
@@ -557,7 +580,8 @@ class Link:
         if cur is None:
             return x0, x0, False
         c = self._cache
-        return c[0], c[1], stale
+        x_d, x_next = self.limiter.step(c[0], c[1], now_ns)
+        return x_d, x_next, stale
 
     def _values(self, cur: tuple, nxt: tuple | None) -> tuple[tuple, tuple, str]:
         x = cur[_X]
@@ -632,6 +656,8 @@ class Link:
             "next_sources": dict(self.next_sources),
             "mode": self.config.mode,
             "playout_delay_ms": self._d_ns / 1e6 if self._playout else None,
+            "implausible": self.limiter.implausible,
+            "limited": self.limiter.limited,
         }
 
 

@@ -1,0 +1,176 @@
+"""The received reference, limited to what the peer's arm could physically do.
+
+``ReferenceLimiter.step(x_d, x_d_next, now_ns)`` takes the reference X_d = (chi, chi_dot)
+the link delivers at ``now_ns`` and returns it limited, per axis (x, y, phi):
+- the position moves at most ``max_speed`` times the elapsed time, and its rate changes by
+  at most ``max_accel`` times the elapsed time;
+- the velocity field is saturated to ``max_speed`` and changes by at most ``max_accel``
+  times the elapsed time.
+Inside the limits it is the identity, bit for bit: the output is the input. A new input
+position further from the previous input than ``max_speed`` allows in the time between
+them is counted (``implausible``): a step the peer's arm could not have made (a forged or
+corrupted stream, a restarted peer). ``limited`` counts the calls whose output differs
+from their input.
+
+X_d(j+1) is limited as the step after this one would limit it (one period ``h_s``
+later), without changing the state: the next call, given that value, returns it.
+
+Pure: no I/O, no clock reads (time is passed in, integer ns).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.errors import ConfigError
+from common.jit import kernel
+
+
+def _pos(name: str, v: float) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise ConfigError(name, f"must be a finite number > 0, got {v!r}")
+    return float(v)
+
+
+# ReferenceLimiter.state: last output position (3), its rate (3), velocity field (3), the last
+# input position (3); whether the rate is known
+S_P, S_RATE, S_VF, S_IN, S_HAVE_RATE = 0, 3, 6, 9, 12
+S_SIZE = 13
+
+
+class ReferenceLimiter:
+    """Per-axis speed and acceleration limits on a stream of references (see the module
+    docstring). ``max_speed``, ``max_accel``: 3 values each, (m/s, m/s, rad/s) and
+    (m/s^2, m/s^2, rad/s^2)."""
+
+    def __init__(self, max_speed, max_accel, h_s: float, names=("max_speed", "max_accel")):
+        max_speed, max_accel = tuple(max_speed), tuple(max_accel)
+        if len(max_speed) != 3 or len(max_accel) != 3:
+            raise ConfigError(names[0], "needs 3 values (x, y, phi)")
+        self.max_speed = tuple(_pos(f"{names[0]}[{i}]", v) for i, v in enumerate(max_speed))
+        self.max_accel = tuple(_pos(f"{names[1]}[{i}]", v) for i, v in enumerate(max_accel))
+        self.h_s = _pos("h_s", h_s)
+        self._limits = np.array(self.max_speed + self.max_accel)
+        self.state = np.zeros(S_SIZE)
+        self._out = np.zeros(12)
+        self.implausible = 0
+        self.limited = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self.state[:] = 0.0
+        self._have = False
+        self._last_ns = 0
+        self._in_ns = 0
+        self._result = None
+
+    def step(self, x_d: tuple, x_d_next: tuple, now_ns: int) -> tuple[tuple, tuple]:
+        """(X_d, X_d(j+1)) limited at ``now_ns`` (tuples of 6 floats). A second call at the
+        same (or an earlier) time returns the first one's result and changes nothing."""
+        if self._have:
+            if now_ns <= self._last_ns:
+                return self._result
+            dt_s = (now_ns - self._last_ns) * 1e-9
+        else:
+            dt_s = 0.0  # the first sample: its position as it is, its velocity field saturated
+        if type(x_d) is not tuple:
+            x_d = tuple(x_d)
+        if type(x_d_next) is not tuple:
+            x_d_next = tuple(x_d_next)
+        flags = limit_step(self._limits, self.state, x_d, x_d_next, dt_s, (now_ns - self._in_ns) * 1e-9,
+                           self._have, self.h_s, self._out)
+        if flags & F_INPUT_MOVED:
+            self._in_ns = now_ns
+        if flags & F_IMPLAUSIBLE:
+            self.implausible += 1
+        if flags & (F_CHANGED | F_NEXT_CHANGED):
+            out = self._out.tolist()
+            if flags & F_CHANGED:
+                self.limited += 1
+                x_d = tuple(out[:6])
+            if flags & F_NEXT_CHANGED:
+                x_d_next = tuple(out[6:])
+        self._have = True
+        self._last_ns = now_ns
+        self._result = (x_d, x_d_next)
+        return self._result
+
+    def stats(self) -> dict:
+        return {"implausible": self.implausible, "limited": self.limited}
+
+
+F_CHANGED, F_NEXT_CHANGED, F_IMPLAUSIBLE, F_INPUT_MOVED = 1, 2, 4, 8
+
+
+@kernel
+def _axes(L, p0, p1, p2, r0, r1, r2, vf0, vf1, vf2, have_rate, x, dt_s, out, o):
+    """One step of the three axes from positions p, rates r (if ``have_rate``) and velocity
+    field vf towards the input ``x`` over ``dt_s``: the limited x into out[o:o + 6];
+    returns (changed, the new rates)."""
+    changed = False
+    rates = [0.0, 0.0, 0.0]
+    ps = (p0, p1, p2)
+    rs = (r0, r1, r2)
+    vfs = (vf0, vf1, vf2)
+    for k in range(3):
+        v, a = L[k], L[3 + k]
+        target = x[k]
+        want = (target - ps[k]) / dt_s if dt_s > 0.0 else 0.0
+        lo, hi = -v, v
+        if have_rate:
+            lo, hi = max(lo, rs[k] - a * dt_s), min(hi, rs[k] + a * dt_s)
+        if dt_s > 0.0 and lo <= want <= hi:
+            out[o + k] = target
+            rates[k] = want
+        elif dt_s > 0.0:
+            rt = hi if want > hi else lo
+            out[o + k] = ps[k] + rt * dt_s
+            rates[k] = rt
+            changed = True
+        else:
+            out[o + k] = target
+        w = x[3 + k]
+        if dt_s > 0.0:
+            lo, hi = max(-v, vfs[k] - a * dt_s), min(v, vfs[k] + a * dt_s)
+        else:
+            lo, hi = -v, v
+        if w > hi:
+            w = hi
+            changed = True
+        elif w < lo:
+            w = lo
+            changed = True
+        out[o + 3 + k] = w
+    return changed, rates[0], rates[1], rates[2]
+
+
+@kernel
+def limit_step(L, S, x, xn, dt_s, since_input_s, have, h_s, out):
+    """The limiter's step (``ReferenceLimiter.step``): writes the limited X_d and X_d(j+1)
+    into out[0:6], out[6:12] and updates S; returns the F_* flags."""
+    flags = 0
+    if have and (x[0] != S[S_IN] or x[1] != S[S_IN + 1] or x[2] != S[S_IN + 2]):
+        flags |= F_INPUT_MOVED
+        for k in range(3):
+            if abs(x[k] - S[S_IN + k]) > L[k] * since_input_s:
+                flags |= F_IMPLAUSIBLE
+                break
+    if not have:
+        flags |= F_INPUT_MOVED
+    changed, q0, q1, q2 = _axes(L, S[S_P], S[S_P + 1], S[S_P + 2], S[S_RATE], S[S_RATE + 1], S[S_RATE + 2],
+                                S[S_VF], S[S_VF + 1], S[S_VF + 2], S[S_HAVE_RATE] != 0.0, x, dt_s, out, 0)
+    if changed:
+        flags |= F_CHANGED
+    for k in range(3):
+        S[S_IN + k] = x[k]
+        S[S_P + k] = out[k]
+        S[S_VF + k] = out[3 + k]
+    if dt_s > 0.0:
+        S[S_RATE], S[S_RATE + 1], S[S_RATE + 2] = q0, q1, q2
+        S[S_HAVE_RATE] = 1.0
+    nchanged, _, _, _ = _axes(L, S[S_P], S[S_P + 1], S[S_P + 2], S[S_RATE], S[S_RATE + 1], S[S_RATE + 2],
+                              S[S_VF], S[S_VF + 1], S[S_VF + 2], S[S_HAVE_RATE] != 0.0, xn, h_s, out, 6)
+    if nchanged:
+        flags |= F_NEXT_CHANGED
+    return flags

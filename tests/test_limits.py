@@ -1,0 +1,207 @@
+"""Bounded by construction: actuator limits (arm.max_task_force_n, arm.max_joint_torque_nm)
+and the received-reference limiter (link.max_speed_mps, ...): properties of the limiter, the
+saturated step with its observer input, a 1 m step in the master's position in lockstep, and
+the paper scenario, where no limit acts."""
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.control.side import S_J, S_JD, S_V, SideCore
+from common.errors import ConfigError
+from common.scenario import load_scenario
+from common.tools.sim import Lockstep, simulate
+from common.wire.limiter import ReferenceLimiter
+from common.wire.packet import Side
+
+H_S = 1e-3
+H_NS = 1_000_000
+VMAX = (3.0, 2.0, 4.0)
+AMAX = (5000.0, 3000.0, 6000.0)
+
+
+def _limiter():
+    return ReferenceLimiter(VMAX, AMAX, H_S)
+
+
+def _tol(x):
+    return 1e-9 * max(1.0, abs(x))
+
+
+finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False)
+states = st.tuples(*[finite] * 6)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(states, states, st.integers(1, 5_000_000)), min_size=2, max_size=40))
+def test_limiter_output_never_exceeds_the_limits(steps):
+    lim = _limiter()
+    t = 0
+    outs = []
+    for x, xn, dt in steps:
+        t += dt
+        out, nxt = lim.step(x, xn, t)
+        outs.append((t, out, nxt))
+        assert all(math.isfinite(v) for v in out + nxt)
+        for k in range(3):
+            assert abs(out[3 + k]) <= VMAX[k] and abs(nxt[3 + k]) <= VMAX[k]
+    for (t0, a, an), (t1, b, _) in zip(outs, outs[1:]):
+        dt = (t1 - t0) * 1e-9
+        for k in range(3):
+            assert abs(b[k] - a[k]) <= VMAX[k] * dt + _tol(b[k]), "position rate"
+            assert abs(b[3 + k] - a[3 + k]) <= AMAX[k] * dt + _tol(b[3 + k]), "velocity-field change"
+            assert abs(an[k] - a[k]) <= VMAX[k] * H_S + _tol(an[k]), "X_d(j+1)"
+    for (t0, a, _), (t1, b, _), (t2, c, _) in zip(outs, outs[1:], outs[2:]):
+        for k in range(3):
+            dt1, dt2 = (t1 - t0) * 1e-9, (t2 - t1) * 1e-9
+            r1, r2 = (b[k] - a[k]) / dt1, (c[k] - b[k]) / dt2
+            ulp = 4 * float(np.spacing(max(abs(a[k]), abs(b[k]), abs(c[k]))))  # positions' rounding
+            assert abs(r2 - r1) <= AMAX[k] * dt2 + ulp / dt1 + ulp / dt2 + 1e-9 * max(abs(r1), abs(r2)), "accel"
+
+
+def _smooth(draw_values, n):
+    """A trajectory sampled at h inside the limits (with a margin for rounding)."""
+    p0, v0, acc = draw_values
+    xs = []
+    p, v = list(p0), list(v0)
+    for j in range(n):
+        vf = [0.5 * VMAX[k] * math.sin(0.01 * j + k) for k in range(3)]
+        xs.append(tuple(p) + tuple(vf))
+        for k in range(3):
+            v[k] = max(-0.9 * VMAX[k], min(0.9 * VMAX[k], v[k] + acc[j % len(acc)][k] * H_S))
+            p[k] += v[k] * H_S
+    return xs
+
+
+accels = st.lists(st.tuples(*[st.floats(-0.9 * a, 0.9 * a) for a in AMAX]), min_size=1, max_size=20)
+starts = st.tuples(st.tuples(*[st.floats(-10, 10)] * 3),
+                   st.tuples(*[st.floats(-0.9 * v, 0.9 * v) for v in VMAX]), accels)
+
+
+@settings(max_examples=200, deadline=None)
+@given(starts, st.integers(2, 200))
+def test_limiter_is_the_identity_inside_the_limits(start, n):
+    xs = _smooth(start, n + 1)
+    lim = _limiter()
+    for j in range(n):
+        out, nxt = lim.step(xs[j], xs[j + 1], (j + 1) * H_NS)
+        assert out == xs[j] and nxt == xs[j + 1]  # bit for bit
+    assert lim.limited == 0 and lim.implausible == 0
+
+
+def test_limiter_next_is_what_the_next_step_returns_and_a_step_is_implausible_once():
+    lim = _limiter()
+    x = (0.0,) * 6
+    jump = (0.5, 0.0, 0.0, 0.0, 0.0, 0.0)
+    lim.step(x, x, H_NS)
+    prev_next = None
+    for j in range(2, 400):
+        out, nxt = lim.step(jump, jump, j * H_NS)
+        if prev_next is not None:
+            assert out == prev_next
+        prev_next = nxt
+    assert lim.implausible == 1
+    assert out == jump  # reached it: 0.5 m at 3 m/s
+    assert lim.step((9.0,) * 6, (9.0,) * 6, 399 * H_NS) == (out, nxt)  # same time: unchanged
+
+
+def test_limit_config_errors_name_the_field():
+    with pytest.raises(ConfigError, match="link.max_speed_mps"):
+        load_scenario("paper", ["link.max_speed_mps=0"])
+    with pytest.raises(ConfigError, match=r"max_task_force_n\[2\]"):
+        load_scenario("paper", ["arm.max_task_force_n=[150,150,-1]"])
+    with pytest.raises(ConfigError, match=r"max_joint_torque_nm\[0\]"):
+        load_scenario("paper", ["arm.max_joint_torque_nm=[0,1,1]"])
+
+
+@pytest.mark.parametrize("kind", ["dsmc", "pd"])
+def test_saturated_step_and_the_observer_gets_the_applied_torque(kind):
+    """A reference 0.5 m away with low limits: u and tau at their limits, and the observer's
+    input v = J M^-1 (tau - C q') + J' q' is the saturated torque's (no windup)."""
+    sc = load_scenario("paper", ["sim.noise_std_m=0", f"controller.kind={kind}", "arm.max_task_force_n=[8,8,1]",
+                                 "arm.max_joint_torque_nm=[60,20,1]", "operator.profile=none"])
+    core = SideCore(sc, "slave", np.random.default_rng(0))
+    x0 = core.own_state_estimate_tuple()
+    far = (x0[0] - 0.5, x0[1] + 0.2, x0[2] + 0.5, 0.0, 0.0, 0.0)
+    u_lim, tau_lim = np.array(sc.arm.max_task_force_n), np.array(sc.arm.max_joint_torque_nm)
+    hit_u = hit_tau = False
+    for j in range(300):
+        sk = core.arm.skel
+        k = core.arm.nominal_k
+        M, C, dq = k * sk.getMassMatrix(), k * sk.getCoriolisForces(), sk.getVelocities()
+        rec = core.step(far, far, np.zeros(3))
+        assert np.all(np.abs(rec.u) <= u_lim) and np.all(np.abs(rec.tau) <= tau_lim)
+        hit_u |= bool(np.any(np.abs(rec.u) == u_lim))
+        hit_tau |= bool(np.any(np.abs(rec.tau) == tau_lim))
+        J = core.state[S_J:S_J + 9].reshape(3, 3)
+        v = J @ np.linalg.solve(M, rec.tau - C) + core.state[S_JD:S_JD + 3]
+        np.testing.assert_allclose(core.state[S_V:S_V + 3], v, rtol=1e-9, atol=1e-9)
+    assert hit_u and hit_tau
+    assert rec.data[39] > u_lim.max()  # the law asked for more than it got
+
+
+def _step_run(sets, controller="dsmc"):
+    """Lockstep, paper scenario at rest; from t = 1 s the master's position, as the slave
+    receives it, is 1 m further in -x (and the slave's, as the master receives it, shifted
+    back from when its reference moves): the pair must carry the slave 1 m."""
+    sc = load_scenario("paper", ["sim.duration_s=6", "operator.profile=none", f"controller.kind={controller}"]
+                       + sets)
+    ls = Lockstep(sc)
+    send = ls._send
+    t_step, d = 1.0, sc.network.m2s.delay_ms / 1e3
+
+    def shifted(side, em, x_hat, safe, now_ns):
+        t = now_ns / 1e9
+        if (side == Side.MASTER and t >= t_step) or (side == Side.SLAVE and t >= t_step + d):
+            x_hat = (x_hat[0] + (-1.0 if side == Side.MASTER else 1.0),) + tuple(x_hat[1:])
+        send(side, em, x_hat, safe, now_ns)
+
+    ls._send = shifted
+    return sc, ls.run()
+
+
+def _settled(tr, tol_m=0.005, speed_mps=0.05):
+    off = tr["chi_s"][-500:] - tr["chi_m"][-500:]
+    return (np.abs(off[:, 0] + 1.0).max() < tol_m and np.abs(off[:, 1:]).max() < tol_m
+            and np.abs(tr["chi_dot_s"][-500:]).max() < speed_mps)
+
+
+def test_one_metre_step_is_limited_and_the_pair_settles():
+    sc, r = _step_run([])
+    tr = r.trace
+    assert r.metrics["status"] == "ok" and len(tr["t_s"]) == sc.steps
+    assert r.link_stats["slave"]["implausible"] == 1 and r.link_stats["slave"]["limited"] > 0
+    assert np.abs(tr["x_d_s"][:, 3]).max() <= sc.link.max_speed_mps
+    assert np.abs(tr["chi_dot_s"][:, :2]).max() <= sc.link.max_speed_mps
+    assert _settled(tr)
+
+
+@pytest.mark.parametrize("controller", ["dsmc", "pd"])
+def test_one_metre_step_unlimited_reference_saturates_and_settles(controller):
+    """With the reference limiter off the slave's law meets the whole step: |u| reaches its
+    limit and never passes it, nothing diverges, and the pair settles (PD, the baseline, slowly
+    and with its usual offset in phi)."""
+    sc, r = _step_run(["link.max_speed_mps=1e6", "link.max_accel_mps2=1e12", "link.max_rate_radps=1e6",
+                       "link.max_angular_accel_radps2=1e12"] + (["sim.duration_s=9"] if controller == "pd" else []),
+                      controller)
+    tr = r.trace
+    lim = np.array(sc.arm.max_task_force_n)
+    assert r.metrics["status"] == "ok" and len(tr["t_s"]) == sc.steps
+    peak = np.abs(tr["u_s"]).max(axis=0)
+    assert np.all(peak <= lim) and np.any(peak == lim)
+    assert np.all(np.abs(tr["tau_s"]).max(axis=0) <= np.array(sc.arm.max_joint_torque_nm))
+    assert _settled(tr) if controller == "dsmc" else _settled(tr, 0.03, 0.1)
+
+
+def test_paper_scenario_no_limit_acts():
+    """The limits are a few times the paper scenario's peaks: they never act in it (so its
+    trajectories are those without limits, bit for bit)."""
+    sc = load_scenario("paper", ["sim.duration_s=10"])
+    r = simulate(sc)
+    for side in ("master", "slave"):
+        assert r.link_stats[side]["limited"] == 0 and r.link_stats[side]["implausible"] == 0
+    for s in "ms":
+        assert np.all(np.abs(r.trace[f"u_{s}"]).max(axis=0) < 0.5 * np.array(sc.arm.max_task_force_n))
+        assert np.all(np.abs(r.trace[f"tau_{s}"]).max(axis=0) < 0.5 * np.array(sc.arm.max_joint_torque_nm))
