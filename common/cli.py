@@ -23,6 +23,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("common.tools.demo", "start master, slave, netem and dashboard together"),
     "stress": ("netem.stress", "sweep network conditions x controllers in lockstep"),
     "bench": ("common.tools.bench.cli", "benchmarks: per-step cost, lockstep speed, real time"),
+    "keygen": ("common.runtime.auth", "write a fresh key file (mode 0600) for --key-file"),
 }
 
 

@@ -259,7 +259,8 @@ def run(args: argparse.Namespace) -> int:
     from common.runtime.recording import STATE_JSON_SCHEMA
     from common.runtime.shell import StopFlag, log
     from common.runtime.transport import Keys, declare_alive, open_session
-    from common.wire.packet import Codec, PacketError, key_from_env_or_config
+    from common.runtime.auth import resolve_key
+    from common.wire.packet import Codec, PacketError
 
     sc = load_from_args(args)
     network = network_from_args(args, sc.network)
@@ -291,7 +292,7 @@ def run(args: argparse.Namespace) -> int:
         on_release = None
         ch_stats = None
         if recorder is not None:
-            codec = Codec(key_from_env_or_config(sc.realtime.key or None))
+            codec = Codec(resolve_key(sc.realtime))
             chans = {d: recorder.channel(k, "bilateral.StatePacket", STATE_JSON_SCHEMA) for d, k in out_keys.items()}
             ch_stats = recorder.channel(keys.netem_stats, "bilateral.NetemStats", {"type": "object"})
 

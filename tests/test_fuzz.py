@@ -36,7 +36,8 @@ def test_fuzz_run_10k_counts_every_input_and_never_raises():
         assert lane["accepted"] > 0.8 * r["kinds"]["valid"] / 3, (name, lane)
         # counters stay meaningful under attack (lost used to jump by ~2^31 on one forged seq)
         assert 0 <= lane["lost"] < 100, (name, lane)
-        assert lane["safe_state_entries"] == 0, (name, lane)
+        # only the legitimate restarts' silence (600 ms without a key) enters the safe state
+        assert lane["safe_state_entries"] <= (r["kinds"]["restart"] if name != "playout_key" else 0), (name, lane)
     assert r["inputs_per_s"] > 1000
 
 
@@ -77,7 +78,8 @@ def test_property_forged_packets_never_wedge_the_link(mode, start_seq, f_seq, f_
                                                       f_session, count):
     """A well-formed packet with any sequence number, index, time (within the skew) and
     nonce, sent a few times into a live stream: the stream is accepted again within the
-    clock skew (50 ms) plus a few steps, and the loss counter stays sane."""
+    clock skew (50 ms) plus a few steps (trusted again once a detected conflict's watchdog
+    period is over), and the loss counter stays sane."""
     link = Link(LinkConfig(mode=mode), 1e-3, Side.MASTER)
     session = 1234
     acc, seq, j, t = _stream(link, start_seq, 1000, 10**10, 1000, session)
@@ -90,7 +92,10 @@ def test_property_forged_packets_never_wedge_the_link(mode, start_seq, f_seq, f_
         link.receive(codec.encode(forged), now)
     acc, *_ = _stream(link, seq, j, t, 300, session)
     assert all(acc[60:]), acc.index(False, 60)
-    assert not link.reference(t + 303 * H).stale
+    # stale only while a detected forgery (a conflicting copy of a sequence number) keeps the
+    # stream distrusted, for the watchdog period (no key)
+    now = t + 303 * H
+    assert link.reference(now).stale == (now < link._distrust_until_ns)
     assert 0 <= link.lost <= 4096 + count, link.lost  # at most the sequence window
     assert link.dropped["internal_error"] == 0
 

@@ -19,7 +19,7 @@ from common.wire.packet import Side
 H_S = 1e-3
 H_NS = 1_000_000
 VMAX = (3.0, 2.0, 4.0)
-AMAX = (5000.0, 3000.0, 6000.0)
+AMAX = (300.0, 200.0, 400.0)
 
 
 def _limiter():
@@ -51,33 +51,30 @@ def test_limiter_output_never_exceeds_the_limits(steps):
         dt = (t1 - t0) * 1e-9
         for k in range(3):
             assert abs(b[k] - a[k]) <= VMAX[k] * dt + _tol(b[k]), "position rate"
-            assert abs(b[3 + k] - a[3 + k]) <= AMAX[k] * dt + _tol(b[3 + k]), "velocity-field change"
+            assert abs(b[3 + k] - a[3 + k]) <= AMAX[k] * dt + _tol(b[3 + k]), "velocity change"
             assert abs(an[k] - a[k]) <= VMAX[k] * H_S + _tol(an[k]), "X_d(j+1)"
-    for (t0, a, _), (t1, b, _), (t2, c, _) in zip(outs, outs[1:], outs[2:]):
-        for k in range(3):
-            dt1, dt2 = (t1 - t0) * 1e-9, (t2 - t1) * 1e-9
-            r1, r2 = (b[k] - a[k]) / dt1, (c[k] - b[k]) / dt2
-            ulp = 4 * float(np.spacing(max(abs(a[k]), abs(b[k]), abs(c[k]))))  # positions' rounding
-            assert abs(r2 - r1) <= AMAX[k] * dt2 + ulp / dt1 + ulp / dt2 + 1e-9 * max(abs(r1), abs(r2)), "accel"
 
 
 def _smooth(draw_values, n):
-    """A trajectory sampled at h inside the limits (with a margin for rounding)."""
-    p0, v0, acc = draw_values
+    """A stream sampled at h inside the limits (with a margin for rounding): positions that
+    move at most 0.9 max_speed per step, noise-like, and a velocity whose steps stay within
+    0.9 max_accel h."""
+    p0, v0, steps, dv = draw_values
     xs = []
     p, v = list(p0), list(v0)
     for j in range(n):
-        vf = [0.5 * VMAX[k] * math.sin(0.01 * j + k) for k in range(3)]
-        xs.append(tuple(p) + tuple(vf))
+        xs.append(tuple(p) + tuple(v))
         for k in range(3):
-            v[k] = max(-0.9 * VMAX[k], min(0.9 * VMAX[k], v[k] + acc[j % len(acc)][k] * H_S))
-            p[k] += v[k] * H_S
+            p[k] += steps[j % len(steps)][k] * VMAX[k] * H_S
+            v[k] = max(-0.9 * VMAX[k], min(0.9 * VMAX[k], v[k] + dv[j % len(dv)][k] * AMAX[k] * H_S))
     return xs
 
 
-accels = st.lists(st.tuples(*[st.floats(-0.9 * a, 0.9 * a) for a in AMAX]), min_size=1, max_size=20)
+unit = st.floats(-0.9, 0.9)
 starts = st.tuples(st.tuples(*[st.floats(-10, 10)] * 3),
-                   st.tuples(*[st.floats(-0.9 * v, 0.9 * v) for v in VMAX]), accels)
+                   st.tuples(*[st.floats(-0.9 * v, 0.9 * v) for v in VMAX]),
+                   st.lists(st.tuples(unit, unit, unit), min_size=1, max_size=20),
+                   st.lists(st.tuples(unit, unit, unit), min_size=1, max_size=20))
 
 
 @settings(max_examples=200, deadline=None)

@@ -131,11 +131,11 @@ def test_reorder_below_first_across_wrap_is_not_a_duplicate():
 
 
 def test_reorder_after_restart_is_not_a_duplicate_of_the_old_session():
-    lk = link(mode="playout")
-    feed(lk, range(10))
+    lk = link(mode="playout", key=KEY)  # keyed: a restart is taken at once
+    feed(lk, range(10), key=KEY)
     t1 = 100 * MS  # restart; 0 and 1 of the new run arrive swapped
-    assert lk.receive(raw(1, t_ns=t1 + H_NS), t1 + DELAY)
-    assert lk.receive(raw(0, t_ns=t1), t1 + DELAY)
+    assert lk.receive(raw(1, t_ns=t1 + H_NS, key=KEY), t1 + DELAY)
+    assert lk.receive(raw(0, t_ns=t1, key=KEY), t1 + DELAY)
     assert lk.peer_restarts == 1 and lk.duplicates == 0 and lk.reordered == 1
 
 
@@ -251,15 +251,15 @@ def test_restarted_peer_is_picked_up_without_nonce():
 
 
 def test_restart_with_session_nonce_and_replay_of_old_session():
-    lk = link()
-    old = [raw(j, session=111) for j in range(50)]
+    lk = link(key=KEY)
+    old = [raw(j, session=111, key=KEY) for j in range(50)]
     for j, data in enumerate(old):
         lk.receive(data, j * H_NS + DELAY)
     t1 = 60 * MS
     # new session, index and seq jump forward: a restart, not 9950 lost packets
-    assert lk.receive(raw(10_000, seq=0, t_ns=t1, session=222), t1 + DELAY)
+    assert lk.receive(raw(10_000, seq=0, t_ns=t1, session=222, key=KEY), t1 + DELAY)
     assert lk.peer_restarts == 1 and lk.lost == 0
-    assert lk.receive(raw(10_001, seq=1, t_ns=t1 + H_NS, session=222), t1 + H_NS + DELAY)
+    assert lk.receive(raw(10_001, seq=1, t_ns=t1 + H_NS, session=222, key=KEY), t1 + H_NS + DELAY)
     for data in old:  # replayed old-session packets: older, other nonce
         assert not lk.receive(data, t1 + 2 * H_NS + DELAY)
     assert lk.peer_restarts == 1 and lk.reference(t1 + 2 * H_NS + DELAY).sample_index == 10_001
@@ -280,16 +280,42 @@ def test_new_session_with_older_clock_taken_only_after_watchdog():
     assert lk.peer_restarts == 1 and lk.reference(now + H_NS).sample_index == 2
 
 
+@pytest.mark.parametrize("keyed", [False, True])
+def test_new_session_without_key_only_after_the_old_one_is_silent(keyed):
+    """Without a key anyone can send a new nonce: it is taken only once the current session
+    has been silent for the watchdog period. With a key (every packet tagged) at once."""
+    key = KEY if keyed else None
+    lk = link(watchdog_timeout_ms=100.0, key=key)
+    for j in range(50):
+        assert lk.receive(raw(j, session=1, key=key), j * H_NS + DELAY)
+    t = 50 * H_NS
+    intruder = [raw(1000 + k, seq=k, t_ns=t + k * H_NS, session=2, key=key) for k in range(5)]
+    taken = [lk.receive(d, t + k * H_NS + DELAY) for k, d in enumerate(intruder)]
+    if keyed:
+        assert taken == [True] * 5 and lk.peer_restarts == 1
+        return
+    assert taken == [False] * 5 and lk.dropped["session_busy"] == 5 and lk.peer_restarts == 0
+    # the old session still talks: still refused
+    assert lk.receive(raw(50, session=1), 50 * H_NS + DELAY)
+    assert not lk.receive(raw(1005, seq=5, t_ns=t + 10 * H_NS, session=2), t + 10 * H_NS + DELAY)
+    assert lk.dropped["session_busy"] == 6
+    # silent for longer than the watchdog: the new session is taken
+    now = 50 * H_NS + DELAY + 101 * MS
+    assert lk.receive(raw(2000, seq=0, t_ns=now - DELAY, session=2), now)
+    assert lk.peer_restarts == 1
+    check_counts(lk)
+
+
 @pytest.mark.parametrize("mode", ["latest", "playout"])
 def test_restart_in_both_modes_releases_new_samples(mode):
-    lk = link(mode=mode, playout_delay_ms=30.0)  # D = DELAY + 10 ms
+    lk = link(mode=mode, playout_delay_ms=30.0, key=KEY)  # D = DELAY + 10 ms
     for j in range(100):
-        lk.receive(raw(j), j * H_NS + DELAY)
+        lk.receive(raw(j, key=KEY), j * H_NS + DELAY)
         lk.reference(j * H_NS + DELAY)
     t1 = 200 * MS
     for k in range(50):
         now = t1 + k * H_NS + DELAY
-        lk.receive(raw(k, t_ns=t1 + k * H_NS), now)
+        lk.receive(raw(k, t_ns=t1 + k * H_NS, key=KEY), now)
         ref = lk.reference(now)
     assert lk.peer_restarts == 1 and ref.valid and not ref.stale
     assert ref.sample_index == (49 if mode == "latest" else 49 - 10)
@@ -538,3 +564,23 @@ def test_receiver_stall_window_ends_after_the_guard():
     assert (lk._stall_from_ns, lk._stall_to_ns) == (10 * MS, 45 * MS)
     lk.receiver_stalled(100 * MS, 102 * MS)  # a short stall: the guard is no longer than it
     assert (lk._stall_from_ns, lk._stall_to_ns) == (100 * MS, 104 * MS)
+
+
+@pytest.mark.parametrize("keyed", [False, True])
+def test_conflicting_copy_of_a_sequence_number_distrusts_the_stream_without_key(keyed):
+    """A second packet with a sequence number already seen and other values is a forgery
+    (a sender numbers each sample once). Without a key nothing tells which one is real: the
+    reference is stale for the watchdog period. With a key the tag already decided."""
+    key = KEY if keyed else None
+    lk = link(watchdog_timeout_ms=100.0, key=key)
+    for j in range(20):
+        assert lk.receive(raw(j, key=key), j * H_NS + DELAY)
+    now = 19 * H_NS + DELAY
+    assert not lk.receive(raw(19, key=key), now) and lk.dropped["duplicate"] == 1  # a copy: harmless
+    forged = raw(19, x=(9.0,) * 6, key=key)
+    assert not lk.receive(forged, now) and lk.dropped["conflict"] == 1 and lk.conflicts == 1
+    assert lk.reference(now).stale is (not keyed)
+    for j in range(20, 140):  # the stream goes on; trusted again after 100 ms
+        assert lk.receive(raw(j, key=key), j * H_NS + DELAY)
+        assert lk.reference(j * H_NS + DELAY).stale is (not keyed and j * H_NS + DELAY < now + 100 * MS)
+    check_counts(lk)

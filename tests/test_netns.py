@@ -54,7 +54,10 @@ def test_master_and_slave_on_two_hosts_through_a_router(two_hosts, tmp_path):
     a, b = two_hosts
     port = 7447
     router = f"tcp/{A_IP}:{port}"
-    client = ["--mode", "client", "--connect", router]
+    from common.runtime.auth import write_key_file
+
+    # beyond loopback a side refuses to start without a key (or --insecure)
+    client = ["--mode", "client", "--connect", router, "--key-file", str(write_key_file(tmp_path / "key"))]
     delay = ["--set", 'network.m2s="delay 50ms"', "--set", 'network.s2m="delay 50ms"']
     procs = Procs(tmp_path / "logs")
     out = tmp_path / "out"

@@ -115,9 +115,10 @@ class StepRecord:
 
 
 # SideCore.params: link lengths (3), nominal mass factor, F known to the observer, safe-state
-# damping (3), controller (0 DSMC, 1 PD), actuator limits: task force (3), joint torque (3)
-P_L, P_K, P_FORCE_KNOWN, P_SAFE_DAMPING, P_PD, P_U_MAX, P_TAU_MAX = 0, 3, 4, 5, 8, 9, 12
-P_SIZE = 15
+# damping (3), controller (0 DSMC, 1 PD), actuator limits: task force (3), joint torque (3);
+# the reference's wrist radius: largest, smallest
+P_L, P_K, P_FORCE_KNOWN, P_SAFE_DAMPING, P_PD, P_U_MAX, P_TAU_MAX, P_W_MAX, P_W_MIN = 0, 3, 4, 5, 8, 9, 12, 15, 16
+P_SIZE = 17
 # SideCore.state: the safe state's held reference (6) and whether it is held; J (9), J' q' (3)
 # and v (3) of the step, for the ground truth after DART's step
 S_HOLD, S_HOLDING, S_J, S_JD, S_V = 0, 6, 7, 16, 19
@@ -160,6 +161,10 @@ class SideCore:
         P[P_PD] = self._pd
         P[P_U_MAX:P_U_MAX + 3] = scenario.arm.max_task_force_n
         P[P_TAU_MAX:P_TAU_MAX + 3] = scenario.arm.max_joint_torque_nm
+        l1, l2, _ = scenario.arm.link_lengths_m
+        f = scenario.arm.workspace_fraction
+        P[P_W_MAX] = f * (l1 + l2)
+        P[P_W_MIN] = abs(l1 - l2) + (1.0 - f) * (l1 + l2)
         self.params = P
         self.state = np.zeros(S_SIZE)
         self._torque = np.zeros(3)
@@ -283,6 +288,9 @@ def side_control(q, dq, M_joint, Cdq_joint, g_joint, noise, noise_row, x_d, x_d_
     f = (jd0 - (j0 * mc0 + j1 * mc1 + j2 * mc2),
          jd1 - (j3 * mc0 + j4 * mc1 + j5 * mc2),
          jd2 - (j6 * mc0 + j7 * mc1 + j8 * mc2))
+    # the reference within the workspace, away from the elbow's singularities
+    x_d = _in_workspace(x_d, P[P_L + 2], P[P_W_MIN], P[P_W_MAX])
+    x_d_next = _in_workspace(x_d_next, P[P_L + 2], P[P_W_MIN], P[P_W_MAX])
     if safe:
         # safe state: the reference freezes where the side was when it entered it
         if not S[S_HOLDING]:
@@ -355,6 +363,24 @@ def side_control(q, dq, M_joint, Cdq_joint, g_joint, noise, noise_row, x_d, x_d_
     rec[R_TAU], rec[R_TAU + 1], rec[R_TAU + 2] = tau0, tau1, tau2
     rec[R_Y], rec[R_Y + 1], rec[R_Y + 2] = y0, y1, y2
     rec[R_U_ABS_MAX] = u_demand
+
+
+@kernel
+def _in_workspace(x, l3, w_min, w_max):
+    """X_d with its wrist point (chi minus the last link along phi) moved radially into
+    [w_min, w_max]; X_d itself inside."""
+    c, s = l3 * np.cos(x[2]), l3 * np.sin(x[2])
+    wx, wy = x[0] - c, x[1] - s
+    r = np.sqrt(wx * wx + wy * wy)
+    if r <= w_max and r >= w_min:
+        return x
+    if r > w_max:
+        k = w_max / r
+    elif r > 0.0:
+        k = w_min / r
+    else:
+        wx, wy, k = 1.0, 0.0, w_min
+    return (wx * k + c, wy * k + s, x[2], x[3], x[4], x[5])
 
 
 @kernel

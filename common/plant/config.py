@@ -4,7 +4,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from common.errors import positive, positive_all
+from common.errors import ConfigError, positive, positive_all
 
 Vec3 = tuple[float, float, float]
 
@@ -31,6 +31,10 @@ class ArmConfig:
     max_task_force_n: Vec3 = (150.0, 150.0, 20.0)
     # joint torque (N m per joint)
     max_joint_torque_nm: Vec3 = (300.0, 150.0, 25.0)
+    # the reference's wrist point (the hand minus the last link) is kept within this fraction
+    # of l1 + l2 (and as far from |l1 - l2|): away from the elbow's singularities, where the
+    # task-space model breaks down. The paper scenario reaches 0.977.
+    workspace_fraction: float = 0.98
 
     def __post_init__(self):
         positive_all("link_lengths_m", self.link_lengths_m)
@@ -39,3 +43,5 @@ class ArmConfig:
         positive("nominal_mass_factor", self.nominal_mass_factor)
         positive_all("max_task_force_n", self.max_task_force_n)
         positive_all("max_joint_torque_nm", self.max_joint_torque_nm)
+        if not 0.5 < self.workspace_fraction <= 1.0:
+            raise ConfigError("workspace_fraction", f"must be in (0.5, 1], got {self.workspace_fraction}")

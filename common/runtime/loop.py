@@ -49,6 +49,8 @@ class RealtimeConfig:
     use_netem: bool = True
     # shared HMAC key for state packets (or env BILATERAL_KEY); empty = no tag
     key: str = ""
+    # a file holding the key (`bilateral keygen`, mode 0600); takes precedence over key
+    key_file: str = ""
 
     def __post_init__(self):
         positive("telemetry_rate_hz", self.telemetry_rate_hz)

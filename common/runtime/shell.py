@@ -18,10 +18,10 @@ import time
 
 from common.errors import ConfigError, UserError
 from common.parts import SideParts
+from common.runtime.auth import add_key_arguments, key_policy, resolve_key
 from common.runtime.endpoints import add_endpoint_defaults_argument, zenoh_config_for
 from common.runtime.recording import STATE_JSON_SCHEMA
 from common.runtime.side_loop import SideLoop, log
-from common.wire.packet import key_from_env_or_config
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,6 +38,7 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", default=None, metavar="FILE.mcap", help="record published streams to MCAP")
     add_endpoint_defaults_argument(parser)
     add_zenoh_arguments(parser)
+    add_key_arguments(parser)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,7 +59,9 @@ def load_from_args(args: argparse.Namespace):
         rt = dataclasses.replace(rt, duration_s=args.duration_s)
     if getattr(args, "realtime_priority", None) is not None:
         rt = dataclasses.replace(rt, realtime_priority=args.realtime_priority)
-    key_from_env_or_config(rt.key or None)  # a bad key fails at start in every process (ConfigError)
+    if getattr(args, "key_file", None):
+        rt = dataclasses.replace(rt, key_file=args.key_file)
+    resolve_key(rt)  # a bad key fails at start in every process (ConfigError)
     return dataclasses.replace(sc, realtime=rt)
 
 
@@ -135,6 +138,9 @@ def run_side(args: argparse.Namespace, parts: SideParts) -> int:
     zcfg = zenoh_config_for(side, args, sc.zenoh)
     keys = Keys.for_config(zcfg)
     rt = sc.realtime
+    no_key = key_policy(side, resolve_key(rt), zcfg, bool(getattr(args, "insecure", False)))
+    if no_key:
+        log(side, no_key, err=True)
     state_key = keys.state(side)
     telem_key = keys.telemetry(side)
     peer_key = keys.net_state(peer) if rt.use_netem else keys.state(peer)

@@ -31,7 +31,8 @@ from common.runtime.loop import MonotonicClock, RateLoop
 from common.runtime.trace import TraceBuffer
 from common.seeds import noise_seed
 from common.wire.link import Link, hold_reference
-from common.wire.packet import Codec, key_from_env_or_config
+from common.runtime.auth import resolve_key
+from common.wire.packet import Codec
 from common.wire.sender import StateSender
 
 
@@ -64,7 +65,7 @@ class SideLoop:
         self.h_ns = sc.h_ns
         self.core = SideCore(sc, side, np.random.default_rng(noise_seed(sc.sim.seed, side)))
         self.kernel_load_s = compile_kernels(sc)  # before the loop, not in its first step
-        self.key = key_from_env_or_config(sc.realtime.key or None)
+        self.key = resolve_key(sc.realtime)
         self.link = Link(sc.link, sc.h_s, self.peer, self.key)
         # a random nonce per process start: the peer's Link tells our restart from a replay
         self.sender = StateSender(self.side, Codec(self.key), nonce if nonce is not None
@@ -284,7 +285,8 @@ class SideLoop:
                      "safe_state_entries": ls["safe_state_entries"], "peer_restarts": ls["peer_restarts"],
                      "delay_p50_ms": ls["delay_p50_ms"], "delay_p99_ms": ls["delay_p99_ms"],
                      "delay_samples": ls["delay_samples"], "delay_unmeasured": ls["delay_unmeasured"],
-                     "playout_delay_ms": ls["playout_delay_ms"], "stale": ls["stale"]},
+                     "playout_delay_ms": ls["playout_delay_ms"], "stale": ls["stale"],
+                     "implausible": ls["implausible"], "limited": ls["limited"], "conflicts": ls["conflicts"]},
             "state_sent": self.state_sent, "telemetry_sent": self.telemetry_sent,
             "telemetry_deferred_steps": self.telemetry_deferred,
             "publish_errors": self.publish_errors, "resets": self.resets, "divergences": self.divergences,

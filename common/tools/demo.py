@@ -7,6 +7,10 @@ default loopback ports (``--base-port``, see ``common.runtime.endpoints``), die 
 PR_SET_PDEATHSIG), and are stopped on Ctrl-C/SIGTERM or after ``--duration-s``:
 SIGINT, wait, SIGTERM, wait, SIGKILL. The Zenoh password is passed to the children
 through the environment (``BILATERAL_ZENOH_PASSWORD``), never written to the file.
+Authenticated by default: unless a key is configured (``realtime.key_file``,
+``realtime.key``, ``BILATERAL_KEY``) or ``--insecure`` is given, the demo makes a fresh
+random key for the run and hands it to the children in their environment
+(``BILATERAL_KEY``; readable only by the same user, never on a command line or on disk).
 
 ``--out DIR``: each child writes its part (``master.json/.npz``, ``slave.json/.npz``,
 ``netem.json``) and the demo writes ``summary.json``: per side the loop stats and link
@@ -160,6 +164,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", default=None, metavar="DIR", help="each process records DIR/<process>.mcap")
     add_endpoint_defaults_argument(parser)
     parser.add_argument("--session", default=None, help="zenoh key prefix bilateral/NAME/ (default: default)")
+    parser.add_argument("--insecure", action="store_true",
+                        help="no key: state packets untagged (default: a fresh random key per run)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -180,8 +186,11 @@ def run(args: argparse.Namespace) -> int:
         sc = dataclasses.replace(sc, zenoh=dataclasses.replace(sc.zenoh, session=args.session))
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise ConfigError("--duration-s", f"must be > 0, got {args.duration_s}")
-    from common.wire.packet import key_from_env_or_config
-    key_from_env_or_config(sc.realtime.key or None)  # fail here, not in the children (ConfigError)
+    from common.runtime.auth import KEY_ENV, generate_key, resolve_key
+    user_key = resolve_key(sc.realtime)  # fail here, not in the children (ConfigError)
+    if args.insecure and user_key is not None:
+        raise UserError("--insecure with a key configured (realtime.key_file, realtime.key or "
+                        f"${KEY_ENV}): leave one out")
     if sc.zenoh.mode != "peer":
         raise UserError("bilateral demo runs everything in peer mode on loopback; for a router setup start "
                         "the processes yourself (bilateral router/master/slave/netem)")
@@ -203,6 +212,8 @@ def run(args: argparse.Namespace) -> int:
     if want_dashboard:
         children["dashboard"] = [sys.executable, "-m", "common.cli", "dashboard"]
     env = dict(os.environ)
+    if not args.insecure and user_key is None:
+        env[KEY_ENV] = generate_key()  # this run's key, for the children only
     if sc.zenoh.password:
         env["BILATERAL_ZENOH_PASSWORD"] = sc.zenoh.password
     root = str(Path(__file__).resolve().parent.parent)
@@ -219,6 +230,8 @@ def run(args: argparse.Namespace) -> int:
                 cmd += ["--port", str(args.dashboard_port)]
             else:
                 cmd += ["--scenario", str(scenario_file)]
+                if args.insecure:
+                    cmd += ["--insecure"]
                 if out is not None:
                     cmd += ["--out", str(out)]
                 if args.record:
@@ -226,6 +239,10 @@ def run(args: argparse.Namespace) -> int:
                     cmd += ["--record", str(Path(args.record) / f"{name}.mcap")]
             procs[name] = subprocess.Popen(cmd, env=env, cwd=root, preexec_fn=_pdeathsig)
             print(f"bilateral demo: {name:9s} pid {procs[name].pid:7d}  listens {listen[0]}", flush=True)
+        print("bilateral demo: state packets " + (
+            "NOT authenticated (--insecure)" if args.insecure else
+            "authenticated with the configured key" if user_key is not None else
+            "authenticated with a fresh key for this run (in the processes' environment)"), flush=True)
         print(f"bilateral demo: scenario {sc.name} ({scenario_file}); m2s [{sc.network.m2s.to_netem()}], "
               f"s2m [{sc.network.s2m.to_netem()}]; session {sc.zenoh.session!r}", flush=True)
         if want_dashboard:

@@ -14,7 +14,8 @@ hostile one built from it:
   random sequence numbers / indices / session nonces;
 - authentication: untagged packets to the keyed link, packets tagged with the wrong
   key, tagged packets to a link without a key;
-- now and then a peer restart (new nonce, index from 0): legitimate.
+- now and then a peer restart (new nonce, index from 0): legitimate (after 50 ms of
+  silence with a key, 600 ms without: a new nonce waits for the watchdog then).
 
 After every input the link's reference is taken and checked finite. The result counts
 inputs by kind and outcomes by reason (``accepted`` or a drop reason, summed over the
@@ -149,7 +150,8 @@ class Peer:
         if kind == "restart":
             self.session = rnd.getrandbits(32) or 1
             self.j = 0
-            self.t_ns += 50 * H_NS
+            # without a key a new nonce is taken only after the watchdog period of silence
+            self.t_ns += (50 if self.key is not None else 600) * H_NS
             return self._advance()
         if kind == "reorder":
             if self.held is None:

@@ -2,15 +2,17 @@
 
 ``ReferenceLimiter.step(x_d, x_d_next, now_ns)`` takes the reference X_d = (chi, chi_dot)
 the link delivers at ``now_ns`` and returns it limited, per axis (x, y, phi):
-- the position moves at most ``max_speed`` times the elapsed time, and its rate changes by
-  at most ``max_accel`` times the elapsed time;
-- the velocity field is saturated to ``max_speed`` and changes by at most ``max_accel``
-  times the elapsed time.
-Inside the limits it is the identity, bit for bit: the output is the input. A new input
-position further from the previous input than ``max_speed`` allows in the time between
-them is counted (``implausible``): a step the peer's arm could not have made (a forged or
-corrupted stream, a restarted peer). ``limited`` counts the calls whose output differs
-from their input.
+- the position moves at most ``max_speed`` times the elapsed time;
+- the velocity (chi_dot, the peer's own estimate) is saturated to ``max_speed`` and
+  changes by at most ``max_accel`` times the elapsed time.
+The position's second difference is not limited: in a received stream it is the peer's
+sensor noise through its observer (1350 m/s^2 in the paper scenario, against 68 m/s^2 for
+the velocity estimate), and a limit on it would let a forged sample interleaved with the
+real stream make the reference drift. Inside the limits the limiter is the identity, bit
+for bit. A new input position further from the previous input than ``max_speed`` allows
+in the time between them is counted (``implausible``): a step the peer's arm could not
+have made (a forged or corrupted stream, a restarted peer). ``limited`` counts the calls
+whose output differs from their input.
 
 X_d(j+1) is limited as the step after this one would limit it (one period ``h_s``
 later), without changing the state: the next call, given that value, returns it.
@@ -33,10 +35,9 @@ def _pos(name: str, v: float) -> float:
     return float(v)
 
 
-# ReferenceLimiter.state: last output position (3), its rate (3), velocity field (3), the last
-# input position (3); whether the rate is known
-S_P, S_RATE, S_VF, S_IN, S_HAVE_RATE = 0, 3, 6, 9, 12
-S_SIZE = 13
+# ReferenceLimiter.state: last output position (3), velocity (3), the last input position (3)
+S_P, S_VF, S_IN = 0, 3, 6
+S_SIZE = 9
 
 
 class ReferenceLimiter:
@@ -104,37 +105,25 @@ F_CHANGED, F_NEXT_CHANGED, F_IMPLAUSIBLE, F_INPUT_MOVED = 1, 2, 4, 8
 
 
 @kernel
-def _axes(L, p0, p1, p2, r0, r1, r2, vf0, vf1, vf2, have_rate, x, dt_s, out, o):
-    """One step of the three axes from positions p, rates r (if ``have_rate``) and velocity
-    field vf towards the input ``x`` over ``dt_s``: the limited x into out[o:o + 6];
-    returns (changed, the new rates)."""
+def _axes(L, p0, p1, p2, vf0, vf1, vf2, x, dt_s, out, o):
+    """One step of the three axes from the last output (positions p, velocities vf) towards
+    the input ``x`` over ``dt_s`` (0: the first sample): the limited x into out[o:o + 6];
+    returns whether it differs from x."""
     changed = False
-    rates = [0.0, 0.0, 0.0]
     ps = (p0, p1, p2)
-    rs = (r0, r1, r2)
     vfs = (vf0, vf1, vf2)
     for k in range(3):
         v, a = L[k], L[3 + k]
         target = x[k]
-        want = (target - ps[k]) / dt_s if dt_s > 0.0 else 0.0
-        lo, hi = -v, v
-        if have_rate:
-            lo, hi = max(lo, rs[k] - a * dt_s), min(hi, rs[k] + a * dt_s)
-        if dt_s > 0.0 and lo <= want <= hi:
-            out[o + k] = target
-            rates[k] = want
-        elif dt_s > 0.0:
-            rt = hi if want > hi else lo
-            out[o + k] = ps[k] + rt * dt_s
-            rates[k] = rt
+        if dt_s > 0.0 and abs(target - ps[k]) > v * dt_s:
+            out[o + k] = ps[k] + (v * dt_s if target > ps[k] else -v * dt_s)
             changed = True
         else:
             out[o + k] = target
         w = x[3 + k]
+        lo, hi = -v, v
         if dt_s > 0.0:
-            lo, hi = max(-v, vfs[k] - a * dt_s), min(v, vfs[k] + a * dt_s)
-        else:
-            lo, hi = -v, v
+            lo, hi = max(lo, vfs[k] - a * dt_s), min(hi, vfs[k] + a * dt_s)
         if w > hi:
             w = hi
             changed = True
@@ -142,7 +131,7 @@ def _axes(L, p0, p1, p2, r0, r1, r2, vf0, vf1, vf2, have_rate, x, dt_s, out, o):
             w = lo
             changed = True
         out[o + 3 + k] = w
-    return changed, rates[0], rates[1], rates[2]
+    return changed
 
 
 @kernel
@@ -150,27 +139,20 @@ def limit_step(L, S, x, xn, dt_s, since_input_s, have, h_s, out):
     """The limiter's step (``ReferenceLimiter.step``): writes the limited X_d and X_d(j+1)
     into out[0:6], out[6:12] and updates S; returns the F_* flags."""
     flags = 0
-    if have and (x[0] != S[S_IN] or x[1] != S[S_IN + 1] or x[2] != S[S_IN + 2]):
+    if not have:
+        flags |= F_INPUT_MOVED
+    elif x[0] != S[S_IN] or x[1] != S[S_IN + 1] or x[2] != S[S_IN + 2]:
         flags |= F_INPUT_MOVED
         for k in range(3):
             if abs(x[k] - S[S_IN + k]) > L[k] * since_input_s:
                 flags |= F_IMPLAUSIBLE
                 break
-    if not have:
-        flags |= F_INPUT_MOVED
-    changed, q0, q1, q2 = _axes(L, S[S_P], S[S_P + 1], S[S_P + 2], S[S_RATE], S[S_RATE + 1], S[S_RATE + 2],
-                                S[S_VF], S[S_VF + 1], S[S_VF + 2], S[S_HAVE_RATE] != 0.0, x, dt_s, out, 0)
-    if changed:
+    if _axes(L, S[S_P], S[S_P + 1], S[S_P + 2], S[S_VF], S[S_VF + 1], S[S_VF + 2], x, dt_s, out, 0):
         flags |= F_CHANGED
     for k in range(3):
         S[S_IN + k] = x[k]
         S[S_P + k] = out[k]
         S[S_VF + k] = out[3 + k]
-    if dt_s > 0.0:
-        S[S_RATE], S[S_RATE + 1], S[S_RATE + 2] = q0, q1, q2
-        S[S_HAVE_RATE] = 1.0
-    nchanged, _, _, _ = _axes(L, S[S_P], S[S_P + 1], S[S_P + 2], S[S_RATE], S[S_RATE + 1], S[S_RATE + 2],
-                              S[S_VF], S[S_VF + 1], S[S_VF + 2], S[S_HAVE_RATE] != 0.0, xn, h_s, out, 6)
-    if nchanged:
+    if _axes(L, S[S_P], S[S_P + 1], S[S_P + 2], S[S_VF], S[S_VF + 1], S[S_VF + 2], xn, h_s, out, 6):
         flags |= F_NEXT_CHANGED
     return flags

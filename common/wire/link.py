@@ -36,13 +36,21 @@ real peer never does this, and without it one such packet would get every later 
 dropped as ``stale``); an older sample with a newer sequence number is ``stale``.
 Exact copies within the last ``seq_window`` sequence numbers are ``duplicate``;
 copies older than that are ``stale`` or, past ``max_age_ms``, ``too_old``. If the
-watchdog has expired, a new session nonce is taken even with an older clock.
+watchdog has expired, a new session nonce is taken even with an older clock. Without a
+key (no tags), a new session nonce is taken only after the current session
+has been silent for ``watchdog_timeout_ms``; before that it is ``session_busy``. With a
+key every accepted packet carries a valid tag, so a restart is taken at once. (Within a
+session, index and sequence resynchronisation stay as above: without a key, a forger who
+reads the stream can use its nonce anyway, and the limiter bounds what it can do.)
 
 Drop reasons (``dropped``): every decode reason of ``common.wire.packet``, and
 ``wrong_side`` (not from ``peer``), ``from_future`` (sample time > now +
 max_clock_skew_ms), ``too_old`` (now - sample time > max_age_ms),
 ``out_of_range`` (|value| > max_abs_state), ``duplicate``, ``stale`` (older than
-the newest, or inconsistent with it), ``late`` (playout: a newer sample was
+the newest, or inconsistent with it), ``session_busy`` (no key: a restart while the
+current session talks), ``conflict`` (a copy of a sequence number with other values:
+a forgery; without a key the stream is then not trusted, its reference stale, for
+``watchdog_timeout_ms``), ``late`` (playout: a newer sample was
 already released), ``buffer_full`` (playout), ``internal_error`` (a bug; 0).
 
 Receiver stalls: ``receiver_stalled(from_ns, to_ns)`` (the side calls it when its loop
@@ -118,14 +126,15 @@ class LinkConfig:
     # arrivals kept for the delay quantiles
     delay_window: int = 4096
     # the reference the controller gets is limited to what the peer's arm could do
-    # (common.wire.limiter): per axis, speed and acceleration of x and y, then of phi. The
-    # paper scenario's received reference peaks at 0.96 m/s and 1350 m/s^2 (its 0.2 mm
-    # sensor noise through the peer's observer; the arm itself at 0.2 m/s). A step beyond
-    # the speed in the time since the previous sample is counted as "implausible".
+    # (common.wire.limiter): per axis, the speed of x and y, and the acceleration of their
+    # velocity estimate, then the same for phi. In the paper scenario the received position
+    # moves at most 0.96 m/s per step (its 0.2 mm sensor noise through the peer's observer;
+    # the arm itself at 0.2 m/s) and the velocity estimate changes at 68 m/s^2 at most. A
+    # step beyond the speed in the time since the previous sample is counted as "implausible".
     max_speed_mps: float = 3.0
-    max_accel_mps2: float = 5000.0
+    max_accel_mps2: float = 300.0
     max_rate_radps: float = 3.0
-    max_angular_accel_radps2: float = 5000.0
+    max_angular_accel_radps2: float = 300.0
 
     def __post_init__(self):
         if self.mode not in ("latest", "playout"):
@@ -233,6 +242,7 @@ class Link:
         self.peer = Side(peer)
         self._h_ns = max(1, round(self.h_s * 1e9))
         self._codec = Codec(key)
+        self._keyed = key is not None
         self._decode = self._codec.decode_fields
         self._playout = config.mode == "playout"
         self._d_ns = round(config.playout_delay_ms * 1e6)
@@ -264,6 +274,11 @@ class Link:
         self._newest_j = 0
         self._seq_w = config.seq_window
         self._seq_ring: list[int | None] = [None] * config.seq_window  # ring[ext % W] == ext: seen
+        self._seq_x: list = [None] * config.seq_window  # the values that came with it
+        # no key: a copy of a sequence number with other values is a forgery (conflict); the
+        # stream is not trusted (the reference is stale) until this time
+        self._distrust_until_ns = -1
+        self.conflicts = 0
         self._seq_high = 0  # highest unwrapped sequence number of the session
         self._seq_first = 0  # first one of the session (reorders below it were never "lost")
 
@@ -353,6 +368,7 @@ class Link:
                 # (_track_seq: ext == high + 1, nothing lost) and newer than the newest
                 ext = self._seq_high = self._seq_high + 1
                 self._seq_ring[ext % self._seq_w] = ext
+                self._seq_x[ext % self._seq_w] = x
                 if self._stall_from_ns <= now_ns <= self._stall_to_ns:  # as in _note_delay
                     self.delay_unmeasured += 1
                 else:
@@ -382,6 +398,10 @@ class Link:
                     self._cur = entry
                 self._newest_j = j
                 self._newest_t = t
+            elif not same and dt > 0 and not self._keyed and now_ns - self._last_fresh_ns <= self._timeout_ns:
+                # without a key anyone can send a new nonce: it is taken only once the current
+                # session has been silent for the watchdog period, never while it still talks
+                return "session_busy"
             elif dt > 0 and (not same or j <= self._newest_j):
                 self._new_session(now_ns, True, seq, j, t, x, flags, session)
             elif not same:
@@ -399,8 +419,10 @@ class Link:
             else:
                 if j <= self._newest_j and self._seq_ahead(seq):
                     return "stale"  # an older sample with a newer sequence number: inconsistent
-                reason = self._track_seq(seq)
+                reason = self._track_seq(seq, x)
                 if reason is not None:
+                    if reason == "conflict":
+                        self._distrust(now_ns)
                     return reason
                 self._note_delay(delay, now_ns)
                 if self._playout:
@@ -453,6 +475,8 @@ class Link:
         self._seq_high = self._seq_first = seq
         self._seq_ring = [None] * self._seq_w  # the old session's numbers mean nothing now
         self._seq_ring[seq % self._seq_w] = seq
+        self._seq_x = [None] * self._seq_w
+        self._seq_x[seq % self._seq_w] = x
         self._epoch += 1
         entry = (t, j, x, flags, self._epoch)
         if self._playout:
@@ -477,8 +501,17 @@ class Link:
     def _seq_ahead(self, seq: int) -> bool:
         return self._unwrap(seq) > self._seq_high
 
-    def _track_seq(self, seq: int) -> str | None:
-        """Sequence bookkeeping (u32 wrap-aware); a drop reason for duplicates."""
+    def _distrust(self, now_ns: int) -> None:
+        """Two packets with one sequence number and different values: one of them is forged
+        (a sender numbers each sample once). Without a key nothing tells which: the stream is
+        not trusted, the reference stale (the side's safe state), for the watchdog period."""
+        self.conflicts += 1
+        if not self._keyed:
+            self._distrust_until_ns = now_ns + self._timeout_ns
+
+    def _track_seq(self, seq: int, x: tuple) -> str | None:
+        """Sequence bookkeeping (u32 wrap-aware); a drop reason for duplicates and for
+        conflicting copies (same number, other values)."""
         high = self._seq_high
         ext = high + ((seq - high + _HALF) % _U32) - _HALF  # nearest to high modulo 2^32
         ring = self._seq_ring
@@ -487,12 +520,15 @@ class Link:
             self.lost += ext - high - 1
             self._seq_high = ext
             ring[ext % w] = ext
+            self._seq_x[ext % w] = x
             return None
         if ext <= high - w:
             return "stale"  # too old to tell a duplicate from a reorder
         if ring[ext % w] == ext:
-            return "duplicate"
+            seen = self._seq_x[ext % w]
+            return "duplicate" if seen is None or seen is x or seen == x else "conflict"
         ring[ext % w] = ext
+        self._seq_x[ext % w] = x
         self.reordered += 1
         if ext > self._seq_first:
             self.lost -= 1  # counted as a gap when the higher one came
@@ -518,6 +554,8 @@ class Link:
         if not stale and now_ns - self._last_fresh_ns > self._timeout_ns:
             stale = self._stale = True
             self.safe_state_entries += 1
+        if now_ns < self._distrust_until_ns:
+            stale = True  # a forgery was seen (no key): not trusted for now
         nxt = None
         if self._playout:
             if self._d_auto:
@@ -656,6 +694,7 @@ class Link:
             "next_sources": dict(self.next_sources),
             "mode": self.config.mode,
             "playout_delay_ms": self._d_ns / 1e6 if self._playout else None,
+            "conflicts": self.conflicts,
             "implausible": self.limiter.implausible,
             "limited": self.limiter.limited,
         }

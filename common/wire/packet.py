@@ -66,7 +66,7 @@ DECODE_REASONS = (
 # Reasons the link layer drops a well-formed packet for (see common.wire.link).
 LINK_REASONS = (
     "wrong_side", "from_future", "too_old", "out_of_range", "duplicate", "stale",
-    "late", "buffer_full", "internal_error",
+    "late", "buffer_full", "internal_error", "session_busy", "conflict",
 )
 REASONS = DECODE_REASONS + LINK_REASONS
 
