@@ -12,6 +12,11 @@ Threads (the shape viser's and zenoh's docs suggest):
 - GUI callbacks (viser's thread pool) only post messages or set flags the render
   thread reads; callbacks from server-side assignments (``event.client is None``)
   are ignored, so syncing a slider to the relay never echoes a config back.
+
+Control (netem settings, operator, reset) is for loopback: served on 127.0.0.1 (the
+default) every client may use it. Served beyond loopback the dashboard is view-only and
+says so, unless ``--allow-remote-control``: then a client controls only if it opened the
+printed URL, whose websocket path carries a fresh random token (``control_allowed``).
 """
 from __future__ import annotations
 
@@ -58,6 +63,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--window-s", type=float, default=10.0, help="plot window (default 10 s)")
     g.add_argument("--duration-s", type=float, default=None,
                    help="exit after this long (default: until Ctrl-C)")
+    g.add_argument("--allow-remote-control", action="store_true",
+                   help="served beyond loopback, let clients that open the printed URL (with its "
+                        "token) use the controls (default: view-only beyond loopback)")
+
+
+def is_loopback_host(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def control_allowed(loopback: bool, token: str | None, ws_path: str | None) -> bool:
+    """May a client use the controls? On loopback yes; beyond it only with remote control
+    allowed (a token) and the client's websocket path ``/<token>``."""
+    if loopback:
+        return True
+    if not token or ws_path is None:
+        return False
+    import hmac
+
+    return hmac.compare_digest(ws_path.rstrip("/").encode(), f"/{token}".encode())
 
 
 class Dashboard:
@@ -65,7 +96,9 @@ class Dashboard:
 
     def __init__(self, session, keys: Keys, *, host: str = "127.0.0.1", port: int = 8080,
                  rate_hz: float = 30.0, plot_hz: float = 15.0, window_s: float = 10.0,
-                 verbose: bool = False):
+                 verbose: bool = False, allow_remote_control: bool = False):
+        import secrets
+
         import viser
 
         if rate_hz <= 0 or window_s <= 0 or plot_hz <= 0:
@@ -93,6 +126,11 @@ class Dashboard:
         self._gizmo_target: list[float] | None = None
         self._touched: dict[tuple[str, str], float] = {}
         self._pause_label: str | None = None
+        self.loopback = is_loopback_host(host)
+        self.token = secrets.token_urlsafe(16) if allow_remote_control and not self.loopback else None
+        self.view_only = not self.loopback and self.token is None
+        self._ws_paths: dict[int, str] = {}  # client id -> its websocket path (remote control)
+        self.refused_controls = 0
 
         try:
             self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
@@ -100,6 +138,8 @@ class Dashboard:
             raise UserError(f"cannot serve the dashboard on {host}:{port}: {exc}") from None
         self.server.gui.configure_theme(control_width="large", show_share_button=False,
                                         titlebar_content=None)
+        if self.token is not None:
+            self._track_ws_paths()
         self._build_scene()
         self._build_gui()
         self._subs = []
@@ -112,7 +152,35 @@ class Dashboard:
     def url(self) -> str:
         host = self.server.get_host()
         host = "127.0.0.1" if host in ("0.0.0.0", "") else host
-        return f"http://{host}:{self.server.get_port()}"
+        base = f"http://{host}:{self.server.get_port()}"
+        if self.token is not None:  # the client opens its websocket on /<token>
+            return f"{base}/?websocket=ws://{host}:{self.server.get_port()}/{self.token}"
+        return base
+
+    def _track_ws_paths(self) -> None:
+        """Remember each client's websocket path (viser's connection layer; if it is not
+        there, no remote client may control: fail closed)."""
+        ws = getattr(self.server, "_websock_server", None)
+        if ws is None or not hasattr(ws, "on_client_connect"):
+            return
+
+        def on_connect(conn) -> None:
+            c = getattr(ws, "_live_connections", {}).get(conn.client_id)
+            path = getattr(getattr(c, "request", None), "path", None)
+            if path is not None:
+                self._ws_paths[conn.client_id] = path.split("?", 1)[0]
+
+        ws.on_client_connect(on_connect)
+
+    def _refuse(self, event) -> bool:
+        """True for events this dashboard must not act on: its own server-side assignments,
+        and controls from a client that may not control (counted)."""
+        if event.client is None:
+            return True
+        if control_allowed(self.loopback, self.token, self._ws_paths.get(event.client.client_id)):
+            return False
+        self.refused_controls += 1
+        return True
 
     # ------------------------------------------------------------------ zenoh side
 
@@ -202,6 +270,12 @@ class Dashboard:
 
         gui = self.server.gui
         gui.add_markdown("**bilateral** — master and slave over the emulated network")
+        if self.view_only:
+            gui.add_markdown("**View only**: served beyond loopback. The controls do nothing here "
+                             "(start with `--allow-remote-control` and open the URL it prints).")
+        elif self.token is not None:
+            gui.add_markdown("Remote control on: only a browser that opened the printed URL "
+                             "(with its token) controls; others view.")
         self.gui_status = gui.add_markdown("waiting for telemetry…")
         self.gui_pause = gui.add_button("Pause plots", icon=None)
         self.gui_pause.on_click(self._on_pause)
@@ -271,7 +345,7 @@ class Dashboard:
             self._pause_label = "Resume plots" if self.paused else "Pause plots"
 
     def _on_reset(self, event) -> None:
-        if event.client is None:
+        if self._refuse(event):
             return
         with self._lock:
             self._reset_pending = True
@@ -279,7 +353,7 @@ class Dashboard:
 
     def _on_netem_slider(self, direction: str, field: str):
         def cb(event) -> None:
-            if event.client is None:  # our own sync from the relay's stats
+            if self._refuse(event):  # our own sync from the relay's stats, or not allowed
                 return
             with self._lock:
                 self._touched[(direction, field)] = time.monotonic()
@@ -288,7 +362,7 @@ class Dashboard:
 
     def _on_netem_text(self, direction: str, text_handle):
         def cb(event) -> None:
-            if event.client is None:
+            if self._refuse(event):
                 return
             text = text_handle.value.strip()
             if text:
@@ -296,7 +370,7 @@ class Dashboard:
         return cb
 
     def _on_mode(self, event) -> None:
-        if event.client is None:
+        if self._refuse(event):
             return
         mode = self.gui_mode.value
         if mode == "drag":
@@ -312,7 +386,7 @@ class Dashboard:
         return [float(h.value) for h in self.gui_target]
 
     def _on_send_target(self, event) -> None:
-        if event.client is None:
+        if self._refuse(event):
             return
         target = self._target_from_inputs()
         with self._lock:
@@ -320,7 +394,7 @@ class Dashboard:
         self.post_operator("drag", target)
 
     def _on_gizmo(self, event) -> None:
-        if event.client is None:
+        if self._refuse(event):
             return
         target = dm.target_from_gizmo(self.gizmo.position, self.gizmo.wxyz, BASE_OFFSET["master"])
         self.post_operator("drag", target)
@@ -480,9 +554,13 @@ def run(args: argparse.Namespace) -> int:
     session = open_session(cfg)
     try:
         dash = Dashboard(session, keys, host=args.host, port=args.port, rate_hz=args.rate_hz,
-                         plot_hz=args.plot_hz, window_s=args.window_s)
+                         plot_hz=args.plot_hz, window_s=args.window_s,
+                         allow_remote_control=args.allow_remote_control)
         dash.start()
         print(f"bilateral dashboard: {dash.url}  (session {keys.session}; {cfg.describe()})", flush=True)
+        if dash.view_only:
+            print(f"bilateral dashboard: served on {args.host}, beyond loopback: view-only "
+                  f"(--allow-remote-control to let the printed URL's holder control)", flush=True)
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
