@@ -24,6 +24,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "stress": ("netem.stress", "sweep network conditions x controllers in lockstep"),
     "bench": ("common.tools.bench.cli", "benchmarks: per-step cost, lockstep speed, real time"),
     "keygen": ("common.runtime.auth", "write a fresh key file (mode 0600) for --key-file"),
+    "fuzz": ("common.tools.atheris_fuzz", "coverage-guided fuzzing (atheris) of what a stranger can send"),
 }
 
 

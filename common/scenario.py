@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Literal
 
 from common.control.config import ControllerConfig, ObserverConfig
-from common.errors import ConfigError, positive
+from common.errors import ConfigError, positive, positive_all
 from common.plant.config import ArmConfig, Vec3
 from common.runtime.loop import RealtimeConfig
 from common.runtime.transport import ZenohConfig
@@ -34,9 +34,13 @@ class OperatorConfig:
     # measured: a force sensor feeds F_h to the observer as a known input and the
     # controller does not cancel it; lumped: as printed, F_h is part of Theta
     force_input: Literal["measured", "lumped"] = "measured"
+    # the drag mode's virtual spring (commanded over master/operator) is saturated to this
+    # (N, N, N m): 10x the paper's scripted F_h
+    max_force_n: Vec3 = (50.0, 50.0, 5.0)
 
     def __post_init__(self):
         positive("release_s", self.release_s, allow_zero=True)
+        positive_all("max_force_n", self.max_force_n)
 
 
 @dataclass

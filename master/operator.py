@@ -69,7 +69,10 @@ class OperatorSource:
             return np.zeros(3)
         st = arm.state()
         scale = np.array([1.0, 1.0, PHI_SCALE])
-        return scale * (self.stiffness_npm * (self.target - st.chi) - self.damping_nspm * st.chi_dot)
+        f = scale * (self.stiffness_npm * (self.target - st.chi) - self.damping_nspm * st.chi_dot)
+        # a command from the network: bounded (and finite) whatever gains and target it names
+        lim = np.asarray(getattr(self.cfg, "max_force_n", (np.inf,) * 3), dtype=float)
+        return np.clip(np.nan_to_num(f, nan=0.0, posinf=np.inf, neginf=-np.inf), -lim, lim)
 
     def handle(self, data: bytes) -> bool:
         """Apply one JSON command; False (counted in ``invalid``) if it is not valid."""
