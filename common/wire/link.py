@@ -41,7 +41,9 @@ key (no tags), a new session nonce is taken only after the current session
 has been silent for ``watchdog_timeout_ms``; before that it is ``session_busy``. With a
 key every accepted packet carries a valid tag, so a restart is taken at once. (Within a
 session, index and sequence resynchronisation stay as above: without a key, a forger who
-reads the stream can use its nonce anyway, and the limiter bounds what it can do.)
+reads the stream can use its nonce anyway. What it sends then reuses sequence numbers the
+peer sends too: a ``conflict``, after which the stream is distrusted; and the limiter
+bounds what gets through before that.)
 
 Drop reasons (``dropped``): every decode reason of ``common.wire.packet``, and
 ``wrong_side`` (not from ``peer``), ``from_future`` (sample time > now +
