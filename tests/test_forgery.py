@@ -139,7 +139,7 @@ def _demo(tmp_path, insecure: bool):
         log.close()
         if forger is not None:
             forger.close()
-    parts = {s: json.loads((out / f"{s}.json").read_text()) for s in ("master", "slave")}
+    parts = {s: json.loads((out / f"{s}.json").read_text()) for s in ("master", "slave", "netem")}
     sc = load_scenario("paper")
     tr = combined_trace(load_side_trace(out / "master.npz"), load_side_trace(out / "slave.npz"), sc.h_s)
     return sc, parts, tr, forger.sent, (tmp_path / "demo.log").read_text()
@@ -166,8 +166,13 @@ def test_forger_against_the_default_demo_changes_nothing(tmp_path):
     for p in (slave, master):
         assert p["divergences"] == 0 and p["resets"] == 0, p
     err = _delayed_error(tr, slave["link"]["playout_delay_ms"] / 1e3)
-    print(f"keyed: sent {sent}; slave dropped {bad}; off the delayed master max {err.max() * 1e3:.2f} mm")
-    assert err.max() < 0.010, f"slave {err.max() * 1e3:.1f} mm off the master's delayed path"
+    # 10 mm, and what a stall of this host measured in the run explains (as test_processes)
+    stall_s = max(parts["netem"]["release_error_us"]["max"], master["loop"]["period_error_max_us"],
+                  slave["loop"]["period_error_max_us"]) / 1e6
+    allow = np.linalg.norm(tr["chi_dot_m"][:, :2], axis=1).max() * stall_s
+    print(f"keyed: sent {sent}; slave dropped {bad}; off the delayed master max {err.max() * 1e3:.2f} mm "
+          f"(stall allowance {allow * 1e3:.2f} mm)")
+    assert err.max() < 0.010 + allow, f"slave {err.max() * 1e3:.1f} mm off the master's delayed path"
 
 
 def test_forger_without_a_key_is_bounded(tmp_path):
