@@ -17,7 +17,7 @@ from typing import Literal
 
 from common.control.architecture import ArchitectureConfig
 from common.control.config import ControllerConfig, ObserverConfig
-from common.errors import ConfigError, positive
+from common.errors import ConfigError, positive, positive_all
 from common.plant.config import ArmConfig, Vec3
 from common.runtime.loop import RealtimeConfig
 from common.runtime.transport import ZenohConfig
@@ -49,6 +49,9 @@ class OperatorConfig:
     # human arm impedance (Hogan; Kuchenbecker et al.: K_h 200-1000 N/m, B_h 5-20 N s/m)
     hand_stiffness_npm: float = 500.0
     hand_damping_nspm: float = 10.0
+    # the drag mode's virtual spring (commanded over master/operator) is saturated to this
+    # (N, N, N m): 10x the paper's scripted F_h
+    max_force_n: Vec3 = (50.0, 50.0, 5.0)
 
     def __post_init__(self):
         positive("release_s", self.release_s, allow_zero=True)
@@ -64,6 +67,7 @@ class OperatorConfig:
                 raise ConfigError(name, f"times must be finite, >= 0 and increasing, got {ts}")
         positive("hand_stiffness_npm", self.hand_stiffness_npm, allow_zero=True)
         positive("hand_damping_nspm", self.hand_damping_nspm, allow_zero=True)
+        positive_all("max_force_n", self.max_force_n)
 
 
 @dataclass

@@ -4,7 +4,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from common.errors import positive, positive_all
+from common.errors import ConfigError, positive, positive_all
 
 Vec3 = tuple[float, float, float]
 
@@ -25,9 +25,23 @@ class ArmConfig:
     disturbance_phase_rad: Vec3 = (0.0, math.pi / 2, 0.0)
     # the controller's model has these masses times this factor (model error)
     nominal_mass_factor: float = 0.8
+    # actuator limits, the command is saturated to these before it reaches the arm. The
+    # paper scenario peaks at |u| = (14, 31, 4.2) and |tau| = (67, 24, 2.9); with 2 mm of
+    # sensor noise at (45, 63, 10) and (221, 115, 18). Task force (N, N, N m):
+    max_task_force_n: Vec3 = (150.0, 150.0, 20.0)
+    # joint torque (N m per joint)
+    max_joint_torque_nm: Vec3 = (300.0, 150.0, 25.0)
+    # the reference's wrist point (the hand minus the last link) is kept within this fraction
+    # of l1 + l2 (and as far from |l1 - l2|): away from the elbow's singularities, where the
+    # task-space model breaks down. The paper scenario reaches 0.977.
+    workspace_fraction: float = 0.98
 
     def __post_init__(self):
         positive_all("link_lengths_m", self.link_lengths_m)
         positive_all("link_masses_kg", self.link_masses_kg)
         positive("joint_damping_nms_per_rad", self.joint_damping_nms_per_rad, allow_zero=True)
         positive("nominal_mass_factor", self.nominal_mass_factor)
+        positive_all("max_task_force_n", self.max_task_force_n)
+        positive_all("max_joint_torque_nm", self.max_joint_torque_nm)
+        if not 0.5 < self.workspace_fraction <= 1.0:
+            raise ConfigError("workspace_fraction", f"must be in (0.5, 1], got {self.workspace_fraction}")

@@ -41,18 +41,33 @@ real peer never does this, and without it one such packet would get every later 
 dropped as ``stale``); an older sample with a newer sequence number is ``stale``.
 Exact copies within the last ``seq_window`` sequence numbers are ``duplicate``;
 copies older than that are ``stale`` or, past ``max_age_ms``, ``too_old``. If the
-watchdog has expired, a new session nonce is taken even with an older clock.
+watchdog has expired, a new session nonce is taken even with an older clock. Without a
+key (no tags), a new session nonce is taken only after the current session
+has been silent for ``watchdog_timeout_ms``; before that it is ``session_busy``. With a
+key every accepted packet carries a valid tag, so a restart is taken at once. (Within a
+session, index and sequence resynchronisation stay as above: without a key, a forger who
+reads the stream can use its nonce anyway. What it sends then reuses sequence numbers the
+peer sends too: a ``conflict``, after which the stream is distrusted; and the limiter
+bounds what gets through before that.)
 
 Drop reasons (``dropped``): every decode reason of ``common.wire.packet``, and
 ``wrong_side`` (not from ``peer``), ``from_future`` (sample time > now +
 max_clock_skew_ms), ``too_old`` (now - sample time > max_age_ms),
 ``out_of_range`` (|value| > max_abs_state), ``duplicate``, ``stale`` (older than
-the newest, or inconsistent with it), ``late`` (playout: a newer sample was
+the newest, or inconsistent with it), ``session_busy`` (no key: a restart while the
+current session talks), ``conflict`` (a copy of a sequence number with other values:
+a forgery; without a key the stream is then not trusted, its reference stale, for
+``watchdog_timeout_ms``), ``late`` (playout: a newer sample was
 already released), ``buffer_full`` (playout), ``internal_error`` (a bug; 0).
 
 Receiver stalls: ``receiver_stalled(from_ns, to_ns)`` (the side calls it when its loop
 missed deadlines) keeps the backlog stamped at the end of the stall out of the delay
 estimate: it is the receiver's stall, not the network's delay (``delay_unmeasured``).
+
+Limits: the reference returned is limited in speed and acceleration
+(``common.wire.limiter``, ``max_speed_mps`` ...): the identity inside the limits;
+``implausible`` counts input steps the peer could not have made, ``limited`` the
+references changed.
 
 Watchdog: stale when ``now - last accepted arrival > watchdog_timeout_ms`` (and
 before the first packet); fresh again on the next accepted packet. The side, not
@@ -69,6 +84,7 @@ from typing import Literal
 import numpy as np
 
 from common.errors import ConfigError
+from common.wire.limiter import ReferenceLimiter
 from common.wire.packet import FLAG_SAFE_STATE, REASONS, Codec, PacketError, Side
 
 NextSource = Literal["buffer", "interpolated", "extrapolated", "none"]
@@ -116,6 +132,16 @@ class LinkConfig:
     seq_window: int = 4096
     # arrivals kept for the delay quantiles
     delay_window: int = 4096
+    # the reference the controller gets is limited to what the peer's arm could do
+    # (common.wire.limiter): per axis, the speed of x and y, and the acceleration of their
+    # velocity estimate, then the same for phi. In the paper scenario the received position
+    # moves at most 0.96 m/s per step (its 0.2 mm sensor noise through the peer's observer;
+    # the arm itself at 0.2 m/s) and the velocity estimate changes at 68 m/s^2 at most. A
+    # step beyond the speed in the time since the previous sample is counted as "implausible".
+    max_speed_mps: float = 3.0
+    max_accel_mps2: float = 300.0
+    max_rate_radps: float = 3.0
+    max_angular_accel_radps2: float = 300.0
 
     def __post_init__(self):
         if self.mode not in ("latest", "playout"):
@@ -131,6 +157,8 @@ class LinkConfig:
         _check_count("playout_buffer_size", self.playout_buffer_size, 1)
         _check_count("seq_window", self.seq_window, 2)
         _check_count("delay_window", self.delay_window, 1)
+        for name in ("max_speed_mps", "max_accel_mps2", "max_rate_radps", "max_angular_accel_radps2"):
+            _check_ms(name, getattr(self, name), allow_zero=False)
 
 
 class Reference:
@@ -221,6 +249,7 @@ class Link:
         self.peer = Side(peer)
         self._h_ns = max(1, round(self.h_s * 1e9))
         self._codec = Codec(key)
+        self._keyed = key is not None
         self._decode = self._codec.decode_fields
         self._playout = config.mode == "playout"
         self._d_ns = round(config.playout_delay_ms * 1e6)
@@ -256,6 +285,11 @@ class Link:
         self._newest_j = 0
         self._seq_w = config.seq_window
         self._seq_ring: list[int | None] = [None] * config.seq_window  # ring[ext % W] == ext: seen
+        self._seq_x: list = [None] * config.seq_window  # the values that came with it
+        # no key: a copy of a sequence number with other values is a forgery (conflict); the
+        # stream is not trusted (the reference is stale) until this time
+        self._distrust_until_ns = -1
+        self.conflicts = 0
         self._seq_high = 0  # highest unwrapped sequence number of the session
         self._seq_first = 0  # first one of the session (reorders below it were never "lost")
 
@@ -279,6 +313,11 @@ class Link:
         self._stall_to_ns = -1
         self._stall_guard_ns = round(config.stall_guard_ms * 1e6)
         self.delay_unmeasured = 0
+
+        c = config
+        self.limiter = ReferenceLimiter((c.max_speed_mps, c.max_speed_mps, c.max_rate_radps),
+                                        (c.max_accel_mps2, c.max_accel_mps2, c.max_angular_accel_radps2),
+                                        self.h_s, ("link.max_speed_mps", "link.max_accel_mps2"))
 
         # reference() cache: arrays rebuilt only when (cur, next) change
         self._cache_cur: tuple | None = None
@@ -348,6 +387,7 @@ class Link:
                 # (_track_seq: ext == high + 1, nothing lost) and newer than the newest
                 ext = self._seq_high = self._seq_high + 1
                 self._seq_ring[ext % self._seq_w] = ext
+                self._seq_x[ext % self._seq_w] = x
                 if self._stall_from_ns <= now_ns <= self._stall_to_ns:  # as in _note_delay
                     self.delay_unmeasured += 1
                 else:
@@ -377,6 +417,10 @@ class Link:
                     self._cur = entry
                 self._newest_j = j
                 self._newest_t = t
+            elif not same and dt > 0 and not self._keyed and now_ns - self._last_fresh_ns <= self._timeout_ns:
+                # without a key anyone can send a new nonce: it is taken only once the current
+                # session has been silent for the watchdog period, never while it still talks
+                return "session_busy"
             elif dt > 0 and (not same or j <= self._newest_j):
                 self._new_session(now_ns, True, seq, j, t, x, flags, session)
             elif not same:
@@ -394,8 +438,10 @@ class Link:
             else:
                 if j <= self._newest_j and self._seq_ahead(seq):
                     return "stale"  # an older sample with a newer sequence number: inconsistent
-                reason = self._track_seq(seq)
+                reason = self._track_seq(seq, x)
                 if reason is not None:
+                    if reason == "conflict":
+                        self._distrust(now_ns)
                     return reason
                 self._note_delay(delay, now_ns)
                 if self._playout:
@@ -448,6 +494,8 @@ class Link:
         self._seq_high = self._seq_first = seq
         self._seq_ring = [None] * self._seq_w  # the old session's numbers mean nothing now
         self._seq_ring[seq % self._seq_w] = seq
+        self._seq_x = [None] * self._seq_w
+        self._seq_x[seq % self._seq_w] = x
         self._epoch += 1
         entry = (t, j, x, flags, self._epoch)
         if self._playout:
@@ -472,8 +520,17 @@ class Link:
     def _seq_ahead(self, seq: int) -> bool:
         return self._unwrap(seq) > self._seq_high
 
-    def _track_seq(self, seq: int) -> str | None:
-        """Sequence bookkeeping (u32 wrap-aware); a drop reason for duplicates."""
+    def _distrust(self, now_ns: int) -> None:
+        """Two packets with one sequence number and different values: one of them is forged
+        (a sender numbers each sample once). Without a key nothing tells which: the stream is
+        not trusted, the reference stale (the side's safe state), for the watchdog period."""
+        self.conflicts += 1
+        if not self._keyed:
+            self._distrust_until_ns = now_ns + self._timeout_ns
+
+    def _track_seq(self, seq: int, x: tuple) -> str | None:
+        """Sequence bookkeeping (u32 wrap-aware); a drop reason for duplicates and for
+        conflicting copies (same number, other values)."""
         high = self._seq_high
         ext = high + ((seq - high + _HALF) % _U32) - _HALF  # nearest to high modulo 2^32
         ring = self._seq_ring
@@ -482,12 +539,15 @@ class Link:
             self.lost += ext - high - 1
             self._seq_high = ext
             ring[ext % w] = ext
+            self._seq_x[ext % w] = x
             return None
         if ext <= high - w:
             return "stale"  # too old to tell a duplicate from a reorder
         if ring[ext % w] == ext:
-            return "duplicate"
+            seen = self._seq_x[ext % w]
+            return "duplicate" if seen is None or seen is x or seen == x else "conflict"
         ring[ext % w] = ext
+        self._seq_x[ext % w] = x
         self.reordered += 1
         if ext > self._seq_first:
             self.lost -= 1  # counted as a gap when the higher one came
@@ -513,6 +573,8 @@ class Link:
         if not stale and now_ns - self._last_fresh_ns > self._timeout_ns:
             stale = self._stale = True
             self.safe_state_entries += 1
+        if now_ns < self._distrust_until_ns:
+            stale = True  # a forgery was seen (no key): not trusted for now
         nxt = None
         if self._playout:
             if self._d_auto:
@@ -562,6 +624,7 @@ class Link:
         if cur is None:
             return Reference(_ZEROS, _ZEROS, "none", 0, 0, 0, False, stale, False, self.peer_restarts)
         x_d, x_next, source = self._cache
+        x_d, x_next = self.limiter.step(x_d, x_next, now_ns)
         t = cur[_T]
         return Reference(x_d, x_next, source, cur[_J], t, now_ns - t, True, stale,
                          bool(cur[_F] & FLAG_SAFE_STATE), self.peer_restarts)
@@ -574,7 +637,8 @@ class Link:
         if cur is None:
             return x0, x0, False
         c = self._cache
-        return c[0], c[1], stale
+        x_d, x_next = self.limiter.step(c[0], c[1], now_ns)
+        return x_d, x_next, stale
 
     def _values(self, cur: tuple, nxt: tuple | None) -> tuple[tuple, tuple, str]:
         x = cur[_X]
@@ -649,6 +713,9 @@ class Link:
             "next_sources": dict(self.next_sources),
             "mode": self.config.mode,
             "playout_delay_ms": self._d_ns / 1e6 if self._playout else None,
+            "conflicts": self.conflicts,
+            "implausible": self.limiter.implausible,
+            "limited": self.limiter.limited,
         }
 
 
