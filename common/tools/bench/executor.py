@@ -1,11 +1,19 @@
 """Sweep throughput: lockstep runs per second on the local pool and on a Dask cluster of the stock
-``dask scheduler`` + ``dask worker`` processes on loopback, the same cores and the same runs."""
+``dask scheduler`` + ``dask worker`` processes on loopback, the same cores and the same runs.
+
+Measured in a fresh process (``python -m common.tools.bench.executor OUT.json``), as ``bilateral
+stress`` runs: a pool forked from the bench's own process, after its other sections, ran the same
+runs about 1.5-2x slower than one forked from a fresh process."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
-from common.tools.bench.machine import _child_env, log
+from common.tools.bench.machine import ROOT, _child_env, log
 
 
 def _jobs(n_runs: int, duration_s: float) -> list[dict]:
@@ -28,7 +36,18 @@ def _timed(executor, jobs: list[dict], warmup: list[dict]) -> tuple[float, list[
     return time.perf_counter() - t0, rows
 
 
-def bench_executor(workers: int = 2, n_runs: int = 16, duration_s: float = 2.0, rounds: int = 5) -> dict:
+def bench_executor(timeout_s: float = 900.0) -> dict:
+    """:func:`measure` in a fresh child process; its result."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "executor.json"
+        proc = subprocess.run([sys.executable, "-m", "common.tools.bench.executor", str(out)], cwd=str(ROOT),
+                              env=_child_env(), timeout=timeout_s)
+        if proc.returncode != 0 or not out.exists():
+            raise RuntimeError(f"the executor bench exited {proc.returncode}")
+        return json.loads(out.read_text())
+
+
+def measure(workers: int = 2, n_runs: int = 16, duration_s: float = 2.0, rounds: int = 5) -> dict:
     """Runs per second of the same ``n_runs`` lockstep runs, local pool and loopback cluster in turn
     (``rounds`` times each, interleaved, the best kept: on a shared machine the best round is the one
     least disturbed); the overhead is 1 - cluster / local."""
@@ -62,3 +81,7 @@ def bench_executor(workers: int = 2, n_runs: int = 16, duration_s: float = 2.0, 
     log(f"  local {local_rate:.2f} runs/s, cluster {cluster_rate:.2f} runs/s: overhead "
         f"{100 * out['cluster_overhead']:.1f} %; results identical: {out['identical_results']}")
     return out
+
+
+if __name__ == "__main__":
+    Path(sys.argv[1]).write_text(json.dumps(measure()))
