@@ -47,10 +47,11 @@ def bench_executor(timeout_s: float = 900.0) -> dict:
         return json.loads(out.read_text())
 
 
-def measure(workers: int = 2, n_runs: int = 16, duration_s: float = 2.0, rounds: int = 5) -> dict:
+def measure(workers: int = 2, n_runs: int = 16, duration_s: float = 10.0, rounds: int = 3) -> dict:
     """Runs per second of the same ``n_runs`` lockstep runs, local pool and loopback cluster in turn
     (``rounds`` times each, interleaved, the best kept: on a shared machine the best round is the one
-    least disturbed); the overhead is 1 - cluster / local."""
+    least disturbed); the overhead is 1 - cluster / local. Runs last the quick grid's 10 s: the
+    cluster's cost is per task (``cluster_cost_per_run_ms``), so shorter runs show more of it."""
     from common.tools.executor import DaskCluster, LocalPool, loopback_cluster
     from netem.stress import TIMING_COLUMNS
 
@@ -77,9 +78,12 @@ def measure(workers: int = 2, n_runs: int = 16, duration_s: float = 2.0, rounds:
            "local_wall_s": walls["local"], "cluster_wall_s": walls["cluster"],
            "local_runs_per_s": local_rate, "cluster_runs_per_s": cluster_rate,
            "cluster_overhead": 1.0 - cluster_rate / local_rate,
+           # what a task costs a worker on the cluster beyond the pool (ms, per run)
+           "cluster_cost_per_run_ms": 1e3 * (min(walls["cluster"]) - min(walls["local"])) * workers / len(jobs),
            "identical_results": pure(results["local"]) == pure(results["cluster"])}
     log(f"  local {local_rate:.2f} runs/s, cluster {cluster_rate:.2f} runs/s: overhead "
-        f"{100 * out['cluster_overhead']:.1f} %; results identical: {out['identical_results']}")
+        f"{100 * out['cluster_overhead']:.1f} % ({out['cluster_cost_per_run_ms']:.0f} ms per run); "
+        f"results identical: {out['identical_results']}")
     return out
 
 

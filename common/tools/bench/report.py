@@ -143,7 +143,8 @@ def render_markdown(r: dict) -> str:
                   f"| Dask cluster on loopback, {ex['workers']} workers x 1 thread | "
                   f"{_fmt(ex['cluster_runs_per_s'], 2)} |",
                   f"| **cluster overhead** (results identical: {ex['identical_results']}) | "
-                  f"**{_fmt(100 * ex['cluster_overhead'], 1)} %** |", ""]
+                  f"**{_fmt(100 * ex['cluster_overhead'], 1)} %** |",
+                  f"| cluster's cost per run, beyond the pool | {_fmt(ex.get('cluster_cost_per_run_ms'), 0)} ms |", ""]
     extra = []
     if r.get("stress"):
         extra.append(f"| stress quick grid wall time | {_fmt(r['stress']['wall_s'])} s |")
