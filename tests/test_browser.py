@@ -78,6 +78,43 @@ def _shot(page, locator) -> np.ndarray:
     return _pixels(page.screenshot(clip=box))
 
 
+VIEW_CELL = 8  # px: the 3D view's mask is found on this grid
+
+
+def _scene_view(page) -> tuple[np.ndarray, np.ndarray]:
+    """The page's pixels and a mask of the 3D view alone: where a canvas as wide as the
+    scene's is the topmost element (the canvas spans the page; the GUI panel, whose plots
+    use the arms' colours, and notifications lie over it). Found on a VIEW_CELL grid and
+    shrunk by a cell, so no overlay's edge is counted."""
+    _scene_canvas(page)
+    cells = page.evaluate("""(step) => {
+        const cw = document.querySelector('canvas[data-test=scene]').getBoundingClientRect().width;
+        const w = Math.floor(window.innerWidth / step), h = Math.floor(window.innerHeight / step);
+        const rows = [];
+        for (let j = 0; j < h; j++) { let row = '';
+            for (let i = 0; i < w; i++) {  // the scene's canvas or the label canvas as wide above it
+                const e = document.elementFromPoint(i * step + step / 2, j * step + step / 2);
+                row += e && e.tagName === 'CANVAS' && e.getBoundingClientRect().width >= cw ? '1' : '0'; }
+            rows.push(row); }
+        return rows; }""", VIEW_CELL)
+    px = _pixels(page.screenshot())
+    grid = np.array([[ch == "1" for ch in row] for row in cells], dtype=bool)
+    inner = grid.copy()  # shrink by one cell in each direction
+    inner[1:, :] &= grid[:-1, :]
+    inner[:-1, :] &= grid[1:, :]
+    inner[:, 1:] &= grid[:, :-1]
+    inner[:, :-1] &= grid[:, 1:]
+    mask = np.zeros(px.shape[:2], dtype=bool)
+    big = np.kron(inner, np.ones((VIEW_CELL, VIEW_CELL), dtype=bool))
+    h, w = min(mask.shape[0], big.shape[0]), min(mask.shape[1], big.shape[1])
+    mask[:h, :w] = big[:h, :w]
+    return px, mask
+
+
+def _colour_count(px: np.ndarray, mask: np.ndarray, rgb) -> int:
+    return int(((np.abs(px - rgb).sum(axis=2) < 60) & mask).sum())
+
+
 # ---------------------------------------------------------------------------- fixtures
 
 
@@ -199,6 +236,12 @@ def _open_tab(page, name: str) -> None:
     page.wait_for_timeout(300)
 
 
+def _gizmo_shown(page):
+    """Whether the page shows the operator gizmo (viser's client scene tree; None: no node)."""
+    return page.evaluate("""() => { const n = window.__viserSceneTree.getState()['/operator_target'];
+        return n ? n.effectiveVisibility : null; }""")
+
+
 def _choose(page, label: str, option: str) -> None:
     """Pick an option of a viser dropdown (a Mantine Select)."""
     page.get_by_label(label).first.click()
@@ -214,12 +257,15 @@ def test_page_loads_connects_and_draws_arms_and_plots(page, fake_system, tmp_pat
     canvas = _scene_canvas(page)
     box = canvas.bounding_box()
     assert box["width"] > 600 and box["height"] > 400
-    px = _shot(page, canvas)
-    assert px.reshape(-1, 3).std(axis=0).max() > 10, "3D canvas looks blank (uniform pixels)"
-    # the arms: pixels near the master's blue and the slave's orange link colours
-    blue = (np.abs(px - (31, 119, 180)).sum(axis=2) < 60).sum()
-    orange = (np.abs(px - (230, 110, 20)).sum(axis=2) < 60).sum()
-    assert blue > 200 and orange > 200, (blue, orange)
+    px, view = _scene_view(page)
+    assert view.sum() > 0.5 * view.size, view.sum()  # measured 64 % of the page
+    assert px[view].std(axis=0).max() > 10, "3D view looks blank (uniform pixels)"
+    # the arms, in the 3D view alone: pixels near the master's blue and the slave's orange
+    # link colours (measured 1,102 and 1,020; 0 and 0 with the arms hidden)
+    blue = _colour_count(px, view, (31, 119, 180))
+    orange = _colour_count(px, view, (230, 110, 20))
+    print("COLOURS", blue, orange, int(view.sum()))
+    assert blue > 500 and orange > 500, (blue, orange)
     state = _uplot_state(page)
     assert len(state) == 6 and all(n > 5 for n, *_ in state), state
     shot = tmp_path / "dashboard.png"
@@ -235,7 +281,7 @@ def test_plots_status_and_scene_change_over_time(page):
     before_plots = _uplot_state(page)
     plot_el = page.locator(".uplot").first
     before_plot_px = _shot(page, plot_el)
-    before_scene_px = _shot(page, _scene_canvas(page))
+    before_scene_px, view = _scene_view(page)
     page.wait_for_timeout(1500)
     after_plots = _uplot_state(page)
     assert after_plots != before_plots, "plot data did not change"
@@ -243,7 +289,12 @@ def test_plots_status_and_scene_change_over_time(page):
     assert any(b[2] != a[2] for b, a in zip(before_plots, after_plots))
     assert status.inner_text() != before_text, "status text did not change"
     assert _changed(_shot(page, plot_el), before_plot_px), "plot pixels did not change"
-    assert _changed(_shot(page, _scene_canvas(page)), before_scene_px), "scene did not move"
+    after_scene_px, view_after = _scene_view(page)
+    both = view & view_after
+    moved = int(((np.abs(after_scene_px - before_scene_px).max(axis=2) > 0) & both).sum())
+    print("SCENE_CHANGED", moved, int(both.sum()))
+    # measured 9,937 of 699,392 px in 1.5 s; 0 with the scene updates switched off
+    assert moved > 2500, f"scene did not move: {moved} px of the 3D view changed"
 
 
 def test_pause_freezes_the_plots_and_resume_restarts_them(page):
@@ -274,7 +325,7 @@ def test_delay_control_in_the_page_changes_the_relays_reported_delay(page, fake_
 
 
 def test_operator_target_and_mode_move_the_master(page, fake_system):
-    dash, fake, _, master = fake_system
+    _, fake, _, master = fake_system
     _open_tab(page, "Operator")
     target = (1.5, -2.8, -0.3)
     for axis, v in zip(("x", "y", "phi"), target):
@@ -283,9 +334,11 @@ def test_operator_target_and_mode_move_the_master(page, fake_system):
     chi = lambda: np.array((master.get() or {}).get("chi") or [np.nan] * 3)
     assert _wait(lambda: np.linalg.norm(chi() - target) < 0.05, 10.0), f"master at {chi()}, target {target}"
     assert fake.mode == "drag"
-    assert _wait(lambda: dash.gizmo.visible)                          # the gizmo shows in drag mode
+    # the gizmo shows in drag mode, in the page's own scene tree (not the server's flag)
+    assert _wait(lambda: _gizmo_shown(page) is True), _gizmo_shown(page)
     _choose(page, "operator mode", "pause")
     assert _wait(lambda: fake.mode == "pause")
+    assert _wait(lambda: _gizmo_shown(page) is False), _gizmo_shown(page)
     _choose(page, "operator mode", "script")
     assert _wait(lambda: fake.mode == "script")
     assert _wait(lambda: np.linalg.norm(chi() - target) > 0.2, 5.0)   # the script moves it away
