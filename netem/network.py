@@ -46,3 +46,124 @@ class NetworkConfig:
             except tomllib.TOMLDecodeError as exc:
                 raise ConfigError("toml", f"not valid TOML: {exc}") from None
         return Timeline.from_dict(spec, None if "base" in spec else getattr(self, direction))
+
+
+# --------------------------------------------------------------------------- #
+# The network flags every command that runs a network takes (sim, demo, netem, stress)
+# --------------------------------------------------------------------------- #
+DIRECTIONS = ("m2s", "s2m")
+
+
+@dataclass(frozen=True)
+class NetworkFlags:
+    """``--m2s``/``--s2m`` (tc-netem text, replaces that direction whole) and ``--delay-ms``
+    (sets both directions' delay_ms, keeps the rest), applied on top of the scenario and
+    its ``--set`` overrides. A flag and a ``--set`` that both give the same setting are an
+    error, not an order to remember."""
+    m2s: str | None = None
+    s2m: str | None = None
+    delay_ms: float | None = None
+
+    def __bool__(self) -> bool:
+        return self.m2s is not None or self.s2m is not None or self.delay_ms is not None
+
+    @classmethod
+    def from_args(cls, args, overrides=None) -> "NetworkFlags":
+        """The flags of ``args`` (``add_network_arguments``), checked: bad text or delay, and
+        conflicts with the ``--set`` overrides (``args.overrides`` unless given), raise
+        ConfigError naming the flag."""
+        import math
+
+        flags = cls(getattr(args, "m2s", None), getattr(args, "s2m", None), getattr(args, "delay_ms", None))
+        texts = {}
+        for d in DIRECTIONS:
+            text = getattr(flags, d)
+            if text is not None:
+                try:
+                    texts[d] = Impairment.from_netem(text)
+                except ConfigError as exc:
+                    raise ConfigError(f"--{d} {exc.field}", exc.reason) from None
+        if flags.delay_ms is not None:
+            if not (math.isfinite(flags.delay_ms) and flags.delay_ms >= 0):
+                raise ConfigError("--delay-ms", f"must be >= 0 (ms), got {flags.delay_ms}")
+            for d, imp in texts.items():
+                if imp.delay_ms or imp.jitter_ms:
+                    raise ConfigError("--delay-ms", f"--{d} {flags_text(getattr(flags, d))} has its own delay: "
+                                                    f"give the delay in one place")
+        if overrides is None:
+            overrides = getattr(args, "overrides", None) or []
+        for item in overrides:
+            key, _, value = item.partition("=")
+            parts = key.strip().split(".")
+            if len(parts) < 2 or parts[0] != "network" or parts[1] not in DIRECTIONS:
+                continue
+            d = parts[1]
+            if d in texts:
+                raise ConfigError(f"--{d}", f"--set {item} sets network.{d} too: use one of them")
+            if flags.delay_ms is not None and _override_sets_delay(parts, value):
+                raise ConfigError("--delay-ms", f"--set {item} sets network.{d}'s delay too: use one of them")
+        return flags
+
+    def apply(self, network: NetworkConfig) -> NetworkConfig:
+        """``network`` with the flags applied (texts first, then the delay)."""
+        import dataclasses
+
+        changes = {d: Impairment.from_netem(getattr(self, d)) for d in DIRECTIONS if getattr(self, d) is not None}
+        if self.delay_ms is not None:
+            for d in DIRECTIONS:
+                changes[d] = dataclasses.replace(changes.get(d, getattr(network, d)), delay_ms=float(self.delay_ms))
+        if not changes:
+            return network
+        try:
+            return dataclasses.replace(network, **changes)
+        except ConfigError as exc:  # e.g. a timeline that no longer fits its direction
+            raise ConfigError(f"network.{exc.field}", f"{exc.reason} (after {self.describe()})") from None
+
+    def describe(self) -> str:
+        """The flags as typed (for messages)."""
+        out = [f"--{d} {flags_text(getattr(self, d))}" for d in DIRECTIONS if getattr(self, d) is not None]
+        if self.delay_ms is not None:
+            out.append(f"--delay-ms {self.delay_ms:g}")
+        return " ".join(out)
+
+    def argv(self) -> list[str]:
+        """The flags as arguments for a child command."""
+        out = []
+        for d in DIRECTIONS:
+            if getattr(self, d) is not None:
+                out += [f"--{d}", getattr(self, d)]
+        if self.delay_ms is not None:
+            out += ["--delay-ms", repr(float(self.delay_ms))]
+        return out
+
+
+def flags_text(text: str) -> str:
+    return '"' + text + '"'
+
+
+def _override_sets_delay(parts: list[str], value: str) -> bool:
+    """Whether ``--set network.<d>[.key]=value`` gives that direction a delay."""
+    from common.dataclass_io import _parse_scalar
+
+    if len(parts) >= 3:
+        return parts[2] in ("delay_ms", "jitter_ms")
+    v = _parse_scalar(value.strip())
+    if isinstance(v, str):
+        try:
+            imp = Impairment.from_netem(v)
+        except ConfigError:
+            return False  # the scenario's loader names that mistake
+        return bool(imp.delay_ms or imp.jitter_ms)
+    return isinstance(v, dict) and ("delay_ms" in v or "jitter_ms" in v)
+
+
+def add_network_arguments(parser) -> None:
+    """``--m2s``, ``--s2m`` and ``--delay-ms`` (see ``NetworkFlags``)."""
+    g = parser.add_argument_group("network", "on top of the scenario; the same as --set network.m2s=\"TEXT\", "
+                                  "--set network.m2s.delay_ms=MS (a flag and a --set of the same setting are "
+                                  "an error)")
+    g.add_argument("--m2s", default=None, metavar="TEXT", help='master->slave impairment as tc-netem text, e.g. '
+                   '"delay 100ms 10ms loss 1%%" (replaces network.m2s whole)')
+    g.add_argument("--s2m", default=None, metavar="TEXT", help="slave->master impairment (as --m2s)")
+    g.add_argument("--delay-ms", type=float, default=None, metavar="MS",
+                   help="one-way delay of both directions (sets their delay_ms, keeps the rest)")

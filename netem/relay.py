@@ -19,7 +19,6 @@ current one. An invalid message changes nothing, is counted (``config_errors``) 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import gc
 import json
 import threading
@@ -32,6 +31,7 @@ from common.runtime.endpoints import zenoh_config_for
 from common.runtime.shell import add_common_arguments, close_quietly, load_from_args
 from common.seeds import derive_seeds
 from netem.core import Emulator, Impairment, delay_percentiles_ms, ring_quantiles
+from netem.network import NetworkFlags, add_network_arguments
 
 DIRECTIONS = ("m2s", "s2m")
 STATS_RATE_HZ = 10.0
@@ -223,36 +223,13 @@ class Relay:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
-    parser.add_argument("--m2s", default=None, metavar="TEXT", help='master->slave impairment, tc-netem '
-                        'text, e.g. "delay 100ms 10ms loss 1%%" (default: the scenario\'s network.m2s)')
-    parser.add_argument("--s2m", default=None, metavar="TEXT", help="slave->master impairment (as --m2s)")
-    parser.add_argument("--delay-ms", type=float, default=None,
-                        help="constant delay of both directions (replaces their delay_ms)")
+    add_network_arguments(parser)
     parser.add_argument("--realtime-priority", action=argparse.BooleanOptionalAction, default=None,
                         help="SCHED_FIFO for the release thread (default: realtime.realtime_priority)")
     parser.add_argument("--spin-us", type=float, default=200.0,
                         help="spin this long before each release instead of sleeping (default 200, as the sides: "
                         "a sleeping thread here wakes 40 us late at p50 and 140-190 us at p99; each direction "
                         "releases 1000 packets/s, so this is up to 40%% of a core)")
-
-
-def network_from_args(args: argparse.Namespace, network):
-    changes = {}
-    for d in DIRECTIONS:
-        text = getattr(args, d, None)
-        if text is not None:
-            try:
-                changes[d] = Impairment.from_netem(text)
-            except ConfigError as exc:
-                raise ConfigError(f"--{d} {exc.field}", exc.reason) from None
-    network = dataclasses.replace(network, **changes)
-    if args.delay_ms is not None:
-        if not args.delay_ms >= 0:
-            raise ConfigError("--delay-ms", f"must be >= 0, got {args.delay_ms}")
-        network = dataclasses.replace(network, **{d: dataclasses.replace(getattr(network, d),
-                                                                         delay_ms=float(args.delay_ms))
-                                                  for d in DIRECTIONS})
-    return network
 
 
 def run(args: argparse.Namespace) -> int:
@@ -262,7 +239,7 @@ def run(args: argparse.Namespace) -> int:
     from common.wire.packet import Codec, PacketError, key_from_env_or_config
 
     sc = load_from_args(args)
-    network = network_from_args(args, sc.network)
+    network = NetworkFlags.from_args(args).apply(sc.network)
     if not args.spin_us >= 0:
         raise UserError("--spin-us must be >= 0")
     zcfg = zenoh_config_for("netem", args, sc.zenoh)

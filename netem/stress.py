@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from common.errors import ConfigError, UserError
+from netem.network import NetworkFlags, add_network_arguments
 
 GRID_DIR = Path(__file__).with_name("grids")
 IMPAIRMENT_FIELDS = None  # filled lazily (netem.core import is cheap, but keep module import light)
@@ -305,7 +306,9 @@ def build_scenario(job: dict):
     from common.scenario import load_scenario
 
     extra = _scenario_extra(job["condition"], job["duration_s"], job["release_s"], job["seed"])
-    return load_scenario(job["scenario"], job["overrides"], extra)
+    sc = load_scenario(job["scenario"], job["overrides"], extra)
+    flags = job.get("network_flags")
+    return dataclasses.replace(sc, network=flags.apply(sc.network)) if flags else sc
 
 
 def _flat_stats(result) -> dict:
@@ -346,6 +349,8 @@ def run_one(job: dict) -> dict:
         row[k] = getattr(sc.network.m2s, k)
     row["timeline"] = json.dumps({"directions": cond.directions, "step": cond.steps}) if cond.steps else ""
     row["outage_s"] = cond.outage_s
+    # --m2s/--s2m/--delay-ms on top of the condition (the impairment columns above include them)
+    row["network_flags"] = job["network_flags"].describe() if job.get("network_flags") else ""
     for k, v in result.metrics.items():
         if isinstance(v, (int, float, str, bool)) or v is None:
             row[k] = v
@@ -354,7 +359,8 @@ def run_one(job: dict) -> dict:
     return row
 
 
-def make_jobs(grid: Grid, duration_s: float | None = None, overrides: list[str] | None = None) -> list[dict]:
+def make_jobs(grid: Grid, duration_s: float | None = None, overrides: list[str] | None = None,
+              network_flags: NetworkFlags | None = None) -> list[dict]:
     spec = grid.spec
     dur = duration_s or spec.duration_s
     release = min(spec.release_s, dur)
@@ -368,7 +374,7 @@ def make_jobs(grid: Grid, duration_s: float | None = None, overrides: list[str] 
                              "scenario": ctrl.scenario or spec.scenario,
                              "overrides": list(ctrl.overrides) + list(overrides or []),
                              "condition": cond, "seed": seed, "duration_s": dur,
-                             "release_s": release, "axes": axes})
+                             "release_s": release, "axes": axes, "network_flags": network_flags})
     return jobs
 
 
@@ -674,13 +680,18 @@ def realtime_compare(grid: Grid, args, out: Path) -> list[dict]:
     rt = grid.spec.realtime
     dur = rt.duration_s or args.duration_s or grid.spec.duration_s
     release = min(grid.spec.release_s, dur)
+    # the network flags replace the subset's delay sweep: one run per controller with them
+    flags = NetworkFlags.from_args(args)
+    delays = [None] if flags else rt.delays_ms
     results = []
     for cname in rt.controllers:
         ctrl = resolve_controller(cname, grid.spec)
-        for delay in rt.delays_ms:
-            d = out / "realtime" / f"{cname}_{_fmt_value(float(delay))}ms"
+        for delay in delays:
+            run_flags = flags or NetworkFlags(delay_ms=float(delay))
+            tag = "network_flags" if delay is None else f"{_fmt_value(float(delay))}ms"
+            d = out / "realtime" / f"{cname}_{tag}"
             argv = [sys.executable, "-m", "common.cli", "demo", "--duration-s", str(dur),
-                    "--delay-ms", str(delay), "--out", str(d)]
+                    *run_flags.argv(), "--out", str(d)]
             if "--set" in opts:
                 sets = ctrl.overrides + list(args.overrides)
                 for s in [f"operator.release_s={release}"] + sets:
@@ -710,10 +721,14 @@ def realtime_compare(grid: Grid, args, out: Path) -> list[dict]:
                 rt_metrics = (data.get("metrics") if "metrics" in data else data) if isinstance(data, dict) else None
                 if not rt_metrics:
                     rt_metrics, error = {}, f"{summary_path} has no metrics"
-            cond = Condition(condition_name({"delay_ms": float(delay)}), {"delay_ms": float(delay)})
+            if delay is None:
+                cond = Condition(flags.describe(), {})
+            else:
+                cond = Condition(condition_name({"delay_ms": float(delay)}), {"delay_ms": float(delay)})
             job = {"index": 0, "controller": cname, "label": ctrl.label,
                    "scenario": ctrl.scenario or grid.spec.scenario, "overrides": sets, "condition": cond,
-                   "seed": grid.spec.seeds[0], "duration_s": dur, "release_s": rel, "axes": list(BASE_AXES)}
+                   "seed": grid.spec.seeds[0], "duration_s": dur, "release_s": rel, "axes": list(BASE_AXES),
+                   "network_flags": run_flags}
             lock = run_one(job)
             results.append({"controller": cname, "condition": cond.name, "duration_s": dur,
                             "lockstep": lock, "realtime": rt_metrics, "error": error, "wall_s": wall})
@@ -765,6 +780,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "and compare with lockstep in the report")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG heat maps")
     p.add_argument("--list", action="store_true", help="print the grid's runs and exit")
+    add_network_arguments(p)  # on top of every run's condition (and the --realtime runs)
 
 
 def run(args) -> int:
@@ -783,7 +799,7 @@ def run(args) -> int:
         raise UserError(f"--jobs must be >= 1, got {args.jobs}")
     if args.realtime:
         _demo_module()  # fail before the sweep, not after it
-    jobs = make_jobs(grid, args.duration_s, args.overrides)
+    jobs = make_jobs(grid, args.duration_s, args.overrides, NetworkFlags.from_args(args))
     build_scenario(jobs[0])  # a bad scenario or --set fails here, once, with its field
     if args.list:
         for j in jobs:

@@ -89,6 +89,7 @@ def test_bad_scenario_files(cmd, tmp_path):
 
 
 @pytest.mark.parametrize("cmd,flag", [("sim", "--delay-ms"), ("netem", "--delay-ms"), ("demo", "--delay-ms"),
+                                      ("stress", "--delay-ms"), ("demo", "--m2s"), ("stress", "--s2m"),
                                       ("master", "--duration-s"), ("demo", "--duration-s")])
 def test_bad_flag_values(cmd, flag):
     r = _run(cmd, [flag, "-4"])

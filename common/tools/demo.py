@@ -1,7 +1,7 @@
 """`bilateral demo`: master, slave, netem and (if installed) the dashboard as subprocesses.
 
 One consistent configuration: the resolved scenario (``--scenario``, ``--set``,
-``--delay-ms``) is written to ``<out or temp dir>/scenario.toml`` and every child gets
+``--m2s``/``--s2m``/``--delay-ms``) is written to ``<out or temp dir>/scenario.toml`` and every child gets
 that file, so they cannot disagree. Children run ``sys.executable -m <module>`` on the
 default loopback ports (``--base-port``, see ``common.runtime.endpoints``), die with the demo (Linux
 PR_SET_PDEATHSIG), and are stopped on Ctrl-C/SIGTERM or after ``--duration-s``:
@@ -36,6 +36,7 @@ from common.errors import ConfigError, UserError
 from common.runtime.endpoints import add_endpoint_defaults_argument, default_endpoints
 from common.runtime.shell import StopFlag
 from common.runtime.trace import combined_trace, load_side_trace
+from netem.network import NetworkFlags, add_network_arguments
 
 # ---------------------------------------------------------------------------- TOML out
 
@@ -150,7 +151,6 @@ def stop_children(procs: dict, timeout_s: float = 5.0) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="paper", metavar="NAME|FILE")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    parser.add_argument("--delay-ms", type=float, default=None, help="constant one-way delay, both directions")
     parser.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: Ctrl-C)")
     parser.add_argument("--out", default=None, metavar="DIR", help="each process's part and summary.json")
     parser.add_argument("--no-dashboard", action="store_true", help="do not start the dashboard")
@@ -160,19 +160,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", default=None, metavar="DIR", help="each process records DIR/<process>.mcap")
     add_endpoint_defaults_argument(parser)
     parser.add_argument("--session", default=None, help="zenoh key prefix bilateral/NAME/ (default: default)")
+    add_network_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     from common.scenario import load_scenario
 
+    flags = NetworkFlags.from_args(args)
     sc = load_scenario(args.scenario, args.overrides)
-    if args.delay_ms is not None:
-        if not (math.isfinite(args.delay_ms) and args.delay_ms >= 0):
-            raise ConfigError("--delay-ms", f"must be >= 0, got {args.delay_ms}")
-        net = sc.network
-        sc = dataclasses.replace(sc, network=dataclasses.replace(
-            net, m2s=dataclasses.replace(net.m2s, delay_ms=args.delay_ms),
-            s2m=dataclasses.replace(net.s2m, delay_ms=args.delay_ms)))
+    sc = dataclasses.replace(sc, network=flags.apply(sc.network))
     if args.realtime_priority is not None:
         sc = dataclasses.replace(sc, realtime=dataclasses.replace(sc.realtime,
                                                                   realtime_priority=args.realtime_priority))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -13,7 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from common.dataclass_io import to_dict
+from common.errors import ConfigError
 from common.scenario import Scenario, builtin_scenarios, load_scenario
+from netem.network import NetworkFlags, add_network_arguments
 
 # --compare: (label, overrides on top of the chosen scenario). "as printed" swaps the
 # whole scenario for printed.toml; the rest ablate one choice of the default each.
@@ -72,7 +75,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"built-in ({', '.join(builtin_scenarios())}) or a TOML file (default: paper)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override any config value (repeatable), e.g. --set observer.form=kalman")
-    p.add_argument("--delay-ms", type=float, help="constant one-way delay both ways (ms)")
     p.add_argument("--duration-s", type=float, help="simulated time (s)")
     p.add_argument("--controller", choices=("dsmc", "pd"))
     p.add_argument("--observer", choices=("printed", "symmetric", "right", "constant", "kalman"),
@@ -85,12 +87,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="run the ablation table at 300 and 500 ms and write DIR/compare.md")
     p.add_argument("--compare-delays-ms", default="300,500")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    add_network_arguments(p)
 
 
 def _flag_overrides(args) -> list[str]:
     o = []
-    if args.delay_ms is not None:
-        o += [f"network.m2s.delay_ms={args.delay_ms}", f"network.s2m.delay_ms={args.delay_ms}"]
     if args.duration_s is not None:
         o.append(f"sim.duration_s={args.duration_s}")
     if args.controller:
@@ -104,8 +105,8 @@ def _flag_overrides(args) -> list[str]:
     return o
 
 
-def _resolve(scenario: str, overrides: list[str]) -> Scenario:
-    # network.m2s may be netem text in the file; a delay flag then replaces it whole
+def _resolve(scenario: str, overrides: list[str], flags: NetworkFlags | None = None) -> Scenario:
+    # network.m2s may be netem text in the file; --compare's delays then replace it whole
     extra = {}
     rest = []
     for o in overrides:
@@ -114,7 +115,8 @@ def _resolve(scenario: str, overrides: list[str]) -> Scenario:
             extra.setdefault("network", {})[key.split(".")[1]] = {"delay_ms": float(value)}
         else:
             rest.append(o)
-    return load_scenario(scenario, rest, extra)
+    sc = load_scenario(scenario, rest, extra)
+    return dataclasses.replace(sc, network=flags.apply(sc.network)) if flags else sc
 
 
 def print_summary(m: dict, sc: Scenario, file=sys.stdout) -> None:
@@ -171,6 +173,10 @@ def _run_variant(job):
 
 
 def compare(args) -> int:
+    flags = NetworkFlags.from_args(args)
+    if flags:
+        raise ConfigError("--compare", f"{flags.describe()}: --compare runs every variant at --compare-delays-ms "
+                                                        "(both directions): leave out the network flags")
     base_overrides = _flag_overrides(args) + list(args.overrides)
     delays = [float(d) for d in args.compare_delays_ms.split(",") if d.strip()]
     jobs = []
@@ -213,7 +219,7 @@ def run(args) -> int:
         return compare(args)
     from common.tools.sim import simulate
 
-    sc = _resolve(args.scenario, _flag_overrides(args) + list(args.overrides))
+    sc = _resolve(args.scenario, _flag_overrides(args) + list(args.overrides), NetworkFlags.from_args(args))
     if sc.observer.form in ("printed", "symmetric") and sc.observer.allow_unstable:
         print(f"warning: observer form '{sc.observer.form}' is unstable (common/ALGORITHM.md); "
               "expect divergence", file=sys.stderr)
