@@ -73,14 +73,15 @@ def test_packet_published_before_the_step_is_the_steps_estimate():
         assert np.array_equal(np.array(decode(b).x), rec.x_hat)
 
 
-def test_slow_step_counts_missed_deadlines_and_physics_steps_h():
+def test_slow_step_counts_missed_deadlines_and_physics_keeps_wall_time():
     sc, node, states, _ = _loop()
     node.step()
     node.clock.inject_stall(5_500_000)
     node.step()
     node.step()
     assert node.loop.stats()["missed_deadlines"] == 5
-    assert node.core.j == 3  # the physics advanced 3 h, not by the stall
+    assert node.core.j == 3  # 3 control steps (3 packets) ...
+    assert node.core.arm.t_s == pytest.approx(8e-3)  # ... and 3 + 5 periods of physics (tests/test_wall_time.py)
 
 
 def test_own_stall_does_not_raise_the_playout_delay():

@@ -123,8 +123,8 @@ def test_receiver_measured_delay_matches_configured(trio):
 
 def test_lockstep_and_realtime_agree(trio):
     """Same scenario and seeds, constant delay. The real-time run differs by timing only:
-    sample times jitter by the period error, every missed deadline shifts that side's sim
-    clock 1 ms behind the wall clock the traces are aligned on, and the slave starts a
+    sample times jitter by the period error, a missed deadline is integrated with the torque
+    held instead of controlled (the sim clock keeps wall time), and the slave starts a
     fraction of a second away from the master. At the master's ~0.1 m/s that is a few mm;
     we allow 1.5 cm (< 5 % of the 0.3 m the hand moves) and 30 % on the sync-error RMS, each
     plus what a stall measured in the run explains (``_stall_allowance_m``)."""

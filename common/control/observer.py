@@ -158,6 +158,30 @@ class AESO:
         aeso_update(self._z, self._gain_rows, self.j, self._consts, y0, y1, y2, v0, v1, v2)
         self.j += 1
 
+    def predict(self, n: int, v) -> None:
+        """Predict Z^ over n steps that had no update (a late real-time loop), with the input
+        v = H u + f of the last step held, as the arm held its torque. The gain schedule's
+        index stays: its gains have converged long before any real-time stall."""
+        if n > 0 and self._started:
+            aeso_predict(self._z, self._consts, int(n), float(v[0]), float(v[1]), float(v[2]))
+
+
+@kernel
+def aeso_predict(z, consts, n, v0, v1, v2):
+    """n steps of (13) without innovation, in place: Z^ <- A~ Z^ + B~ v with v held (the
+    model's prediction over steps that had no measurement update)."""
+    a01 = consts[0]
+    a02 = consts[1]
+    b0 = consts[2]
+    b1 = consts[3]
+    for _ in range(n):
+        for k in range(3):
+            p, d, t = z[k], z[3 + k], z[6 + k]
+            v = v0 if k == 0 else (v1 if k == 1 else v2)
+            z[k] = p + a01 * d + a02 * t + b0 * v
+            z[3 + k] = d + a01 * t + b1 * v
+    return n
+
 
 @kernel
 def aeso_update(z, gain_rows, j, consts, y0, y1, y2, v0, v1, v2):

@@ -222,6 +222,19 @@ class SideCore:
         self.j += 1
         return StepRecord(rec)
 
+    def catch_up(self, n: int) -> int:
+        """The plant keeps wall time: n periods went by with no control step (a real-time
+        loop that started late). The arm integrates them with its torque held
+        (``Arm.advance_held``) and the observer predicts over them with its input v held
+        (``AESO.predict``), so the next step measures, estimates and controls at the true
+        time. The controller's filters (reference, own velocity, Theta^) take one sample
+        per control step and resume from their last one. The lockstep never calls this.
+        Returns the substeps done (0 before the first step)."""
+        done = self.arm.advance_held(n)
+        if done:
+            self.observer.predict(done, self.state[S_V:S_V + 3])
+        return done
+
 
 _kernels_ready = False
 

@@ -124,6 +124,8 @@ class Arm:
         self.has_disturbance = bool(self._dist_a.any())
         self._state: ArmState | None = None
         self._kin: tuple | None = None
+        self._applied: np.ndarray | None = None   # the joint torque advance() last held, and its time
+        self._applied_t_s = 0.0
         self.reset()
 
     def reset(self, q0=None) -> None:
@@ -136,6 +138,7 @@ class Arm:
         self._state = None
         self._kin = None
         self._joint = None
+        self._applied = None
 
     def joint_disturbance(self, t_s: float) -> np.ndarray:
         """B_q(t): the bounded external joint disturbance of section 4."""
@@ -216,11 +219,27 @@ class Arm:
         skel.setForces(joint_torque)  # copies it
         self.world.step()
         self.ddq = ddq = skel.getAccelerations()
+        self._applied, self._applied_t_s = joint_torque, self.t_s  # a reference: callers own a buffer
         self.t_s = self.t_s + self.h_s
         self._state = None
         self._kin = None
         self._joint = None
         return ddq
+
+    def advance_held(self, n: int) -> int:
+        """n more steps of h with no new command, as a real arm under a late controller:
+        the actuators hold the joint torque of the last ``advance`` (operator or environment
+        force included, as it was then), and the joint disturbance B_q(t) follows its own
+        time. Returns the steps done (0 before any ``advance``: nothing is held yet)."""
+        if n <= 0 or self._applied is None:
+            return 0
+        held = np.array(self._applied, dtype=float)
+        if self.has_disturbance:
+            held += self.joint_disturbance(self._applied_t_s)   # applied = tau - B_q(t) + J^T F
+        for _ in range(int(n)):
+            tau = held - self.joint_disturbance(self.t_s) if self.has_disturbance else held
+            self.advance(tau)   # keeps tau (= held - B_q(t)) as the torque applied last
+        return int(n)
 
 
 @kernel

@@ -9,10 +9,13 @@ No Zenoh: unit tests drive it with ``FakeClock``; ``common.runtime.shell`` is th
 
 Time: the sample time of step j is the monotonic clock when the step starts
 (CLOCK_MONOTONIC is shared by all processes of a host, also across network
-namespaces, so the receiver's ``now - sample_time`` is the one-way delay); the
-physics still advances exactly h per step. A slow step is counted as missed
-deadlines by ``RateLoop``; the loop never bursts to catch up, so a run with missed
-deadlines simulates less time than it took.
+namespaces, so the receiver's ``now - sample_time`` is the one-way delay). The plant
+keeps wall time: a step that starts k periods late (``RateLoop``'s missed deadlines;
+the loop never bursts control steps to catch up) first integrates the k periods that
+went by, with the torque held, and the observer predicts over them
+(``SideCore.catch_up``). So the side's simulated time (``sim_time_s``) equals its wall
+time (``wall_time_s``) to within one step, however late it ran; ``late_steps`` and
+``max_late_ms`` say how late. In lockstep no step is late and nothing changes.
 """
 from __future__ import annotations
 
@@ -114,6 +117,12 @@ class SideLoop:
         self.telemetry_slack_ns = int(sc.realtime.telemetry_slack_us * 1e3)
         self.telemetry_deferred = 0   # steps a due message waited for slack
         self._tel_waited = 0
+        # wall-time keeping (module docstring): held-torque substeps integrated for late
+        # steps, steps that started a period or more late, the largest lateness
+        self.caught_up_steps = 0
+        self.stalled_steps = 0
+        self.max_late_ns = 0
+        self._wall_end_ns = 0
 
     # -- control ---------------------------------------------------------------
     def handle_control(self, data: bytes) -> bool:
@@ -167,6 +176,12 @@ class SideLoop:
             self.period_errors_ns.append(timing.period_ns - self.h_ns)
             if timing.missed:  # this side stalled since its last wake (Link.receiver_stalled)
                 self.link.receiver_stalled(now - timing.period_ns, now)
+                # the periods that went by without a step: the arm moved on meanwhile
+                self.caught_up_steps += self.core.catch_up(timing.missed)
+                self.stalled_steps += 1
+            late = timing.lateness_ns + timing.missed * self.h_ns  # after the step's own deadline
+            if late > self.max_late_ns:
+                self.max_late_ns = late
         self._drain()
         core = self.core
         j = core.j
@@ -189,9 +204,9 @@ class SideLoop:
         self.safe = safe
         self.last_record = rec
         if self.trace is not None:
-            self.trace.append(rec, j, now, safe)
+            self.trace.append(rec, j, now, safe, self.sim_time_ns())
         if q is not None:
-            self._tel_pending = (j, now, rec, q, safe)   # newest wins
+            self._tel_pending = (j, now, rec, q, safe, self.sim_time_ns())   # newest wins
         if self._tel_pending is not None:
             # an overloaded loop (never that much slack) still sends at half the rate
             if self.loop.slack_ns() >= self.telemetry_slack_ns or self._tel_waited >= self.telemetry_every:
@@ -205,6 +220,7 @@ class SideLoop:
                 self._tel_waited += 1
                 self.telemetry_deferred += 1
         self.steps += 1
+        self._wall_end_ns = now + self.h_ns
         return rec
 
     def _publish(self, j: int, now: int, x_hat, safe: bool) -> None:
@@ -232,12 +248,14 @@ class SideLoop:
                             f"{self._u_bound:g} N): resetting this side", err=True)
         self.reset()
 
-    def telemetry_message(self, j: int, now_ns: int, rec, q, safe: bool) -> dict:
+    def telemetry_message(self, j: int, now_ns: int, rec, q, safe: bool, t_ns: int | None = None) -> dict:
+        """t_ns: the side's simulated time at step j (default j h: no step was late)."""
         from common.runtime import telemetry
 
-        msg = telemetry.build(self.side_name, j, j * self.h_s, self.clock.now_ns(), rec, q, self._lengths,
-                              self._band, safe, self._controller, self._observer,
+        msg = telemetry.build(self.side_name, j, j * self.h_s if t_ns is None else t_ns / 1e9, self.clock.now_ns(),
+                              rec, q, self._lengths, self._band, safe, self._controller, self._observer,
                               self.link.stats(), self.loop.stats())
+        msg.update(self.time_keeping())
         # beyond telemetry.build (documented in common.runtime.telemetry)
         msg["sample_time_ns"] = int(now_ns)
         msg["peer_alive"] = bool(self.peer_alive)
@@ -247,10 +265,10 @@ class SideLoop:
         msg.update(self.force_source.telemetry())
         return msg
 
-    def _telemetry(self, j, now, rec, q, safe) -> None:
+    def _telemetry(self, j, now, rec, q, safe, t_ns=None) -> None:
         from common.runtime import telemetry
 
-        data = telemetry.encode(self.telemetry_message(j, now, rec, q, safe))
+        data = telemetry.encode(self.telemetry_message(j, now, rec, q, safe, t_ns))
         try:
             self.publish_telemetry(data)
             self.telemetry_sent += 1
@@ -260,6 +278,21 @@ class SideLoop:
             self.on_telemetry(data)
 
     # -- summaries -----------------------------------------------------------------
+    def sim_time_ns(self) -> int:
+        """Simulated time integrated by the steps done (during a step: up to its start), one
+        h per step and per held-torque substep, across resets."""
+        return (self.steps + self.caught_up_steps) * self.h_ns
+
+    def time_keeping(self) -> dict:
+        """At the end of the last step done: sim_time_s (integrated), wall_time_s (first
+        step's start to the end of the last step's period), late_steps (steps that started after their deadline: late by less
+        than a period, the loop's own count, or by more, each integrating the missed
+        periods), caught_up_steps (those periods) and max_late_ms."""
+        wall_ns = self._wall_end_ns - self.t0_ns if self.steps else 0
+        return {"sim_time_s": self.sim_time_ns() / 1e9, "wall_time_s": wall_ns / 1e9,
+                "late_steps": self.loop.late_steps + self.stalled_steps, "caught_up_steps": self.caught_up_steps,
+                "max_late_ms": self.max_late_ns / 1e6}
+
     def loop_stats(self) -> dict:
         """RateLoop's stats with the period-error percentiles over the whole run."""
         loop = self.loop.stats()
@@ -290,7 +323,7 @@ class SideLoop:
             "publish_errors": self.publish_errors, "resets": self.resets, "divergences": self.divergences,
             "invalid_control": self.invalid_control, "last_control_error": self.last_control_error,
             "safe_at_exit": bool(self.safe),
-            "sim_time_s": self.core.j * self.h_s,
+            **self.time_keeping(),
             **self.force_source.telemetry(),
         }
 

@@ -7,7 +7,8 @@ Self-describing on purpose (viewers and other languages need no layout).
 Fields (SI units; vectors are lists of 3 floats, task order x, y, phi):
   v                  schema version (1)
   side               "master" | "slave"
-  j, t_s             sample index and sample time (j h) of the step
+  j, t_s             sample index and simulated time of the step (j h in lockstep; a real-time
+                     side also counts the periods it integrated for late steps)
   wall_ns            sender's monotonic clock at publication
   q                  joint angles (rad)
   link_lengths_m     for drawing the arm
@@ -26,6 +27,10 @@ Added by the real-time sides (common.runtime.side_loop.SideLoop), beyond ``build
   sample_time_ns     monotonic sample time of step j (what the state packet carries)
   peer_alive         the peer's liveliness token is visible
   resets, divergences, invalid_control   run-level counters
+  sim_time_s, wall_time_s   simulated and wall time at the end of the last step done
+                     (equal to within a step: late steps integrate the periods they missed)
+  late_steps, caught_up_steps, max_late_ms   steps that started after their deadline, the
+                     held-torque periods integrated for them, the largest lateness
   operator           master: {mode, script_time_s, target, stiffness_npm, damping_nspm,
                      accepted, invalid, last_error}
   environment        slave: the environment kind

@@ -28,13 +28,14 @@ class TraceBuffer:
         c["safe"] = np.zeros(self.CHUNK, dtype=bool)
         c["sample_ns"] = np.zeros(self.CHUNK, dtype=np.int64)
         c["j"] = np.zeros(self.CHUNK, dtype=np.int64)
+        c["sim_ns"] = np.zeros(self.CHUNK, dtype=np.int64)   # the side's simulated time at the step
         if len(self.chunks) >= self.max_chunks:
             self.chunks.popleft()
         self.chunks.append(c)
         self._i = 0
         return c
 
-    def append(self, rec, j: int, sample_ns: int, safe: bool) -> None:
+    def append(self, rec, j: int, sample_ns: int, safe: bool, sim_ns: int | None = None) -> None:
         c = self.chunks[-1] if self._i < self.CHUNK else self._new_chunk()
         i = self._i
         c["chi"][i] = rec.chi
@@ -51,12 +52,14 @@ class TraceBuffer:
         c["safe"][i] = safe
         c["sample_ns"][i] = sample_ns
         c["j"][i] = j
+        c["sim_ns"][i] = sim_ns if sim_ns is not None else -1
         self._i = i + 1
 
     def arrays(self) -> dict:
         if not self.chunks:
             out = {k: np.zeros((0, n)) for k, n in TRACE_FIELDS.items()}
-            out.update(safe=np.zeros(0, bool), sample_ns=np.zeros(0, np.int64), j=np.zeros(0, np.int64))
+            out.update(safe=np.zeros(0, bool), sample_ns=np.zeros(0, np.int64), j=np.zeros(0, np.int64),
+                       sim_ns=np.zeros(0, np.int64))
             return out
         parts = list(self.chunks)
         last = self._i

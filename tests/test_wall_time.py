@@ -1,0 +1,157 @@
+"""The plant keeps wall time: a real-time step that starts late integrates the periods it
+missed with the torque held (Arm.advance_held), the observer predicts over them
+(AESO.predict), and the side's sim_time_s equals its wall_time_s to within one step.
+The lockstep never misses a step (its trajectories: tests/test_trajectory_regression.py).
+A real process stopped for 200 ms: tests/test_processes.py."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.control.observer import AESO, extended_matrices
+from common.parts import side_parts
+from common.plant.arm import Arm
+from common.runtime.loop import FakeClock
+from common.runtime.side_loop import SideLoop
+from common.scenario import load_scenario
+
+
+def held_torque_reference(cfg, h_s, q, dq, t_s, held_c, n):
+    """A free arm from (q, dq) at t_s, n steps with the joint torque held_c (control and
+    external force) held, the joint disturbance at its own time: (q, dq) after."""
+    arm = Arm(cfg, h_s, "reference")
+    arm.skel.setPositions(np.asarray(q, float))
+    arm.skel.setVelocities(np.asarray(dq, float))
+    for m in range(n):
+        arm.advance(np.asarray(held_c, float) - arm.joint_disturbance(t_s + m * h_s))
+    return arm.skel.getPositions(), arm.skel.getVelocities()
+
+
+@pytest.mark.parametrize("disturbance", [True, False])
+def test_advance_held_is_n_steps_of_the_held_torque(disturbance):
+    sc = load_scenario("paper", [] if disturbance else ["arm.disturbance_amplitude_nm=[0,0,0]"])
+    arm = Arm(sc.arm, sc.h_s, "a")
+    assert arm.advance_held(5) == 0 and arm.t_s == 0.0     # nothing held before a first step
+    arm.step_scalar(1.5, -0.4, 0.2, [2.0, -1.0, 0.1])       # tau and F_h: applied = tau - B_q(0) + J^T F
+    q, dq = arm.skel.getPositions().copy(), arm.skel.getVelocities().copy()
+    t1 = arm.t_s
+    held_c = arm._applied + arm.joint_disturbance(arm._applied_t_s)
+    assert arm.advance_held(200) == 200
+    assert arm.t_s == pytest.approx(t1 + 0.2)
+    q_ref, dq_ref = held_torque_reference(sc.arm, sc.h_s, q, dq, t1, held_c, 200)
+    np.testing.assert_allclose(arm.skel.getPositions(), q_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(arm.skel.getVelocities(), dq_ref, rtol=0, atol=1e-10)
+    # it moved, and not as an arm without torque would (it would fall)
+    assert np.abs(arm.skel.getPositions() - q).max() > 1e-3
+    q_free, _ = held_torque_reference(sc.arm, sc.h_s, q, dq, t1, np.zeros(3), 200)
+    assert np.abs(q_free - q_ref).max() > 1e-2
+
+
+def test_advance_held_keeps_the_torque_of_the_first_step_held():
+    sc = load_scenario("paper")
+    arm = Arm(sc.arm, sc.h_s, "a")
+    arm.step_scalar(1.5, -0.4, 0.2)
+    held_c = arm._applied + arm.joint_disturbance(arm._applied_t_s)
+    arm.advance_held(3)
+    arm.advance_held(4)   # twice in a row: still the same held torque
+    np.testing.assert_allclose(arm._applied + arm.joint_disturbance(arm._applied_t_s), held_c, atol=1e-12)
+
+
+def test_observer_predicts_with_the_model_and_no_innovation():
+    sc = load_scenario("paper")
+    obs = AESO(sc.observer, sc.h_s)
+    obs.initialise((3.0, 3.2, 1.0))
+    obs._z[3:9] = (0.1, -0.2, 0.05, 0.3, -0.1, 0.2)
+    z0 = obs.z   # rows: position, velocity, disturbance; columns: axes
+    v = np.array([0.5, -1.0, 0.25])
+    obs.predict(150, v)
+    A, B, _ = extended_matrices(sc.h_s)
+    n = 150
+    An = np.linalg.matrix_power(A, n)
+    S = sum(np.linalg.matrix_power(A, i) for i in range(n)) @ B
+    expected = An @ z0 + np.outer(S, v)
+    np.testing.assert_allclose(obs.z, expected, rtol=1e-12, atol=1e-12)
+    assert obs.j == 0   # no update happened
+    before = obs.z
+    obs.predict(0, v)
+    np.testing.assert_array_equal(obs.z, before)
+
+
+def _loop(side="master", overrides=()):
+    sc = load_scenario("paper", list(overrides))
+    node = SideLoop(sc, side_parts(side), clock=FakeClock())
+    return sc, node
+
+
+def test_a_late_step_integrates_the_periods_it_missed():
+    sc, node = _loop()
+    h = sc.h_ns
+    for _ in range(500):
+        node.step()
+    arm = node.core.arm
+    q, dq, t_s = arm.skel.getPositions().copy(), arm.skel.getVelocities().copy(), arm.t_s
+    held_c = arm._applied + arm.joint_disturbance(arm._applied_t_s)
+    z_before = node.core.observer.z
+    v_before = node.core.state[19:22].copy()   # SideCore.state S_V: v = H u + f of the last step
+    node.clock.inject_stall(200_000_000 + h // 3)   # the next wake is 200.33 ms late
+    rec = node.step()
+    assert node.loop.timing.missed == 200
+    # the step measured the arm 200 periods on: moved as a free arm with held torque would
+    q_ref, dq_ref = held_torque_reference(sc.arm, sc.h_s, q, dq, t_s, held_c, 200)
+    from common.plant.arm import planar3_kinematics
+    chi_ref, J_ref, _ = planar3_kinematics(sc.arm.link_lengths_m, q_ref, dq_ref)
+    np.testing.assert_allclose(rec.chi, chi_ref, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(rec.chi_dot, J_ref @ dq_ref, rtol=0, atol=1e-9)
+    assert np.linalg.norm(rec.chi[:2] - planar3_kinematics(sc.arm.link_lengths_m, q, dq)[0][:2]) > 1e-3
+    # the estimate it published was predicted over the 200 periods with the last input held
+    A, B, _ = extended_matrices(sc.h_s)
+    expected = np.linalg.matrix_power(A, 200) @ z_before + np.outer(
+        sum(np.linalg.matrix_power(A, i) for i in range(200)) @ B, v_before)
+    np.testing.assert_allclose(rec.x_hat, expected[:2].ravel(), rtol=1e-9, atol=1e-9)
+    s = node.summary()
+    assert s["caught_up_steps"] == 200 and s["late_steps"] == 1
+    assert s["max_late_ms"] == pytest.approx(200.333 - 0.2, abs=1e-3)   # the stall hit the sleep, before the 200 us spin
+    assert abs(s["sim_time_s"] - s["wall_time_s"]) < sc.h_s
+    assert s["sim_time_s"] == pytest.approx(0.701)
+
+
+def test_sim_time_matches_wall_time_through_many_stalls():
+    sc, node = _loop(side="slave")
+    rng = np.random.default_rng(3)
+    for i in range(3000):
+        if rng.random() < 0.01:
+            node.clock.inject_stall(int(rng.integers(0, 30_000_000)))
+        if rng.random() < 0.05:
+            node.clock.advance(int(rng.integers(0, 1_500_000)))   # an overrunning step
+        node.step()
+    s = node.summary()
+    assert s["late_steps"] > 30 and s["caught_up_steps"] > 100
+    assert 0 <= s["wall_time_s"] - s["sim_time_s"] < sc.h_s
+    assert s["sim_time_s"] == pytest.approx(node.core.arm.t_s, abs=1e-9)
+    tel = node.telemetry_message(0, 0, node.last_record, [0.0, 0.0, 0.0], False)
+    assert {"sim_time_s", "wall_time_s", "late_steps", "max_late_ms"} <= set(tel)
+    assert tel["sim_time_s"] == s["sim_time_s"]
+
+
+def test_without_late_steps_nothing_changes():
+    sc, node = _loop()
+    recs = [node.step().data.copy() for _ in range(300)]
+    s = node.summary()
+    assert s["late_steps"] == 0 and s["caught_up_steps"] == 0 and s["sim_time_s"] == pytest.approx(0.3)
+    assert s["wall_time_s"] == pytest.approx(0.3)
+    _, other = _loop()
+    for r in recs:
+        np.testing.assert_array_equal(other.step().data, r)
+
+
+def test_trace_has_each_steps_simulated_time():
+    sc = load_scenario("paper")
+    node = SideLoop(sc, side_parts("slave"), clock=FakeClock(), record_trace=True)
+    for _ in range(10):
+        node.step()
+    node.clock.inject_stall(7_000_000)
+    for _ in range(5):
+        node.step()
+    tr = node.trace.arrays()
+    # 7 ms late at the sleep, 6.8 ms after the deadline: 6 periods missed, integrated before step 10
+    assert np.diff(tr["sim_ns"]).tolist() == [sc.h_ns] * 9 + [7 * sc.h_ns] + [sc.h_ns] * 4
