@@ -225,7 +225,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
     add_network_arguments(parser)
     parser.add_argument("--realtime-priority", action=argparse.BooleanOptionalAction, default=None,
-                        help="SCHED_FIFO for the release thread (default: realtime.realtime_priority)")
+                        help="SCHED_FIFO and locked memory where permitted, else normal scheduling "
+                             "(default: realtime.realtime_priority, on)")
     parser.add_argument("--spin-us", type=float, default=200.0,
                         help="spin this long before each release instead of sleeping (default 200, as the sides: "
                         "a sleeping thread here wakes 40 us late at p50 and 140-190 us at p99; each direction "
@@ -251,14 +252,16 @@ def run(args: argparse.Namespace) -> int:
         recorder = Recorder(args.record)
     stop = StopFlag().install()
     session = relay = None
-    rt_message = None
-    if sc.realtime.realtime_priority:
+    requested = sc.realtime.realtime_priority
+    fifo, memory = (False, "not requested"), (False, "")
+    if requested:
         # before zenoh starts its threads, so they inherit SCHED_FIFO (see common.runtime.shell)
         import sys
 
-        from common.runtime.loop import set_realtime_priority
-        ok, rt_message = set_realtime_priority()
-        if ok:
+        from common.runtime.loop import lock_memory, set_realtime_priority
+        fifo = set_realtime_priority()
+        memory = lock_memory()
+        if fifo[0]:
             sys.setswitchinterval(2e-4)  # arrivals and releases wait < 0.2 ms for the GIL
     try:
         session = open_session(zcfg)
@@ -290,8 +293,8 @@ def run(args: argparse.Namespace) -> int:
                      f"{keys.net_master_state}")
         log("netem", f"{keys.slave_state} -> [{network.s2m.to_netem() or 'no impairment'}] -> "
                      f"{keys.net_slave_state}")
-        if rt_message is not None:
-            log("netem", f"scheduling: {rt_message}")
+        from common.runtime.loop import scheduling_line
+        log("netem", f"scheduling: {scheduling_line(requested, fifo, (False, ''), memory)}")
         log("netem", f"stats on {keys.netem_stats} at {STATS_RATE_HZ:g} Hz; live config on {keys.netem_config}")
         duration = sc.realtime.duration_s
         t_end = time.monotonic() + duration if duration else None

@@ -32,8 +32,10 @@ from common.errors import ConfigError, positive
 class RealtimeConfig:
     """Pacing and publication of the real-time processes."""
     telemetry_rate_hz: float = 50.0
-    # SCHED_FIFO when permitted (root or CAP_SYS_NICE)
-    realtime_priority: bool = False
+    # the sides and the relay ask for SCHED_FIFO and lock their memory (mlockall); where that
+    # is not permitted (not root, no CAP_SYS_NICE / CAP_IPC_LOCK, no rtprio limit) they run
+    # with normal scheduling and say so in their one scheduling line
+    realtime_priority: bool = True
     spin_us: float = 200.0
     # without SCHED_FIFO, ask the fair scheduler for this time slice (us; 0 = the kernel's
     # default, 1.4 ms here): a waking loop then waits less behind other tasks
@@ -304,6 +306,39 @@ def set_realtime_priority(priority: int = 50) -> tuple[bool, str]:
         name = errno.errorcode.get(exc.errno or 0, str(exc.errno))
         return False, f"SCHED_FIFO failed ({name}: {exc.strerror}); continuing with normal scheduling"
     return True, f"SCHED_FIFO priority {priority}"
+
+
+def lock_memory() -> tuple[bool, str]:
+    """mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT): no page of this process is paged
+    out, and none is committed before it is used (ONFAULT: the threads' stacks stay small).
+    Needs CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK. (ok, message); never raises."""
+    import ctypes
+
+    if not sys.platform.startswith("linux"):
+        return False, "memory not locked (mlockall needs Linux)"
+    MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) == 0:
+            return True, "memory locked"
+        err = ctypes.get_errno()
+    except (OSError, AttributeError) as exc:
+        return False, f"memory not locked ({exc})"
+    hint = ": needs CAP_IPC_LOCK or ulimit -l" if err in (errno.EPERM, errno.ENOMEM) else ""
+    return False, f"memory not locked ({errno.errorcode.get(err, err)}{hint})"
+
+
+def scheduling_line(requested: bool, fifo: tuple[bool, str], fair_slice: tuple[bool, str],
+                    memory: tuple[bool, str]) -> str:
+    """The one line a real-time process prints about what it got: SCHED_FIFO or normal
+    scheduling (with its fair slice, and why not FIFO), and whether its memory is locked."""
+    if fifo[0]:
+        sched = fifo[1]
+    else:
+        sched = fair_slice[1] if fair_slice[0] else "normal scheduling"
+        why = fifo[1].split(";")[0] if requested else "real-time priority off (--no-realtime-priority)"
+        sched += f" ({why})"
+    return f"{sched}; {memory[1] if requested else 'memory not locked'}"
 
 
 # struct sched_attr of sched_setattr(2): size, policy, flags, nice, priority, runtime,

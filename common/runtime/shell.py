@@ -19,6 +19,7 @@ import time
 from common.errors import ConfigError, UserError
 from common.parts import SideParts
 from common.runtime.endpoints import add_endpoint_defaults_argument, zenoh_config_for
+from common.runtime.loop import lock_memory, scheduling_line
 from common.runtime.recording import STATE_JSON_SCHEMA
 from common.runtime.side_loop import SideLoop, log
 from common.wire.packet import key_from_env_or_config
@@ -43,7 +44,8 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
     parser.add_argument("--realtime-priority", action=argparse.BooleanOptionalAction, default=None,
-                        help="ask for SCHED_FIFO (needs root or CAP_SYS_NICE; default: realtime.realtime_priority)")
+                        help="SCHED_FIFO and locked memory where permitted (root, CAP_SYS_NICE or an rtprio "
+                             "limit), else normal scheduling (default: realtime.realtime_priority, on)")
 
 
 def load_from_args(args: argparse.Namespace):
@@ -150,6 +152,7 @@ def run_side(args: argparse.Namespace, parts: SideParts) -> int:
     # before zenoh starts its threads, so they inherit it (otherwise a normal-priority zenoh
     # thread holding the GIL is preempted by the other side's FIFO loop: priority inversion).
     node = SideLoop(sc, parts, realtime=rt.realtime_priority, record_trace=bool(args.out))
+    memory = lock_memory() if rt.realtime_priority else (False, "")
     if node.kernel_load_s > 0.5:
         log(side, f"compiled the step kernels in {node.kernel_load_s:.1f} s (cached for later runs)")
     if node.loop.realtime_ok:
@@ -209,10 +212,9 @@ def run_side(args: argparse.Namespace, parts: SideParts) -> int:
         log(side, f"publishing {state_key} every {sc.h_s * 1e3:g} ms and {telem_key} at "
                   f"{1 / (node.telemetry_every * sc.h_s):g} Hz; reading {peer_key}"
                   + (" (through bilateral netem)" if rt.use_netem else " (direct, no emulator)"))
-        if rt.realtime_priority:
-            log(side, f"scheduling: {node.loop.realtime_message}", err=not node.loop.realtime_ok)
-        if not node.loop.realtime_ok:
-            log(side, f"scheduling: {node.loop.slice_message if rt.fair_slice_us > 0 else 'normal scheduling'}")
+        loop = node.loop
+        log(side, "scheduling: " + scheduling_line(rt.realtime_priority, (loop.realtime_ok, loop.realtime_message),
+                                                   (loop.slice_ok, loop.slice_message), memory))
         if recorder is not None:
             log(side, f"recording to {args.record}")
 

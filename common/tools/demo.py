@@ -156,7 +156,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-dashboard", action="store_true", help="do not start the dashboard")
     parser.add_argument("--dashboard-port", type=int, default=8080, help="the dashboard's HTTP port (8080)")
     parser.add_argument("--realtime-priority", action=argparse.BooleanOptionalAction, default=None,
-                        help="SCHED_FIFO for the arms and the relay (needs root or CAP_SYS_NICE)")
+                        help="SCHED_FIFO and locked memory for the arms and the relay where permitted (root, "
+                             "CAP_SYS_NICE or an rtprio limit; not the dashboard), else normal scheduling; "
+                             "default on (realtime.realtime_priority)")
     parser.add_argument("--record", default=None, metavar="DIR", help="each process records DIR/<process>.mcap")
     add_endpoint_defaults_argument(parser)
     parser.add_argument("--session", default=None, help="zenoh key prefix bilateral/NAME/ (default: default)")
