@@ -117,6 +117,52 @@ def summarize(out_dir: Path, sc) -> dict:
     return json_safe(summary)
 
 
+# ---------------------------------------------------------------------------- CPU
+
+_CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of process ``pid`` so far, all its threads (/proc/PID/stat);
+    None when it is gone or there is no /proc."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            fields = fh.read().rsplit(b")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / _CLK_TCK   # utime, stime (fields 14 and 15)
+
+
+class CpuShare:
+    """Each process's CPU share (cores) over a window that starts ``warmup_s`` after the
+    processes started (imports and kernels are not the run) and ends at the last sample."""
+
+    def __init__(self, pids: dict[str, int], warmup_s: float):
+        self.pids = pids
+        self.t_start = time.monotonic() + warmup_s
+        self.first: tuple[float, dict] | None = None
+        self.last: tuple[float, dict] | None = None
+
+    def sample(self) -> None:
+        now = time.monotonic()
+        if now < self.t_start:
+            return
+        snap = (now, {n: cpu_seconds(p) for n, p in self.pids.items()})
+        if self.first is None:
+            self.first = snap
+        else:
+            self.last = snap
+
+    def result(self) -> dict | None:
+        if self.first is None or self.last is None or self.last[0] - self.first[0] < 0.5:
+            return None
+        window = self.last[0] - self.first[0]
+        procs = {n: (self.last[1][n] - self.first[1][n]) / window
+                 for n in self.pids if self.first[1][n] is not None and self.last[1][n] is not None}
+        return {"window_s": window, "cores": os.cpu_count(), "processes": procs,
+                "total": sum(procs.values())}
+
+
 # ---------------------------------------------------------------------------- children
 
 
@@ -206,6 +252,8 @@ def run(args: argparse.Namespace) -> int:
     root = str(Path(__file__).resolve().parent.parent)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     procs: dict[str, subprocess.Popen] = {}
+    cpu: CpuShare | None = None
+    cpu_share = None
     stop = StopFlag().install()
     try:
         for name, cmd in children.items():
@@ -233,7 +281,14 @@ def run(args: argparse.Namespace) -> int:
                   "common.dashboard.app is not installed") + ")", flush=True)
         print("bilateral demo: Ctrl-C stops everything", flush=True)
         t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
+        # the CPU each process uses once running: from 5 s on (a third of a shorter run)
+        cpu = CpuShare({n: p.pid for n, p in procs.items()},
+                       5.0 if args.duration_s is None else min(5.0, args.duration_s / 3))
+        next_cpu = time.monotonic()
         while not stop.is_set():
+            if time.monotonic() >= next_cpu:
+                cpu.sample()
+                next_cpu += 1.0
             if t_end is not None and time.monotonic() >= t_end:
                 break
             dead = [n for n, p in procs.items() if p.poll() is not None]
@@ -244,12 +299,20 @@ def run(args: argparse.Namespace) -> int:
                 break
             stop.event.wait(0.1)
     finally:
+        if cpu is not None:
+            cpu.sample()
+            cpu_share = cpu.result()
+            if cpu_share is not None:
+                print(f"bilateral demo: CPU over {cpu_share['window_s']:.0f} s: " + ", ".join(
+                    f"{n} {c:.2f}" for n, c in cpu_share["processes"].items())
+                    + f" cores; {cpu_share['total']:.2f} of {cpu_share['cores']}", flush=True)
         stop_children(procs)
         stop.restore()
         codes = {n: p.returncode for n, p in procs.items()}
         if out is not None:
             summary = summarize(out, sc)
             summary["exit_codes"] = codes
+            summary["cpu"] = cpu_share
             (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
             print(f"bilateral demo: wrote {out / 'summary.json'}", flush=True)
             for side in ("master", "slave"):
@@ -259,7 +322,9 @@ def run(args: argparse.Namespace) -> int:
                     print(f"bilateral demo: {side}: period error p50 {lp['period_error_p50_us']:.1f} us, p99 "
                           f"{lp['period_error_p99_us']:.1f} us, {lp['missed_deadlines']} missed; received "
                           f"{lk['received']}, lost {lk['lost']}, delay p50 {lk['delay_p50_ms']} ms, p99 "
-                          f"{lk['delay_p99_ms']} ms", flush=True)
+                          f"{lk['delay_p99_ms']} ms; simulated {s.get('sim_time_s', 0):.3f} s in "
+                          f"{s.get('wall_time_s', 0):.3f} s, {s.get('late_steps')} steps late (max "
+                          f"{s.get('max_late_ms', 0):.1f} ms)", flush=True)
         if tmp is not None:
             tmp.cleanup()
     bad = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT, 130)}

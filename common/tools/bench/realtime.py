@@ -25,7 +25,11 @@ def _side_loop(summary: dict, side: str) -> dict | None:
     out = {"period_error_p50_us": lp.get("period_error_p50_us"), "period_error_p99_us": lp.get("period_error_p99_us"),
            "period_error_max_us": lp.get("period_error_max_us"), "missed_deadlines": missed, "steps": steps,
            "missed_fraction": missed_fraction(missed, steps), "late_steps": lp.get("late_steps"),
-           "realtime": lp.get("realtime")}
+           "realtime": lp.get("realtime"),
+           # the plant keeps wall time: simulated over wall time, and how late steps ran
+           "sim_time_s": s.get("sim_time_s"), "wall_time_s": s.get("wall_time_s"),
+           "sim_over_wall": (s["sim_time_s"] / s["wall_time_s"]) if s.get("sim_time_s") and s.get("wall_time_s")
+           else None, "late_steps_total": s.get("late_steps"), "max_late_ms": s.get("max_late_ms")}
     # the one-way delay this side measured on what it received, beyond the configured delay
     link = s.get("link") or {}
     incoming = summary.get(INCOMING[side])
@@ -76,9 +80,18 @@ def bench_realtime(duration_s: float, fifo: bool, out_dir: Path, scenario_name: 
     res["period_error_p50_us"] = max(s["period_error_p50_us"] for s in sides) if sides else None
     res["period_error_max_us"] = max(s["period_error_max_us"] for s in sides) if sides else None
     res["realtime_granted"] = all(bool(s["realtime"]) for s in sides) if sides else False
+    ratios = [s["sim_over_wall"] for s in sides if s.get("sim_over_wall") is not None]
+    res["sim_over_wall_min"] = min(ratios) if len(ratios) == len(sides) and sides else None
+    # each process's CPU share over the run once started (bilateral demo, /proc/PID/stat)
+    cpu = summary.get("cpu") or {}
+    res["cpu_cores"] = cpu.get("processes")
+    res["cpu_total_cores"] = cpu.get("total")
+    res["cpu_window_s"] = cpu.get("window_s")
     log(f"  missed {res['missed_deadlines']} ({100 * (res['missed_fraction'] or 0):.3f}%), period error p99 "
         f"{_fmt(res['period_error_p99_us'])} us (max {_fmt(res['period_error_max_us'])}), relay release p99 "
-        f"{_fmt(res['relay_release_error_p99_us'])} us")
+        f"{_fmt(res['relay_release_error_p99_us'])} us; simulated / wall time >= {_fmt(res['sim_over_wall_min'], 5)}; "
+        f"CPU {_fmt(res['cpu_total_cores'], 2)} cores ("
+        + ", ".join(f"{n} {_fmt(c, 2)}" for n, c in (res["cpu_cores"] or {}).items()) + ")")
     return res
 
 

@@ -38,6 +38,11 @@ def flat_results(r: dict) -> dict:
         floor = rt.get(f"floor_{name}") or {}
         out[f"realtime_floor_{name}_missed_deadlines"] = floor.get("missed_deadlines")
         out[f"realtime_floor_{name}_period_error_p99_us"] = floor.get("period_error_p99_us")
+        # the floor missing none makes any miss infinitely worse: count it as one
+        missed, fl = run.get("missed_deadlines"), floor.get("missed_deadlines")
+        out[f"realtime_{name}_missed_over_floor"] = None if missed is None or fl is None else missed / max(fl, 1)
+        out[f"realtime_{name}_sim_over_wall_min"] = run.get("sim_over_wall_min")
+        out[f"realtime_{name}_cpu_total_cores"] = run.get("cpu_total_cores")
     src = fifo or normal or {}
     out["relay_release_error_p50_us"] = src.get("relay_release_error_p50_us")
     out["relay_release_error_p99_us"] = src.get("relay_release_error_p99_us")
@@ -120,6 +125,18 @@ def render_markdown(r: dict) -> str:
                                  f"{_fmt(x['period_error_max_us'])} | {x['missed_deadlines']} of "
                                  f"{x['steps'] + x['missed_deadlines']} | | |")
         lines.append("")
+        cpu_runs = [(label, rt.get(name)) for name, label in (("normal", "normal scheduling"), ("fifo", "SCHED_FIFO"))
+                    if (rt.get(name) or {}).get("cpu_cores")]
+        if cpu_runs:
+            names = list(cpu_runs[0][1]["cpu_cores"])
+            lines += [f"| real time: CPU (cores of {m['cores']}) and simulated / wall time | " + " | ".join(names)
+                      + " | total | master sim / wall | slave sim / wall |", "|---" + "|---:" * (len(names) + 3) + "|"]
+            for label, s in cpu_runs:
+                sw = [(s.get(side) or {}).get("sim_over_wall") for side in ("master", "slave")]
+                lines.append(f"| {label}, {s['duration_s']:g} s (CPU over the last {_fmt(s.get('cpu_window_s'), 0)} s) | "
+                             + " | ".join(_fmt(s["cpu_cores"].get(n), 2) for n in names)
+                             + f" | {_fmt(s['cpu_total_cores'], 2)} | {_fmt(sw[0], 5)} | {_fmt(sw[1], 5)} |")
+            lines.append("")
     pp = r.get("packet_path")
     if pp:
         b, p = pp["bare_zenoh_200B"], pp["packet_path"]

@@ -12,6 +12,10 @@ TARGETS = (
     ("realtime_fifo_period_error_p99_us", "<=", 100.0, "p99 period error with SCHED_FIFO (worst side, us)"),
     ("realtime_normal_period_error_p99_us", "<=", 100.0, "p99 period error, normal scheduling (worst side, us)"),
     ("relay_release_error_p99_us", "<=", 250.0, "relay release error p99 (us, SCHED_FIFO run)"),
+    # the demo with its defaults (real-time priority where permitted: the SCHED_FIFO run here)
+    ("realtime_fifo_missed_over_floor", "<=", 2.0, "missed deadlines, demo / the bare floor loops' (same run)"),
+    ("realtime_fifo_sim_over_wall_min", ">=", 0.999, "simulated / wall time, worst side (SCHED_FIFO run)"),
+    ("realtime_fifo_cpu_total_cores", "<=", 1.2, "CPU of the four demo processes (cores, SCHED_FIFO run)"),
     ("packet_path_latency_over_bare_zenoh", "<=", 1.2, "our packet path p50 / bare zenoh p50"),
 )
 
