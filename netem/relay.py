@@ -19,7 +19,6 @@ current one. An invalid message changes nothing, is counted (``config_errors``) 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import gc
 import json
 import threading
@@ -32,6 +31,7 @@ from common.runtime.endpoints import zenoh_config_for
 from common.runtime.shell import add_common_arguments, close_quietly, load_from_args
 from common.seeds import derive_seeds
 from netem.core import Emulator, Impairment, delay_percentiles_ms, ring_quantiles
+from netem.network import NetworkFlags, add_network_arguments
 
 DIRECTIONS = ("m2s", "s2m")
 STATS_RATE_HZ = 10.0
@@ -224,36 +224,14 @@ class Relay:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
-    parser.add_argument("--m2s", default=None, metavar="TEXT", help='master->slave impairment, tc-netem '
-                        'text, e.g. "delay 100ms 10ms loss 1%%" (default: the scenario\'s network.m2s)')
-    parser.add_argument("--s2m", default=None, metavar="TEXT", help="slave->master impairment (as --m2s)")
-    parser.add_argument("--delay-ms", type=float, default=None,
-                        help="constant delay of both directions (replaces their delay_ms)")
+    add_network_arguments(parser)
     parser.add_argument("--realtime-priority", action=argparse.BooleanOptionalAction, default=None,
-                        help="SCHED_FIFO for the release thread (default: realtime.realtime_priority)")
+                        help="SCHED_FIFO and locked memory where permitted, else normal scheduling "
+                             "(default: realtime.realtime_priority, on)")
     parser.add_argument("--spin-us", type=float, default=200.0,
                         help="spin this long before each release instead of sleeping (default 200, as the sides: "
                         "a sleeping thread here wakes 40 us late at p50 and 140-190 us at p99; each direction "
                         "releases 1000 packets/s, so this is up to 40%% of a core)")
-
-
-def network_from_args(args: argparse.Namespace, network):
-    changes = {}
-    for d in DIRECTIONS:
-        text = getattr(args, d, None)
-        if text is not None:
-            try:
-                changes[d] = Impairment.from_netem(text)
-            except ConfigError as exc:
-                raise ConfigError(f"--{d} {exc.field}", exc.reason) from None
-    network = dataclasses.replace(network, **changes)
-    if args.delay_ms is not None:
-        if not args.delay_ms >= 0:
-            raise ConfigError("--delay-ms", f"must be >= 0, got {args.delay_ms}")
-        network = dataclasses.replace(network, **{d: dataclasses.replace(getattr(network, d),
-                                                                         delay_ms=float(args.delay_ms))
-                                                  for d in DIRECTIONS})
-    return network
 
 
 def run(args: argparse.Namespace) -> int:
@@ -264,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
     from common.wire.packet import Codec, PacketError
 
     sc = load_from_args(args)
-    network = network_from_args(args, sc.network)
+    network = NetworkFlags.from_args(args).apply(sc.network)
     if not args.spin_us >= 0:
         raise UserError("--spin-us must be >= 0")
     zcfg = zenoh_config_for("netem", args, sc.zenoh)
@@ -276,14 +254,16 @@ def run(args: argparse.Namespace) -> int:
         recorder = Recorder(args.record)
     stop = StopFlag().install()
     session = relay = None
-    rt_message = None
-    if sc.realtime.realtime_priority:
+    requested = sc.realtime.realtime_priority
+    fifo, memory = (False, "not requested"), (False, "")
+    if requested:
         # before zenoh starts its threads, so they inherit SCHED_FIFO (see common.runtime.shell)
         import sys
 
-        from common.runtime.loop import set_realtime_priority
-        ok, rt_message = set_realtime_priority()
-        if ok:
+        from common.runtime.loop import lock_memory, set_realtime_priority
+        fifo = set_realtime_priority()
+        memory = lock_memory()
+        if fifo[0]:
             sys.setswitchinterval(2e-4)  # arrivals and releases wait < 0.2 ms for the GIL
     try:
         session = open_session(zcfg)
@@ -315,8 +295,8 @@ def run(args: argparse.Namespace) -> int:
                      f"{keys.net_master_state}")
         log("netem", f"{keys.slave_state} -> [{network.s2m.to_netem() or 'no impairment'}] -> "
                      f"{keys.net_slave_state}")
-        if rt_message is not None:
-            log("netem", f"scheduling: {rt_message}")
+        from common.runtime.loop import scheduling_line
+        log("netem", f"scheduling: {scheduling_line(requested, fifo, (False, ''), memory)}")
         log("netem", f"stats on {keys.netem_stats} at {STATS_RATE_HZ:g} Hz; live config on {keys.netem_config}")
         duration = sc.realtime.duration_s
         t_end = time.monotonic() + duration if duration else None

@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from common.errors import ConfigError, UserError
+from netem.network import NetworkFlags, add_network_arguments
 
 GRID_DIR = Path(__file__).with_name("grids")
 IMPAIRMENT_FIELDS = None  # filled lazily (netem.core import is cheap, but keep module import light)
@@ -314,7 +315,9 @@ def build_scenario(job: dict):
     from common.scenario import load_scenario
 
     extra = _scenario_extra(job["condition"], job["duration_s"], job["release_s"], job["seed"])
-    return load_scenario(job["scenario"], job["overrides"], extra)
+    sc = load_scenario(job["scenario"], job["overrides"], extra)
+    flags = job.get("network_flags")
+    return dataclasses.replace(sc, network=flags.apply(sc.network)) if flags else sc
 
 
 def _flat_stats(result) -> dict:
@@ -373,6 +376,8 @@ def run_one(job: dict) -> dict:
         row[k] = getattr(sc.network.m2s, k)
     row["timeline"] = json.dumps({"directions": cond.directions, "step": cond.steps}) if cond.steps else ""
     row["outage_s"] = cond.outage_s
+    # --m2s/--s2m/--delay-ms on top of the condition (the impairment columns above include them)
+    row["network_flags"] = job["network_flags"].describe() if job.get("network_flags") else ""
     try:
         result = simulate(sc)
     except Exception as exc:  # reported in the table, not fatal to the sweep
@@ -396,6 +401,8 @@ def job_key(job: dict) -> str:
     ident = {k: job[k] for k in ("controller", "label", "scenario", "overrides", "seed", "duration_s",
                                  "release_s", "axes")}
     ident["condition"] = dataclasses.asdict(cond)
+    flags = job.get("network_flags")
+    ident["network_flags"] = flags.describe() if flags else ""
     text = json.dumps(ident, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
@@ -441,7 +448,8 @@ class RunLog:
             self._fh = None
 
 
-def make_jobs(grid: Grid, duration_s: float | None = None, overrides: list[str] | None = None) -> list[dict]:
+def make_jobs(grid: Grid, duration_s: float | None = None, overrides: list[str] | None = None,
+              network_flags: NetworkFlags | None = None) -> list[dict]:
     spec = grid.spec
     dur = duration_s or spec.duration_s
     release = min(spec.release_s, dur)
@@ -455,7 +463,7 @@ def make_jobs(grid: Grid, duration_s: float | None = None, overrides: list[str] 
                              "scenario": ctrl.scenario or spec.scenario,
                              "overrides": list(ctrl.overrides) + list(overrides or []),
                              "condition": cond, "seed": seed, "duration_s": dur,
-                             "release_s": release, "axes": axes})
+                             "release_s": release, "axes": axes, "network_flags": network_flags})
     return jobs
 
 
@@ -934,13 +942,18 @@ def realtime_compare(grid: Grid, args, out: Path) -> list[dict]:
     rt = grid.spec.realtime
     dur = rt.duration_s or args.duration_s or grid.spec.duration_s
     release = min(grid.spec.release_s, dur)
+    # the network flags replace the subset's delay sweep: one run per controller with them
+    flags = NetworkFlags.from_args(args)
+    delays = [None] if flags else rt.delays_ms
     results = []
     for cname in rt.controllers:
         ctrl = resolve_controller(cname, grid.spec)
-        for delay in rt.delays_ms:
-            d = out / "realtime" / f"{cname}_{_fmt_value(float(delay))}ms"
+        for delay in delays:
+            run_flags = flags or NetworkFlags(delay_ms=float(delay))
+            tag = "network_flags" if delay is None else f"{_fmt_value(float(delay))}ms"
+            d = out / "realtime" / f"{cname}_{tag}"
             argv = [sys.executable, "-m", "common.cli", "demo", "--duration-s", str(dur),
-                    "--delay-ms", str(delay), "--out", str(d)]
+                    *run_flags.argv(), "--out", str(d)]
             if "--set" in opts:
                 sets = ctrl.overrides + list(args.overrides)
                 for s in [f"operator.release_s={release}"] + sets:
@@ -970,10 +983,14 @@ def realtime_compare(grid: Grid, args, out: Path) -> list[dict]:
                 rt_metrics = (data.get("metrics") if "metrics" in data else data) if isinstance(data, dict) else None
                 if not rt_metrics:
                     rt_metrics, error = {}, f"{summary_path} has no metrics"
-            cond = Condition(condition_name({"delay_ms": float(delay)}), {"delay_ms": float(delay)})
+            if delay is None:
+                cond = Condition(flags.describe(), {})
+            else:
+                cond = Condition(condition_name({"delay_ms": float(delay)}), {"delay_ms": float(delay)})
             job = {"index": 0, "controller": cname, "label": ctrl.label,
                    "scenario": ctrl.scenario or grid.spec.scenario, "overrides": sets, "condition": cond,
-                   "seed": grid.spec.seeds[0], "duration_s": dur, "release_s": rel, "axes": list(BASE_AXES)}
+                   "seed": grid.spec.seeds[0], "duration_s": dur, "release_s": rel, "axes": list(BASE_AXES),
+                   "network_flags": run_flags}
             lock = run_one(job)
             results.append({"controller": cname, "condition": cond.name, "duration_s": dur,
                             "lockstep": lock, "realtime": rt_metrics, "error": error, "wall_s": wall})
@@ -1010,7 +1027,7 @@ def realtime_markdown(results: list[dict]) -> list[str]:
 # the options that shape a sweep: --resume takes them from DIR/sweep.json instead
 _SWEEP_OPTIONS = {"grid": "--grid", "duration_s": "--duration-s", "controllers": "--controllers",
                   "seed": "--seed", "seeds": "--seeds", "scenario": "--scenario", "overrides": "--set",
-                  "out": "--out"}
+                  "out": "--out", "m2s": "--m2s", "s2m": "--s2m", "delay_ms": "--delay-ms"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -1039,6 +1056,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "and compare with lockstep in the report")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG heat maps")
     p.add_argument("--list", action="store_true", help="print the grid's runs and exit")
+    add_network_arguments(p)  # on top of every run's condition (and the --realtime runs)
 
 
 def _settings(args) -> dict:
@@ -1067,7 +1085,8 @@ def _settings(args) -> dict:
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()] if args.controllers else None
     return {"version": 1, "grid_name": name, "grid": data, "scenario": args.scenario,
             "controllers": controllers, "seeds": seeds, "duration_s": args.duration_s,
-            "overrides": list(args.overrides)}
+            "overrides": list(args.overrides),
+            "network_flags": dataclasses.asdict(NetworkFlags.from_args(args))}
 
 
 def _short(exc: BaseException) -> str:
@@ -1086,7 +1105,8 @@ def sweep_from(settings: dict) -> tuple[Grid, list[dict]]:
         grid.controllers = [resolve_controller(c, spec) for c in settings["controllers"]]
     if settings.get("seeds"):
         spec.seeds = list(settings["seeds"])
-    return grid, make_jobs(grid, settings.get("duration_s"), settings.get("overrides") or [])
+    flags = NetworkFlags(**(settings.get("network_flags") or {}))
+    return grid, make_jobs(grid, settings.get("duration_s"), settings.get("overrides") or [], flags or None)
 
 
 def run(args) -> int:
