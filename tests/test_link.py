@@ -485,11 +485,14 @@ def test_auto_playout_delay_falls_slowly():
     assert d_before > 300_000_000  # p99 still remembers the 400 ms samples
 
 
-def _stalled_stream(lk: Link, n: int, stall: tuple[int, int], tell: bool, delay_ns: int = 80 * MS):
+def _stalled_stream(lk: Link, n: int, stall: tuple[int, int], tell: bool, delay_ns: int = 80 * MS,
+                    drain_per_step: int | None = None):
     """Samples 0..n-1 at a constant delay to a receiver that does not run in steps
     [stall[0], stall[1]): what arrives meanwhile is stamped when it runs again (the backlog
-    a few us apart, as a whole-process stall on loopback gives). ``tell``: the receiver
-    reports the stall to the link, as the side does when its loop missed deadlines."""
+    a few us apart, as a whole-process stall on loopback gives; ``drain_per_step``: at most
+    that many packets stamped per step, the rest queue, as a loaded host drains a long
+    stall's backlog). ``tell``: the receiver reports the stall to the link, as the side
+    does when its loop missed deadlines."""
     a, b = stall
     out, j = {}, 0
     for step in range(n):
@@ -499,8 +502,9 @@ def _stalled_stream(lk: Link, n: int, stall: tuple[int, int], tell: bool, delay_
         if step == b and tell:
             lk.receiver_stalled((a - 1) * H_NS, now)
         backlog = 0
-        while j < n and j * H_NS + delay_ns <= now:
-            lk.receive(raw(j), max(now + backlog * 10_000, j * H_NS + delay_ns))
+        while j < n and j * H_NS + delay_ns <= now and (drain_per_step is None or backlog < drain_per_step):
+            spacing = 10_000 if drain_per_step is None else H_NS // drain_per_step
+            lk.receive(raw(j), max(now + backlog * spacing, j * H_NS + delay_ns))
             backlog += 1
             j += 1
         out[step] = lk.reference(now)
@@ -520,9 +524,42 @@ def test_receiver_stall_backlog_does_not_raise_playout_delay():
     refs = _stalled_stream(lk, 5000, (2000, 2300), tell=True)
     assert lk.playout_delay_ns == 82 * MS
     assert lk.received == 5000 - 80 and lk.accepted == lk.received  # the last 80 ms are in flight
-    assert 220 <= lk.delay_unmeasured <= 300 + 20 + 1  # the backlog and the guard's 20 ms
+    # the backlog (stamped over 3 ms) and the guard's 20 ms past its last stamp
+    assert 220 <= lk.delay_unmeasured <= 300 + 3 + 20 + 1
     assert lk.stats()["delay_p99_ms"] == pytest.approx(80.0)
     assert refs[2300].age_ns == 82 * MS and refs[2300].sample_index == 2300 - 82
+    check_counts(lk)
+
+
+def test_long_receiver_stall_backlog_drained_slowly_does_not_raise_playout_delay():
+    """A 3 s stall (issue 20: a SIGSTOP of the slave left D at ~2 s for a minute): the backlog,
+    stamped 20 per ms, takes 150 ms to reach the link, far past the 20 ms guard. Samples sent
+    before the stall ended with a delay beyond the one before it are backlog whenever they
+    are stamped: D stays at 80 ms + margin, and is at it again once the queue is drained."""
+    untold = Link(LinkConfig(mode="playout"), H_S, Side.MASTER)
+    _stalled_stream(untold, 8000, (2000, 5000), tell=False, drain_per_step=20)
+    assert untold.playout_delay_ns > 1000 * MS
+    lk = Link(LinkConfig(mode="playout"), H_S, Side.MASTER)
+    refs = _stalled_stream(lk, 8000, (2000, 5000), tell=True, drain_per_step=20)
+    assert lk.playout_delay_ns == 82 * MS
+    assert lk.stats()["delay_p99_ms"] == pytest.approx(80.0)
+    assert lk.dropped["too_old"] > 0 and lk.delay_unmeasured > 1000  # older than max_age_ms
+    assert refs[5400].age_ns == 82 * MS and refs[7999].age_ns == 82 * MS
+    check_counts(lk)
+
+
+def test_stall_guard_keeps_measuring_an_unchanged_delay_in_flight():
+    """After a short miss, samples in flight over the network's unchanged delay (sent before
+    the stall ended, stamped after the guard) still measure it; one delayed beyond the delay
+    before the stall plus the guard does not."""
+    lk = link("playout", stall_guard_ms=5.0)
+    lk.receive(raw(0), 80 * MS)                  # measured: 80 ms
+    lk.receiver_stalled(100 * MS, 102 * MS)      # a 2 ms miss, window to 104 ms
+    lk.receive(raw(30), 110 * MS)                # sent at 30 ms, before the stall ended: 80 ms
+    lk.receive(raw(31), 31 * MS + 80 * MS + 5 * MS)  # 85 ms: within the guard
+    lk.receive(raw(32), 32 * MS + 80 * MS + 5 * MS + 1)  # just beyond: backlog
+    lk.receive(raw(103), 103 * MS + 200 * MS)    # sent after the stall: measured, 200 ms
+    assert lk.delay_unmeasured == 1 and lk.stats()["delay_samples"] == 4
     check_counts(lk)
 
 
@@ -530,8 +567,9 @@ def test_receiver_stall_window_ends_after_the_guard():
     lk = link("playout", stall_guard_ms=5.0)
     lk.receive(raw(0), 20 * MS)
     lk.receiver_stalled(10 * MS, 30 * MS)
-    lk.receive(raw(1), 35 * MS)        # in the window (stamped within the guard): unmeasured
-    lk.receive(raw(2), 35 * MS + 1)    # just after it: measured
+    # at the delay before the stall (20 ms), so only the window (not a late sample) counts
+    lk.receive(raw(1, t_ns=15 * MS), 35 * MS)      # in the window (stamped within the guard): unmeasured
+    lk.receive(raw(2, t_ns=20 * MS), 35 * MS + 1)  # just after it: measured
     assert lk.delay_unmeasured == 1 and lk.accepted == 3
     assert lk.stats()["delay_samples"] == 2
     lk.receiver_stalled(32 * MS, 40 * MS)  # overlapping stalls merge

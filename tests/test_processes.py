@@ -31,20 +31,25 @@ def _ports():
     return {n: free_tcp_port() for n in ("master", "slave", "netem")}
 
 
-def _run_trio(out, stall: tuple[str, float, float] | None = None):
-    """Slave, relay and master for RUN_S at DELAY_MS; ``stall``: (process, at_s, for_ms)
+def _run_trio(out, stall: tuple[str, float, float] | None = None, run_s: float = RUN_S,
+              telemetry_of: str | None = None):
+    """Slave, relay and master for ``run_s`` at DELAY_MS; ``stall``: (process, at_s, for_ms)
     SIGSTOPs that process for ``for_ms`` at ``at_s`` after the master started, as a host
     that does not schedule it would. Returns (scenario, side summaries, combined trace, relay
-    summary, the stall's start on the trace's time axis or None)."""
+    summary, the stall's start on the trace's time axis or None); with ``telemetry_of`` (a
+    side) also that side's telemetry messages and the stall's end (SIGCONT, monotonic ns)."""
     ports = _ports()
-    stop_ns = None
+    stop_ns = cont_ns = None
     procs = Procs(out / "logs")
-    common = ["--duration-s", str(RUN_S), "--out", str(out)]
+    common = ["--duration-s", str(run_s), "--out", str(out)]
+    tel = None
     try:
         procs.start("slave", ["-m", "slave", *endpoints(ports, "slave"), *common, *RT])
         procs.start("netem", ["-m", "netem", *endpoints(ports, "netem"), *common, "--delay-ms", str(DELAY_MS),
                               "--spin-us", "50", "--realtime-priority"])
         procs.start("master", ["-m", "master", *endpoints(ports, "master"), *common, *RT])
+        if telemetry_of is not None:
+            tel = Telemetry(ports[telemetry_of], telemetry_of)
         if stall is not None:
             who, at_s, for_ms = stall
             time.sleep(at_s)
@@ -53,16 +58,20 @@ def _run_trio(out, stall: tuple[str, float, float] | None = None):
             os.kill(pid, signal.SIGSTOP)
             time.sleep(for_ms / 1e3)
             os.kill(pid, signal.SIGCONT)
+            cont_ns = time.monotonic_ns()
         for name in ("master", "slave", "netem"):
-            assert procs.wait(name, RUN_S + 30) == 0, procs.log(name)
+            assert procs.wait(name, run_s + 30) == 0, procs.log(name)
     finally:
+        if tel is not None:
+            tel.close()
         procs.stop_all()
     sc = load_scenario("paper", [f'network.m2s="delay {DELAY_MS}ms"', f'network.s2m="delay {DELAY_MS}ms"'])
     parts = {s: json.loads((out / f"{s}.json").read_text()) for s in ("master", "slave")}
     master = load_side_trace(out / "master.npz")
     trace = combined_trace(master, load_side_trace(out / "slave.npz"), sc.h_s)
     stall_t_s = None if stop_ns is None else (stop_ns - int(master["sample_ns"][0])) / 1e9
-    return sc, parts, trace, json.loads((out / "netem.json").read_text()), stall_t_s
+    out_ = (sc, parts, trace, json.loads((out / "netem.json").read_text()), stall_t_s)
+    return out_ if tel is None else out_ + ([m for _, m in tel.msgs], cont_ns)
 
 
 @pytest.fixture(scope="module")
@@ -169,6 +178,33 @@ def test_own_stall_does_not_raise_playout_delay(tmp_path):
     after = lag_err[tr["t_s"][d:] >= stall_t_s + 1.0]
     assert np.sqrt(np.mean(after ** 2)) < 0.006 and after.max() < 0.012, (np.sqrt(np.mean(after ** 2)), after.max())
     assert not link["lost"] and not any(link["dropped"].values())
+
+
+LONG_STALL_AT_S, LONG_STALL_MS, LONG_RUN_S = 4.0, 3000.0, 12.0
+
+
+def test_long_own_stall_does_not_raise_playout_delay(tmp_path):
+    """A 3 s SIGSTOP of the slave (issue 20): its backlog is 3 s of the master's packets, the
+    older ones too_old, the rest arriving with delays up to ~2 s while the slave's receiver
+    drains them. Before the fix D jumped to ~1,960 ms and came down at the 20 ms/s slew (a
+    minute and a half 2 s behind the master). Now a second after SIGCONT D is back within
+    5 ms of the configured delay + margin."""
+    sc, parts, tr, netem, stall_t_s, msgs, cont_ns = _run_trio(
+        tmp_path, stall=("slave", LONG_STALL_AT_S, LONG_STALL_MS), run_s=LONG_RUN_S, telemetry_of="slave")
+    want_ms = DELAY_MS + sc.link.playout_margin_ms
+    assert parts["slave"]["loop"]["missed_deadlines"] >= 0.9 * LONG_STALL_MS, parts["slave"]["loop"]
+    # the relay must not have stalled itself (that is network delay, and raises D rightly)
+    assert netem["release_error_us"]["max"] < 20_000, netem["release_error_us"]
+    d = [(m["sample_time_ns"], m["link"]["playout_delay_ms"]) for m in msgs]
+    stop_ns = cont_ns - LONG_STALL_MS * 1e6
+    before = [v for t, v in d if stop_ns - 1e9 <= t < stop_ns]  # D tracks the delay by then
+    after = [v for t, v in d if t >= cont_ns + 1e9]
+    assert len(before) > 20 and len(after) > 50, (len(before), len(after))
+    # D is p99 + margin: a scheduling hiccup of this loaded host before the stall may have
+    # raised it already (112 ms in one run); the stall must not raise it further
+    high_ms = max(want_ms, before[-1]) + 5.0
+    assert all(want_ms - 5.0 < v < high_ms for v in after), (before[-1], max(after), after[:20])
+    assert want_ms - 5.0 < parts["slave"]["link"]["playout_delay_ms"] < high_ms, parts["slave"]["link"]
 
 
 class Telemetry:

@@ -46,8 +46,9 @@ the newest, or inconsistent with it), ``late`` (playout: a newer sample was
 already released), ``buffer_full`` (playout), ``internal_error`` (a bug; 0).
 
 Receiver stalls: ``receiver_stalled(from_ns, to_ns)`` (the side calls it when its loop
-missed deadlines) keeps the backlog stamped at the end of the stall out of the delay
-estimate: it is the receiver's stall, not the network's delay (``delay_unmeasured``).
+missed deadlines) keeps the backlog stamped at the end of the stall (and a long stall's
+backlog, however long it takes to drain) out of the delay estimate: it is the receiver's
+stall, not the network's delay (``delay_unmeasured``).
 
 Watchdog: stale when ``now - last accepted arrival > watchdog_timeout_ms`` (and
 before the first packet); fresh again on the next accepted packet. The side, not
@@ -269,6 +270,10 @@ class Link:
         self._stall_from_ns = 0
         self._stall_to_ns = -1
         self._stall_guard_ns = round(config.stall_guard_ms * 1e6)
+        # and so are samples sent before the stall ended whose delay is beyond the one
+        # measured before it by more than the guard, whenever they are stamped
+        self._stall_sent_before_ns = -(1 << 62)
+        self._stall_delay_ns = 0
         self.delay_unmeasured = 0
 
         # reference() cache: arrays rebuilt only when (cur, next) change
@@ -331,7 +336,8 @@ class Link:
                 # (_track_seq: ext == high + 1, nothing lost) and newer than the newest
                 ext = self._seq_high = self._seq_high + 1
                 self._seq_ring[ext % self._seq_w] = ext
-                if self._stall_from_ns <= now_ns <= self._stall_to_ns:  # as in _note_delay
+                if (now_ns <= self._stall_to_ns or t < self._stall_sent_before_ns) \
+                        and self._backlog(now_ns, t, delay):  # as in _note_delay
                     self.delay_unmeasured += 1
                 else:
                     delays = self._delays
@@ -380,7 +386,7 @@ class Link:
                 reason = self._track_seq(seq)
                 if reason is not None:
                     return reason
-                self._note_delay(delay, now_ns)
+                self._note_delay(delay, now_ns, t)
                 if self._playout:
                     floor = self._late_floor_t
                     if floor is not None and t <= floor:
@@ -406,12 +412,12 @@ class Link:
         self._fresh(now_ns)
         return None
 
-    def _note_delay(self, delay: int, now_ns: int) -> None:
+    def _note_delay(self, delay: int, now_ns: int, t: int) -> None:
         """Only packets of the stream (taken, or dropped as late / buffer_full) measure the
         delay that playout D follows: replays, duplicates and stale packets must not drag D
         towards max_age_ms. Arrivals stamped in the receiver's own stall do not measure it
         either (``receiver_stalled``)."""
-        if self._stall_from_ns <= now_ns <= self._stall_to_ns:
+        if self._backlog(now_ns, t, delay):
             self.delay_unmeasured += 1
             return
         self._delays[self._delay_i] = delay
@@ -419,9 +425,20 @@ class Link:
         if self._delay_n < len(self._delays):
             self._delay_n += 1
 
+    def _backlog(self, now_ns: int, t: int, delay: int) -> bool:
+        """Stamped in the receiver's stall window, or sent before the stall ended and delayed
+        beyond the delay before it (then the window extends a guard past this stamp: fresh
+        samples queued behind a long backlog are backlog too). See ``receiver_stalled``."""
+        if now_ns < self._stall_from_ns:
+            return False
+        if t < self._stall_sent_before_ns and delay > self._stall_delay_ns:
+            self._stall_to_ns = max(self._stall_to_ns, now_ns + self._stall_guard_ns)
+            return True
+        return now_ns <= self._stall_to_ns
+
     def _new_session(self, now_ns: int, restart: bool, seq: int, j: int, t: int, x: tuple, flags: int,
                      session: int) -> None:
-        self._note_delay(now_ns - t, now_ns)
+        self._note_delay(now_ns - t, now_ns, t)
         if restart:
             self.peer_restarts += 1
         self._have_peer = True
@@ -535,9 +552,22 @@ class Link:
         5 ms), so their measured delay is the stall, not the network's: packets stamped up to
         ``stall_guard_ms`` after ``to_ns`` (no longer than the stall itself: a 2 ms miss has a
         backlog of two) are used but do not move playout D (one stall would otherwise raise D
-        for the whole delay window and the slew after it)."""
-        self._stall_from_ns = min(from_ns, self._stall_from_ns) if self._stall_to_ns >= from_ns else from_ns
+        for the whole delay window and the slew after it).
+
+        A long stall's backlog takes longer than the guard to reach the link (a 3 s SIGSTOP:
+        3,000 packets, stamped over 21 ms on a quiet host, more on a loaded one), so a sample
+        sent before ``to_ns`` whose delay exceeds the last one measured before the stall by
+        more than ``stall_guard_ms`` is backlog too, whenever it is stamped, and extends the
+        window to a guard past its stamp (samples sent after the stall that queued behind the
+        backlog; before this, a 3 s stall raised D to ~2 s). Samples in flight over a network
+        delay that did not change keep measuring it: a 2 ms miss costs no measurement."""
+        merged = self._stall_to_ns >= from_ns
+        self._stall_from_ns = min(from_ns, self._stall_from_ns) if merged else from_ns
         self._stall_to_ns = to_ns + min(self._stall_guard_ns, max(0, to_ns - from_ns))
+        if not merged:  # the delay before the stall (0 before any: every late sample is backlog)
+            last = self._delays[self._delay_i - 1] if self._delay_n else 0
+            self._stall_delay_ns = max(0, last) + self._stall_guard_ns
+        self._stall_sent_before_ns = to_ns
 
     def reference(self, now_ns: int) -> Reference:
         """X_d(j), X_d(j+1) and link health at ``now_ns``."""
