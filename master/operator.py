@@ -115,6 +115,7 @@ class OperatorSource:
 
     def telemetry(self) -> dict:
         return {"operator": {"mode": self.mode, "script_time_s": self.script_time_s,
+                             "release_s": float(self.cfg.release_s),  # the script's force ends here
                              "target": None if self.target is None else self.target.tolist(),
                              "stiffness_npm": self.stiffness_npm, "damping_nspm": self.damping_nspm,
                              "accepted": self.accepted, "invalid": self.invalid,

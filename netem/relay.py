@@ -116,6 +116,7 @@ class Relay:
         self._waiting_until: int | None = None
         self.errors = ReleaseErrors()
         self.config_errors = 0
+        self.config_applied = 0  # valid config messages (the dashboard tells a user "applied")
         self.last_config_error: str | None = None
         self.received = {d: 0 for d in DIRECTIONS}
         self.published = {d: 0 for d in DIRECTIONS}
@@ -149,6 +150,7 @@ class Relay:
         with self.cond:
             for d, imp in new.items():
                 self.emulators[d].reconfigure(imp)
+            self.config_applied += 1
             self.cond.notify()
         return True
 
@@ -212,6 +214,7 @@ class Relay:
                           "received": self.received[d], "published": self.published[d]}
                 rings[d] = em.delay_samples()
             out["config_errors"] = self.config_errors
+            out["config_applied"] = self.config_applied
             out["last_config_error"] = self.last_config_error
             out["publish_errors"] = self.publish_errors
             errors = self.errors.snapshot()

@@ -234,22 +234,116 @@ def test_link_health_and_status_text():
     mdl = dm.DashboardModel()
     link = {"delay_p50_ms": 100.25, "delay_p99_ms": 130.0, "lost": 7, "reordered": 2, "duplicates": 3,
             "dropped": {"bad_crc": 4, "stale": 0}, "safe_state_entries": 1, "playout_delay_ms": 132.0,
-            "delay_unmeasured": 310}
-    mdl.ingest("slave", telemetry.encode(_tel("slave", [0, 0, 0], link=link, safe=True,
-                                                loop={"period_error_p99_us": 55.5, "missed_deadlines": 9})), 1.0)
-    mdl.ingest("netem", json.dumps({"m2s": {"netem": "delay 100ms", "sent": 1000, "dropped_loss": 12,
-                                            "loss_rate": 0.012, "delay_ms_p50": 100.0},
-                                    "s2m": {}, "release_error_us": {"p50": 1, "p99": 2, "max": 3},
-                                    "config_errors": 1, "last_config_error": "bad field"}).encode(), 1.0)
-    text = dm.link_health_markdown(mdl)
-    for piece in ("`delay 100ms`", "100.2 / 130.0 ms", "1.20 %", "(12 of 1000)", "bad_crc 4", "**SAFE**",
-                  "55.5 us", "| missed deadlines | – | 9 |", "last: bad field",
-                  "| playout D (receiver) | 132.0 ms, 310 not measured (own stalls) | – |"):
+            "delay_unmeasured": 310, "received": 1000}
+    loop = {"period_error_p50_us": -0.04, "period_error_p99_us": 55.5, "missed_deadlines": 9}
+    mdl.ingest("slave", telemetry.encode(_tel("slave", [0, 0, 0], link=link, safe=True, loop=loop)), 1.0)
+    net = {"m2s": {"netem": "delay 100ms", "sent": 1000, "dropped_loss": 12, "loss_rate": 0.012},
+           "s2m": {}, "release_error_us": {"p50": 1, "p99": 2, "max": 3},
+           "config_errors": 1, "last_config_error": "bad field"}
+    mdl.ingest("netem", json.dumps(net).encode(), 1.0)
+    text = dm.link_health_markdown(mdl, 1.0)
+    for piece in ("`delay 100ms`", "100.2 / 130.0 ms", "bad_crc 4", "**SAFE STATE**", "55.5 us",
+                  "| missed deadlines | – | 9 |", "last: bad field", "| period error p50 | – | 0.0 us |",
+                  "| playout delay D (the delay its controller sees) | 132.0 ms | – |",
+                  "310 (arrived late because the receiver itself had stalled)"):
         assert piece in text, piece
-    assert "stale 0" not in text                                       # zero counts are not listed
+    assert "stale 0" not in text and "-0.0" not in text                # zero counts are not listed
+    assert "own stalls" not in text and "(relay " not in text          # issue 20: no jargon
+    # a change of the loss: the recent window shows it, not the average since the start
+    # (0.99 % was shown after setting 5 %)
+    mdl.ingest("slave", telemetry.encode(_tel("slave", [0, 0, 0], link={**link, "lost": 57, "received": 1950})), 7.0)
+    net["m2s"].update(sent=2000, dropped_loss=112, loss_rate=0.056)
+    mdl.ingest("netem", json.dumps(net).encode(), 7.0)
+    text = dm.link_health_markdown(mdl, 7.0)
+    assert "| dropped by the relay, last 5 s | 10.0 % (100 of 1000) |" in text, text
+    assert "| lost at the receiver, last 5 s | 5.0 % (50 of 1000) |" in text, text
     status = dm.status_markdown(mdl, 1.5, tick_ms=2.5)
-    assert "**slave** 1 msgs" in status and "**master** 0 msgs (waiting)" in status and "tick 2.50 ms" in status
-    assert "stale 2.0 s" in dm.status_markdown(mdl, 3.0)
+    assert "**slave** 2 msgs" in status and "**master** 0 msgs (waiting)" in status and "tick 2.50 ms" in status
+    assert "stale 2.0 s" in dm.status_markdown(mdl, 9.0)
+
+
+def test_condition_stale_safe_and_shaded_rows():
+    """A side whose telemetry stopped is stale, one that reports its safe state is safe; the
+    plot rows shade those intervals (the errors plot, and per direction the delay timeline)."""
+    mdl = dm.DashboardModel()
+    assert mdl.condition("master", 0.0) == "waiting"
+    mdl.ingest("master", telemetry.encode(_tel("master", [0, 0, 0])), 1.0)
+    mdl.ingest("slave", telemetry.encode(_tel("slave", [0, 0, 0], safe=True)), 1.0)
+    assert mdl.condition("master", 1.2) == "ok" and mdl.condition("slave", 1.2) == "safe"
+    row = mdl.sample(1.2)
+    assert row[dm.COL["shade"]] == 1.0
+    assert row[dm.COL["shade_m2s"]] == 1.0 and row[dm.COL["shade_s2m"]] == 0.0  # the slave receives m2s
+    mdl.ingest("slave", telemetry.encode(_tel("slave", [0, 0, 0])), 1.3)
+    row = mdl.sample(1.4)
+    assert row[dm.COL["shade"]] == 0.0 and row[dm.COL["shade_m2s"]] == 0.0
+    assert mdl.condition("master", 1.0 + dm.STALE_AFTER_S + 0.1) == "stale"
+    row = mdl.sample(1.0 + dm.STALE_AFTER_S + 0.1)
+    assert row[dm.COL["shade_m2s"]] == 1.0 and row[dm.COL["shade_s2m"]] == 0.0  # the master sends m2s
+    spec = next(p for p in dm.PLOTS if p.name == "delay_m2s")
+    t, rows = mdl.history.arrays()
+    data = dm.plot_data(spec, t, rows, t[-1])
+    assert len(data) == 1 + len(spec.series) + 1 and list(data[-1]) == [1.0, 0.0, 1.0]
+
+
+def test_delay_timeline_columns():
+    """Per direction: the relay's configured delay, the receiver's measured p50 and its playout D."""
+    mdl = dm.DashboardModel()
+    mdl.ingest("slave", telemetry.encode(_tel("slave", [0, 0, 0], link={"delay_p50_ms": 101.0,
+                                                                      "playout_delay_ms": 104.0})), 1.0)
+    mdl.ingest("master", telemetry.encode(_tel("master", [0, 0, 0], link={"delay_p50_ms": 51.0})), 1.0)
+    mdl.ingest("netem", json.dumps({"m2s": {"impairment": {"delay_ms": 100.0}},
+                                    "s2m": {"impairment": {"delay_ms": 50.0}}}).encode(), 1.0)
+    row = mdl.sample(1.1)
+    assert [row[dm.COL[f"delay_{k}_m2s"]] for k in ("cfg", "p50", "D")] == [100.0, 101.0, 104.0]
+    assert row[dm.COL["delay_cfg_s2m"]] == 50.0 and row[dm.COL["delay_p50_s2m"]] == 51.0
+    assert np.isnan(row[dm.COL["delay_D_s2m"]])                         # latest mode: no D
+    names = [p.name for p in dm.PLOTS]
+    assert "delay_m2s" in names and "delay_s2m" in names
+
+
+def test_plot_specs_label_dashes_units_and_split_axes():
+    task = next(p for p in dm.PLOTS if p.name == "task")
+    assert {s.scale for s in task.series if s.label.startswith("phi")} == {"y2"} and task.y2_label == "rad"
+    assert all(s.legend.endswith("(dashed)") == s.dash for p in dm.PLOTS for s in p.series)
+    errors = next(p for p in dm.PLOTS if p.name == "errors")
+    assert errors.unit == "mm" and all(s.sign == 1e3 for s in errors.series)
+
+
+def test_operator_state_prefill_and_script_status():
+    assert dm.operator_of(None) is None and dm.target_prefill(None) is None
+    msg = _tel("master", [0.1, 0.2, 0.3])
+    msg["chi"] = [2.5, -1.5, -0.6]
+    assert dm.target_prefill(msg) == [2.5, -1.5, -0.6]                  # no operator field: the pose
+    msg["operator"] = {"mode": "script", "target": None, "script_time_s": 12.34, "release_s": 20.0}
+    assert dm.operator_of(msg)["mode"] == "script"
+    assert dm.target_prefill(msg) == [2.5, -1.5, -0.6]                  # not dragging: the pose
+    assert dm.script_status(msg) == "script at 12.3 s of 20.0 s"
+    msg["operator"].update(script_time_s=25.0)
+    assert dm.script_status(msg) == "script ended at 20.0 s (no operator force since): Reset replays it"
+    msg["operator"].update(mode="drag", target=[1.0, 2.0, 0.5])
+    assert dm.target_prefill(msg) == [1.0, 2.0, 0.5]                    # dragging: the target
+    assert dm.script_status(msg).startswith("operator: drag (script ended")
+    msg["operator"].update(mode="bogus")
+    assert dm.operator_of(msg) is None
+
+
+def test_netem_text_feedback_applied_or_rejected():
+    fb = dm.NetemTextFeedback(settle_s=1.0)
+    net = {"m2s": {"netem": "delay 100ms"}, "config_errors": 0, "config_applied": 3}
+    fb.sent("m2s", "delay 120ms", net, 0.0)
+    fb.update(net, 0.5)
+    assert "waiting" in fb.status["m2s"]
+    fb.update({**net, "m2s": {"netem": "delay 120ms"}, "config_applied": 4}, 0.6)
+    assert fb.status["m2s"] == "**applied**: relay now `delay 120ms`"
+    fb.sent("s2m", "delay banana", net, 1.0)
+    fb.update({**net, "config_errors": 1, "last_config_error": "s2m: bad delay 'banana'"}, 1.1)
+    assert fb.status["s2m"] == "**rejected**: s2m: bad delay 'banana'"
+    old_relay = {"m2s": {"netem": "delay 100ms"}, "config_errors": 0}  # no config_applied
+    fb.sent("m2s", "delay 100ms", old_relay, 2.0)
+    fb.update(old_relay, 2.5)
+    assert "waiting" in fb.status["m2s"]
+    fb.update(old_relay, 3.1)
+    assert fb.status["m2s"].startswith("**applied**")
 
 
 def test_impairment_of_reads_only_known_finite_fields():

@@ -36,11 +36,18 @@ from common.runtime.transport import (
 # Scene: the arm plane is x-y (gravity -y); +y is up in the viewer.
 BASE_OFFSET = {"master": (-3.5, 0.0, 0.0), "slave": (3.5, 0.0, 0.0)}
 COLORS = {"master": (31, 119, 180), "slave": (230, 110, 20)}
+GREY = (160, 160, 160)      # a stale or safe arm (DashboardModel.condition)
+SHADE_CSS = "rgba(110, 110, 110, 0.22)"
 CSS = {"master": "#1f77b4", "slave": "#e66e14", "master_alt": "#17becf", "slave_alt": "#d62728",
        "sync": "#2ca02c", "track": "#9467bd", None: "#555555"}
 TRAIL_POINTS = 120          # fixed segment count: line-segment props keep their shape
 STATUS_EVERY_S = 0.2        # markdown (DOM) updates at 5 Hz; scene and plots every tick
 SLIDER_SYNC_HOLD_S = 2.0    # a slider the user touched is not overwritten from stats for this long
+INPUT_HOLD_S = 3.0          # nor a target input or the mode dropdown from the master's telemetry
+TARGET_UNITS = {"x": "m", "y": "m", "phi": "rad"}
+SCENE_KEY = ("3D view: **blue** master, **orange** slave, **grey** while a side is stale (its telemetry "
+             "stopped) or in its safe state. The faint sphere and small axes: the reference X_d the side "
+             "tracks; the thin line: its tip over the last 3 s.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -93,6 +100,10 @@ class Dashboard:
         self._gizmo_target: list[float] | None = None
         self._touched: dict[tuple[str, str], float] = {}
         self._pause_label: str | None = None
+        self._texts_sent: list[tuple[str, str]] = []   # netem text posted (direction, text)
+        self.netem_feedback = dm.NetemTextFeedback()
+        self._look: dict[str, tuple[str, str]] = {}   # the arms' drawn condition
+        self._gizmo_target_from_master: list[float] | None = None
 
         try:
             self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
@@ -100,6 +111,9 @@ class Dashboard:
             raise UserError(f"cannot serve the dashboard on {host}:{port}: {exc}") from None
         self.server.gui.configure_theme(control_width="large", show_share_button=False,
                                         titlebar_content=None)
+        # docked, the panel takes its own column and the scene the free area beside it (floating,
+        # it covered the slave in windows narrower than ~1,200 px)
+        self.server.gui.main_panel.dock_right()
         self._build_scene()
         self._build_gui()
         self._subs = []
@@ -147,9 +161,9 @@ class Dashboard:
     def _build_scene(self) -> None:
         sc = self.server.scene
         sc.set_up_direction("+y")
-        # look a little right of the middle: the GUI panel covers the right of the canvas
-        self.server.initial_camera.position = (2.6, -0.6, 12.5)
-        self.server.initial_camera.look_at = (2.6, -0.6, 0.0)
+        # both arms (bases at +-3.5 m, reach 4.6 m) in view in the free area beside the docked panel
+        self.server.initial_camera.position = (0.0, -0.6, 16.0)
+        self.server.initial_camera.look_at = (0.0, -0.6, 0.0)
         sc.add_grid("/grid", width=18.0, height=11.0, plane="xy", position=(0.0, -0.5, -0.3),
                     cell_size=0.5, section_size=1.0, shadow_opacity=0.0)
         self.arm_nodes: dict[str, dict[str, Any]] = {}
@@ -159,7 +173,7 @@ class Dashboard:
             light = tuple(int(c + (255 - c) * 0.55) for c in color)
             n: dict[str, Any] = {}
             sc.add_box(f"/{side}/base", dimensions=(0.5, 0.3, 0.3), color=(90, 90, 90), position=tuple(off))
-            sc.add_label(f"/{side}/label", side, position=tuple(off + (-0.3, 0.55, 0.0)))
+            n["label"] = sc.add_label(f"/{side}/label", side, position=tuple(off + (-0.3, 0.55, 0.0)))
             n["links"] = sc.add_line_segments(
                 f"/{side}/links", points=self._link_points(dm.joint_positions((0.0, 0.0, 0.0)), off),
                 colors=color, thickness=0.14)
@@ -203,28 +217,42 @@ class Dashboard:
         gui = self.server.gui
         gui.add_markdown("**bilateral** — master and slave over the emulated network")
         self.gui_status = gui.add_markdown("waiting for telemetry…")
-        self.gui_pause = gui.add_button("Pause plots", icon=None)
+        self.gui_script = gui.add_markdown(dm.script_status(None))
+        self.gui_pause = gui.add_button("Pause plots (every viewer)", icon=None)
         self.gui_pause.on_click(self._on_pause)
         self.gui_reset = gui.add_button("Reset run", color="red")
         self.gui_reset.on_click(self._on_reset)
         self.gui_paused = gui.add_markdown("plots: live")
+        gui.add_markdown(SCENE_KEY)
         tabs = gui.add_tab_group()
 
         with tabs.add_tab("Plots"):
             self.gui_axis = gui.add_dropdown("task axis", options=dm.AXES, initial_value="x",
                                              hint="axis of the s, disturbance and force plots")
+            gui.add_markdown(f"x axis: {dm.X_LABEL} (s); {dm.SHADE_NOTE}.")
             self.plots = {}
             for spec in dm.PLOTS:
-                series = [up.Series(label="t (s)")]
+                series = [up.Series(label=f"{dm.X_LABEL} (s)")]
                 for s in spec.series:
-                    cfg = up.Series(label=s.label, stroke=CSS.get(s.side, CSS[None]), width=1.5)
+                    cfg = up.Series(label=s.legend, stroke=CSS.get(s.side, CSS[None]), width=1.5, scale=s.scale)
                     if s.dash:
                         cfg["dash"] = (6.0, 4.0)
                     series.append(cfg)
-                empty = tuple(np.zeros(2) for _ in range(len(spec.series) + 1))
+                # x is relative to now: a fixed range (auto-ranging on a hidden tab, where the
+                # chart is 0 px wide, left the axis at 0...1 for good)
+                scales = {"x": up.Scale(time=False, auto=False, range=(-self.model.window_s, 0.0)), "y": up.Scale(auto=True)}
+                axes = [up.Axis(label=f"{dm.X_LABEL} (s)"), up.Axis(scale="y", label=spec.unit)]
+                if spec.y2_label is not None:
+                    scales["y2"] = up.Scale(auto=True)
+                    axes.append(up.Axis(scale="y2", side=1, label=spec.y2_label, grid={"show": False}))
+                if spec.shade is not None:
+                    series.append(up.Series(label="stale/safe", scale="shade", stroke="rgba(0, 0, 0, 0)",
+                                            fill=SHADE_CSS, width=0, points={"show": False}))
+                    scales["shade"] = up.Scale(auto=False, range=(0.0, 1.0))
+                empty = tuple(np.zeros(2) for _ in range(len(series)))
                 self.plots[spec.name] = gui.add_uplot(
                     data=empty, series=tuple(series), title=spec.title.format(a="x"), height=190,
-                    scales={"x": up.Scale(time=False, auto=True), "y": up.Scale(auto=True)},
+                    scales=scales, axes=tuple(axes),
                     legend=up.Legend(show=True, live=False), cursor=up.Cursor(show=False))
 
         with tabs.add_tab("Link health"):
@@ -234,6 +262,7 @@ class Dashboard:
             gui.add_markdown("Emulator settings per direction, applied live through `netem/config` "
                              "(a field changed here is merged onto the relay's current impairment).")
             self.gui_netem: dict[tuple[str, str], Any] = {}
+            self.gui_netem_feedback: dict[str, Any] = {}
             for d in dm.DIRECTIONS:
                 title = "master → slave (m2s)" if d == "m2s" else "slave → master (s2m)"
                 with gui.add_folder(title):
@@ -246,17 +275,27 @@ class Dashboard:
                                        hint="tc-netem syntax, e.g. 'delay 100ms 10ms loss 1%'")
                     btn = gui.add_button(f"apply {d} netem text")
                     btn.on_click(self._on_netem_text(d, txt))
+                    self.gui_netem_feedback[d] = gui.add_markdown(f"{d} netem text: nothing sent yet")
             self.gui_relay = gui.add_markdown("relay: waiting for stats…")
 
         with tabs.add_tab("Operator"):
             gui.add_markdown("**script**: the master's scripted force profile; **pause**: no operator "
                              "force; **drag**: a virtual spring pulls the master's end effector toward "
                              "the gizmo (move it in the 3D view) or the target below.")
-            self.gui_mode = gui.add_dropdown("operator mode", options=dm.OPERATOR_MODES, initial_value="script")
+            self.gui_mode = gui.add_dropdown("operator mode", options=dm.OPERATOR_MODES, initial_value="script",
+                                             hint="follows the master's mode (its telemetry), also after a reset")
             self.gui_mode.on_update(self._on_mode)
+            self.gui_script_op = gui.add_markdown(dm.script_status(None))
             self.gui_stiffness = gui.add_number("stiffness N/m", initial_value=200.0, min=0.0, max=5000.0, step=10.0)
             self.gui_damping = gui.add_number("damping N s/m", initial_value=20.0, min=0.0, max=500.0, step=1.0)
-            self.gui_target = [gui.add_number(f"target {a}", initial_value=0.0, step=0.01) for a in dm.AXES]
+            gui.add_markdown("Drag target in the master's frame (its base at the origin, x right, y up; phi "
+                             "the end effector's angle from +x). Filled from the master's pose, it follows "
+                             "the gizmo in drag mode.")
+            self.gui_target = []
+            for a in dm.AXES:
+                h = gui.add_number(f"target {a} ({TARGET_UNITS[a]})", initial_value=0.0, step=0.001)
+                h.on_update(self._on_target_input)
+                self.gui_target.append(h)
             send = gui.add_button("send target (drag)")
             send.on_click(self._on_send_target)
             self.gui_operator = gui.add_markdown("operator: nothing sent yet")
@@ -268,7 +307,7 @@ class Dashboard:
             return
         with self._lock:
             self.paused = not self.paused
-            self._pause_label = "Resume plots" if self.paused else "Pause plots"
+            self._pause_label = "Resume plots (every viewer)" if self.paused else "Pause plots (every viewer)"
 
     def _on_reset(self, event) -> None:
         if event.client is None:
@@ -292,12 +331,16 @@ class Dashboard:
                 return
             text = text_handle.value.strip()
             if text:
+                with self._lock:
+                    self._texts_sent.append((direction, text))  # the render thread awaits the verdict
                 self._post("netem_config", self.keys.netem_config, json.dumps({direction: text}).encode())
         return cb
 
     def _on_mode(self, event) -> None:
         if event.client is None:
             return
+        with self._lock:
+            self._touched[("operator", "mode")] = time.monotonic()
         mode = self.gui_mode.value
         if mode == "drag":
             with self._lock:
@@ -307,6 +350,12 @@ class Dashboard:
             self.post_operator("drag", target)
         else:
             self.post_operator(mode)
+
+    def _on_target_input(self, event) -> None:
+        if event.client is None:
+            return
+        with self._lock:
+            self._touched[("operator", "target")] = time.monotonic()
 
     def _target_from_inputs(self) -> list[float]:
         return [float(h.value) for h in self.gui_target]
@@ -357,7 +406,12 @@ class Dashboard:
         """One frame: drain, sample, and send all updates in one atomic batch."""
         t_start = time.perf_counter()
         now = time.monotonic() if now is None else now
+        with self._lock:
+            texts, self._texts_sent = self._texts_sent, []
+        for d, text in texts:  # before this tick's stats: the counters as they were when it was sent
+            self.netem_feedback.sent(d, text, self.model.netem, now)
         self.model.ingest_all(self.inbox.drain())
+        self.netem_feedback.update(self.model.netem, now)
         with self._lock:
             reset, self._reset_pending = self._reset_pending, False
             paused = self.paused
@@ -368,6 +422,7 @@ class Dashboard:
             self.gui_mode.value = "drag"  # server-side: its callback sees client None and posts nothing
         if reset:
             self.model.clear()
+        self._follow_master_mode(now)
         self.model.sample(now)
         with self.server.atomic():
             if pause_label is not None:
@@ -381,11 +436,40 @@ class Dashboard:
         self.ticks += 1
         self._tick_ms.append(now, [(time.perf_counter() - t_start) * 1e3])
 
+    def _held(self, what: str, now: float, hold_s: float = INPUT_HOLD_S) -> bool:
+        with self._lock:
+            return now - self._touched.get(("operator", what), -1e9) < hold_s
+
+    def _follow_master_mode(self, now: float) -> None:
+        """The mode dropdown shows the master's real mode (its telemetry), e.g. script again
+        after a reset; not while the user has just chosen one (the master has yet to echo it)."""
+        op = dm.operator_of(self.model.latest["master"])
+        if op is None or op["mode"] == self.gui_mode.value or self._held("mode", now):
+            return
+        if op["mode"] == "drag" and op["target"] is not None:
+            self._gizmo_target_from_master = op["target"]
+        self.gui_mode.value = op["mode"]  # server-side: its callback sees client None and posts nothing
+
+    def _update_look(self, side: str, now: float) -> None:
+        """Grey a stale or safe arm; its label says which."""
+        cond = self.model.condition(side, now)
+        look = "grey" if cond in ("stale", "safe") else "colour"
+        if self._look.get(side) == (look, cond):
+            return
+        self._look[side] = (look, cond)
+        n = self.arm_nodes[side]
+        color = GREY if look == "grey" else COLORS[side]
+        n["links"].colors = np.array(color, dtype=np.uint8)
+        for j in n["joints"]:
+            j.color = color
+        n["label"].text = side if cond in ("ok", "waiting") else f"{side} ({'STALE' if cond == 'stale' else 'SAFE'})"
+
     def _update_scene(self, now: float, gizmo_to_master: bool, gizmo_target) -> None:
         for side in dm.SIDES:
             arm = self.model.arm(side)
             if arm is None:
                 continue
+            self._update_look(side, now)
             pts, pose, x_d = arm
             n = self.arm_nodes[side]
             off = np.asarray(BASE_OFFSET[side])
@@ -407,6 +491,8 @@ class Dashboard:
                 if not n["trail"].visible:
                     n["trail"].visible = True
         drag = self.gui_mode.value == "drag"
+        if gizmo_target is None and self._gizmo_target_from_master is not None:
+            gizmo_target, self._gizmo_target_from_master = self._gizmo_target_from_master, None
         if drag and (gizmo_to_master or gizmo_target is not None):
             m = self.model.arm("master")
             target = gizmo_target if gizmo_target is not None else (m[1] if m is not None else None)
@@ -432,10 +518,26 @@ class Dashboard:
     def _update_text(self, now: float, paused: bool) -> None:
         st = self.tick_stats()
         self.gui_status.content = dm.status_markdown(self.model, now, st.get("p50_ms"))
-        self.gui_link.content = dm.link_health_markdown(self.model)
-        self.gui_paused.content = "plots: **paused**" if paused else "plots: live"
+        self.gui_link.content = dm.link_health_markdown(self.model, now)
+        self.gui_paused.content = ("plots: **paused for every viewer** of this dashboard" if paused
+                                   else "plots: live (Pause holds them for every viewer)")
+        master = self.model.latest["master"]
+        script = dm.script_status(master)
+        for h in (self.gui_script, self.gui_script_op):
+            if h.content != script:
+                h.content = script
         self.gui_operator.content = (f"operator: mode **{self.gui_mode.value}**, "
                                      f"{self.posted['operator']} messages sent")
+        target = dm.target_prefill(master)
+        if target is not None and not self._held("target", now):
+            for h, v in zip(self.gui_target, target):
+                v = round(float(v), 3)
+                if abs(h.value - v) > 5e-4:
+                    h.value = v  # server-side: no callback
+        for d, h in self.gui_netem_feedback.items():
+            text = f"{d} netem text: " + self.netem_feedback.status.get(d, "nothing sent yet")
+            if h.content != text:
+                h.content = text
         net = self.model.netem
         if net is not None:
             parts = []

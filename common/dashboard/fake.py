@@ -67,6 +67,12 @@ class FakePeers:
         self.operator_msgs = 0
         self.control_msgs = 0
         self.config_errors = 0
+        self.config_applied = 0
+        self.last_config_error: str | None = None
+        self.release_s = 20.0          # the operator script's length (master.operator)
+        self.script_t0 = time.monotonic()
+        self.frozen = {"master": False, "slave": False}  # True: that side publishes nothing
+        self.safe = {"master": False, "slave": False}
         self.published = 0
         self._hist: collections.deque = collections.deque(maxlen=4000)
         self._stop = threading.Event()
@@ -95,12 +101,15 @@ class FakePeers:
                             self.impairment[d][k] = float(x)
                     elif isinstance(v, str):  # "delay 100ms ..." (delay only, enough for tests)
                         tok = v.split()
-                        if "delay" in tok:
-                            self.impairment[d]["delay_ms"] = float(tok[tok.index("delay") + 1].rstrip("ms"))
+                        if not tok or tok[0] != "delay":
+                            raise ValueError(f"{d}: unknown netem keyword {tok[0] if tok else ''!r}")
+                        self.impairment[d]["delay_ms"] = float(tok[1].rstrip("ms"))
                 self.config_msgs += 1
-        except (ValueError, TypeError, AttributeError):
+                self.config_applied += 1
+        except (ValueError, TypeError, AttributeError, IndexError) as exc:
             with self.lock:
                 self.config_errors += 1
+                self.last_config_error = str(exc)
 
     def _on_operator(self, sample) -> None:
         try:
@@ -116,9 +125,11 @@ class FakePeers:
             pass
 
     def _on_control(self, sample) -> None:
-        with self.lock:
+        with self.lock:  # a reset: the master back to the start and to its script
             self.control_msgs += 1
             self.chi_m = np.array(self.HOME)
+            self.mode = "script"
+            self.script_t0 = time.monotonic()
 
     # -- loop
 
@@ -150,8 +161,14 @@ class FakePeers:
                 "delay_p99_ms": delay + 0.6}
         loop = {"period_error_p50_us": 3.0, "period_error_p99_us": 40.0, "missed_deadlines": 0,
                 "steps": j * 20}
-        return telemetry.build(side, j * 20, t, time.monotonic_ns(), rec, q, DEFAULT_LINK_LENGTHS_M,
-                               [0.02, 0.02, 0.01], False, "dsmc", "aeso", link, loop)
+        link["playout_delay_ms"] = delay + 2.6
+        msg = telemetry.build(side, j * 20, t, time.monotonic_ns(), rec, q, DEFAULT_LINK_LENGTHS_M,
+                              [0.02, 0.02, 0.01], self.safe[side], "dsmc", "aeso", link, loop)
+        if side == "master":  # as master.operator's telemetry
+            msg["operator"] = {"mode": self.mode, "target": list(self.target) if self.mode == "drag" else None,
+                               "script_time_s": min(time.monotonic() - self.script_t0, self.release_s + 60.0),
+                               "release_s": self.release_s}
+        return msg
 
     def _stats(self) -> dict:
         out = {}
@@ -163,7 +180,8 @@ class FakePeers:
                       "netem": netem_text(imp), "impairment": imp}
         out["release_error_us"] = {"p50": 20.0, "p99": 80.0, "max": 300.0}
         out["config_errors"] = self.config_errors
-        out["last_config_error"] = None
+        out["config_applied"] = self.config_applied
+        out["last_config_error"] = self.last_config_error
         return out
 
     def _run(self) -> None:
@@ -192,10 +210,10 @@ class FakePeers:
             else:
                 chi_s = self._hist[0][1]
             try:
-                if self.enable["master"]:
+                if self.enable["master"] and not self.frozen["master"]:
                     self.session.put(self.keys.master_telemetry, telemetry.encode(
                         self._msg("master", j, t, chi_m, np.concatenate([chi_s, np.zeros(3)]))))
-                if self.enable["slave"]:
+                if self.enable["slave"] and not self.frozen["slave"]:
                     self.session.put(self.keys.slave_telemetry, telemetry.encode(
                         self._msg("slave", j, t, chi_s, np.concatenate([chi_s + 0.01, np.zeros(3)]))))
                 if stats is not None and self.enable["relay"]:

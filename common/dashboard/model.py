@@ -47,6 +47,9 @@ IMPAIRMENT_FIELDS: dict[str, tuple[float, float, float]] = {
     "corrupt_pct": (0.0, 20.0, 0.1),
 }
 OPERATOR_MODES = ("script", "pause", "drag")
+# A side whose telemetry (50 Hz) is older than this is drawn stale (grey) and shaded in the plots.
+STALE_AFTER_S = 0.5
+RECENT_S = 5.0  # the link health's recent window
 DEFAULT_LINK_LENGTHS_M = (2.05, 2.05, 0.5)
 
 
@@ -191,8 +194,10 @@ def _columns() -> list[str]:
         k = SHORT[side]
         for name in ("chi", "x_d", "s", "band", "theta_hat", "theta_true", "u"):
             cols += [f"{name}_{k}_{a}" for a in AXES]
-        cols += [f"pos_est_err_{k}", f"safe_{k}"]
-    cols += ["sync_err", "track_err", "track_delay_s"]
+        cols += [f"pos_est_err_{k}", f"safe_{k}", f"stale_{k}"]
+    cols += ["sync_err", "track_err", "track_delay_s", "shade"]
+    for d in DIRECTIONS:  # the delay timeline (ms): configured, measured p50, playout D; shading
+        cols += [f"delay_cfg_{d}", f"delay_p50_{d}", f"delay_D_{d}", f"shade_{d}"]
     return cols
 
 
@@ -236,12 +241,19 @@ def tracking_delay_s(slave: Mapping[str, Any] | None, netem: Mapping[str, Any] |
     return 0.0
 
 
+def _num(v: Any) -> float:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else math.nan
+
+
 def derive_row(master: Mapping[str, Any] | None, slave: Mapping[str, Any] | None,
-               chi_m_delayed: np.ndarray | None, delay_s: float) -> np.ndarray:
+               chi_m_delayed: np.ndarray | None, delay_s: float,
+               netem: Mapping[str, Any] | None = None, stale: Mapping[str, bool] | None = None) -> np.ndarray:
     """One plot row (COLUMNS) from the newest message of each side.
 
-    ``chi_m_delayed`` is the master's task position T_m ago (from its history).
-    Missing values are NaN.
+    ``chi_m_delayed`` is the master's task position T_m ago (from its history); ``stale``:
+    which sides' telemetry stopped (``STALE_AFTER_S``). Missing values are NaN. The shade
+    columns are 1 where a plot is shaded: ``shade`` when a side is stale or safe,
+    ``shade_<direction>`` when its sender is stale or its receiver safe.
     """
     row = np.full(len(COLUMNS), np.nan)
     chis = {}
@@ -255,10 +267,24 @@ def derive_row(master: Mapping[str, Any] | None, slave: Mapping[str, Any] | None
         row[COL[f"pos_est_err_{k}"]] = position_error(chi, _vec3(msg, "chi_hat"))
         if msg is not None:
             row[COL[f"safe_{k}"]] = 1.0 if msg.get("safe") else 0.0
+        row[COL[f"stale_{k}"]] = 1.0 if (stale or {}).get(side) else 0.0
     row[COL["sync_err"]] = position_error(chis["master"], chis["slave"])
     if chi_m_delayed is not None:
         row[COL["track_err"]] = position_error(chis["slave"], np.asarray(chi_m_delayed, dtype=float))
     row[COL["track_delay_s"]] = delay_s
+    bad = {side: row[COL[f"stale_{SHORT[side]}"]] == 1.0 or row[COL[f"safe_{SHORT[side]}"]] == 1.0
+           for side in SIDES}
+    row[COL["shade"]] = 1.0 if any(bad.values()) else 0.0
+    for d in DIRECTIONS:
+        recv = RECEIVER[d]
+        sender = "master" if recv == "slave" else "slave"
+        link = ((slave if recv == "slave" else master) or {}).get("link") or {}
+        imp = (((netem or {}).get(d) or {}).get("impairment") or {})
+        row[COL[f"delay_cfg_{d}"]] = _num(imp.get("delay_ms"))
+        row[COL[f"delay_p50_{d}"]] = _num(link.get("delay_p50_ms"))
+        row[COL[f"delay_D_{d}"]] = _num(link.get("playout_delay_ms"))
+        row[COL[f"shade_{d}"]] = 1.0 if (row[COL[f"stale_{SHORT[sender]}"]] == 1.0
+                                         or row[COL[f"safe_{SHORT[recv]}"]] == 1.0) else 0.0
     return row
 
 
@@ -270,24 +296,35 @@ class SeriesSpec:
     label: str
     column: str          # may contain "{a}": the selected task axis
     side: str | None     # "master" | "slave" | None: picks the colour
-    dash: bool = False   # ground truth / references / bands are dashed
-    sign: float = 1.0    # -1 draws the negative band
+    dash: bool = False   # ground truth / references / bands are dashed (the legend says so)
+    sign: float = 1.0    # -1 draws the negative band; any factor: a unit change (m -> mm)
+    scale: str = "y"     # "y": the left axis; "y2": the right one (PlotSpec.y2_label)
+
+    @property
+    def legend(self) -> str:
+        return f"{self.label} (dashed)" if self.dash else self.label
 
 
 @dataclass(frozen=True)
 class PlotSpec:
     name: str
     title: str
-    unit: str
+    unit: str            # of the left axis
     series: tuple[SeriesSpec, ...]
+    y2_label: str | None = None   # a right axis for the series on scale "y2"
+    shade: str | None = None      # a 0/1 column: shaded where 1 (a side stale or safe)
 
+
+X_LABEL = "seconds before now"
+SHADE_NOTE = "grey: a side stale (no telemetry) or in its safe state"
 
 PLOTS: tuple[PlotSpec, ...] = (
-    PlotSpec("task", "task coordinates chi (x, y in m; phi in rad)", "", (
+    PlotSpec("task", "task coordinates chi: x, y (m, left), phi (rad, right)", "m", (
         SeriesSpec("x_m", "chi_m_x", "master"), SeriesSpec("x_s", "chi_s_x", "slave"),
         SeriesSpec("y_m", "chi_m_y", "master", dash=True), SeriesSpec("y_s", "chi_s_y", "slave", dash=True),
-        SeriesSpec("phi_m", "chi_m_phi", "master_alt"), SeriesSpec("phi_s", "chi_s_phi", "slave_alt"),
-    )),
+        SeriesSpec("phi_m", "chi_m_phi", "master_alt", scale="y2"),
+        SeriesSpec("phi_s", "chi_s_phi", "slave_alt", scale="y2"),
+    ), y2_label="rad"),
     PlotSpec("sliding", "sliding variable s ({a}) and switching band", "", (
         SeriesSpec("s_m", "s_m_{a}", "master"), SeriesSpec("s_s", "s_s_{a}", "slave"),
         SeriesSpec("+band_m", "band_m_{a}", "master", dash=True),
@@ -301,16 +338,24 @@ PLOTS: tuple[PlotSpec, ...] = (
         SeriesSpec("theta_hat_s", "theta_hat_s_{a}", "slave"),
         SeriesSpec("theta_s", "theta_true_s_{a}", "slave", dash=True),
     )),
-    PlotSpec("estimation", "position estimation error |chi - chi_hat| (m)", "m", (
-        SeriesSpec("master", "pos_est_err_m", "master"), SeriesSpec("slave", "pos_est_err_s", "slave"),
+    PlotSpec("estimation", "position estimation error |chi - chi_hat| (mm)", "mm", (
+        SeriesSpec("master", "pos_est_err_m", "master", sign=1e3),
+        SeriesSpec("slave", "pos_est_err_s", "slave", sign=1e3),
     )),
     PlotSpec("force", "control force u ({a}; N or N m)", "N", (
         SeriesSpec("u_m", "u_m_{a}", "master"), SeriesSpec("u_s", "u_s_{a}", "slave"),
     )),
-    PlotSpec("errors", "sync error and delayed tracking error (m)", "m", (
-        SeriesSpec("sync", "sync_err", "sync"), SeriesSpec("track", "track_err", "track"),
-    )),
-)
+    PlotSpec("errors", "sync error and delayed tracking error (mm)", "mm", (
+        SeriesSpec("sync", "sync_err", "sync", sign=1e3), SeriesSpec("track", "track_err", "track", sign=1e3),
+    ), shade="shade"),
+) + tuple(
+    PlotSpec(f"delay_{d}", f"delay {arrow} (ms): relay's configured, measured p50 at the receiver, playout D",
+             "ms", (
+                 SeriesSpec("configured", f"delay_cfg_{d}", None, dash=True),
+                 SeriesSpec("measured p50", f"delay_p50_{d}", "track"),
+                 SeriesSpec("playout D", f"delay_D_{d}", RECEIVER[d]),
+             ), shade=f"shade_{d}")
+    for d, arrow in (("m2s", "master → slave"), ("s2m", "slave → master")))
 
 
 def _fill_gaps(y: np.ndarray) -> np.ndarray:
@@ -334,7 +379,8 @@ def _fill_gaps(y: np.ndarray) -> np.ndarray:
 
 
 def plot_data(spec: PlotSpec, t: np.ndarray, rows: np.ndarray, t_now: float, axis: str = "x") -> tuple[np.ndarray, ...]:
-    """uPlot data (x, y1, y2, ...) of one plot: x = seconds relative to t_now (<= 0)."""
+    """uPlot data (x, y1, y2, ...) of one plot: x = seconds relative to t_now (<= 0); a
+    plot with ``shade`` gets its 0/1 column last (drawn on a fixed 0..1 scale)."""
     if axis not in AXES:
         raise ValueError(f"axis must be one of {AXES}, got {axis!r}")
     x = np.asarray(t, dtype=float) - t_now
@@ -343,6 +389,9 @@ def plot_data(spec: PlotSpec, t: np.ndarray, rows: np.ndarray, t_now: float, axi
         col = COL[s.column.format(a=axis)]
         y = rows[:, col] * s.sign if len(rows) else np.zeros(0)
         out.append(_fill_gaps(y))
+    if spec.shade is not None:
+        y = rows[:, COL[spec.shade]] if len(rows) else np.zeros(0)
+        out.append(np.where(y == 1.0, 1.0, 0.0))
     return tuple(out)
 
 
@@ -393,6 +442,8 @@ class DashboardModel:
         # master chi by arrival time, long enough to look back a large delay
         self.master_chi = TimeRing(int(max(window_s, 5.0) * telemetry_hz * margin) + 8, 3)
         self.trails = {s: TimeRing(int(trail_s * telemetry_hz * margin) + 8, 2) for s in SIDES}
+        # (arrival, message) every 0.25 s over RECENT_S and a bit: counters' recent deltas
+        self._snapshots: dict[str, collections.deque] = {t: collections.deque() for t in self.TOPICS}
 
     # -- input
 
@@ -412,6 +463,11 @@ class DashboardModel:
         self.received[topic] += 1
         self.latest_t[topic] = t_arrival_s
         self._rates[topic].add(t_arrival_s)
+        snaps = self._snapshots[topic]
+        if not snaps or t_arrival_s - snaps[-1][0] >= 0.25:
+            snaps.append((t_arrival_s, msg))
+            while len(snaps) > 2 and snaps[1][0] <= t_arrival_s - RECENT_S:
+                snaps.popleft()
         if topic == "netem":
             self.netem = msg
             return True
@@ -430,6 +486,8 @@ class DashboardModel:
         """Forget histories (after a reset); counters stay."""
         self.history.clear()
         self.master_chi.clear()
+        for q in self._snapshots.values():
+            q.clear()
         for r in self.trails.values():
             r.clear()
 
@@ -445,7 +503,8 @@ class DashboardModel:
             return None
         delay = self.tracking_delay_s()
         chi_m_delayed = self.master_chi.value_at(t_now - delay) if len(self.master_chi) else None
-        row = derive_row(m, s, chi_m_delayed, delay)
+        stale = {side: self.condition(side, t_now) == "stale" for side in SIDES}
+        row = derive_row(m, s, chi_m_delayed, delay, self.netem, stale)
         self.history.append(t_now, row)
         self.samples += 1
         return row
@@ -458,6 +517,29 @@ class DashboardModel:
         """(N, 2) recent end-effector positions of a side, oldest first."""
         _, v = self.trails[side].window(self.trail_s, t_now)
         return v
+
+    def condition(self, side: str, t_now: float) -> str:
+        """"waiting" (nothing yet), "stale" (telemetry older than STALE_AFTER_S: the side is
+        frozen or gone), "safe" (it reports its safe state) or "ok"."""
+        age = self.age_s(side, t_now)
+        if age is None:
+            return "waiting"
+        if age > STALE_AFTER_S:
+            return "stale"
+        return "safe" if (self.latest[side] or {}).get("safe") else "ok"
+
+    def recent(self, topic: str, t_now: float) -> tuple[dict | None, dict | None, float]:
+        """(message about RECENT_S ago, newest message, seconds between them): counters'
+        differences over a recent window, not since the run's start."""
+        snaps = self._snapshots[topic]
+        new = self.netem if topic == "netem" else self.latest[topic]
+        if not snaps or new is None:
+            return None, new, 0.0
+        old_t, old = snaps[0]
+        for t, m in snaps:
+            if t <= t_now - RECENT_S:
+                old_t, old = t, m
+        return old, new, max(0.0, (self.latest_t[topic] or old_t) - old_t)
 
     def rate_hz(self, topic: str, t_now: float) -> float:
         return self._rates[topic].rate_hz(t_now)
@@ -484,6 +566,94 @@ class DashboardModel:
         pose = np.array([pts[-1, 0], pts[-1, 1], float(np.sum(q))])
         x_d = _vec3(msg, "x_d")
         return pts, pose, (x_d if np.all(np.isfinite(x_d)) else None)
+
+
+# ---------------------------------------------------------------------------- operator
+
+
+def operator_of(master: Mapping[str, Any] | None) -> dict | None:
+    """The master's operator state from its telemetry (``master.operator``): mode, target
+    [x, y, phi] or None, script_time_s, release_s (None if the master does not say); None
+    before the master's first message or if it sends none."""
+    op = (master or {}).get("operator")
+    if not isinstance(op, dict) or op.get("mode") not in OPERATOR_MODES:
+        return None
+    target = op.get("target")
+    ok = isinstance(target, (list, tuple)) and len(target) == 3 and all(math.isfinite(_num(v)) for v in target)
+    t, rel = _num(op.get("script_time_s")), _num(op.get("release_s"))
+    return {"mode": op["mode"], "target": [float(v) for v in target] if ok else None,
+            "script_time_s": t if math.isfinite(t) else None, "release_s": rel if math.isfinite(rel) else None}
+
+
+def target_prefill(master: Mapping[str, Any] | None) -> list[float] | None:
+    """What the drag target inputs show: in drag mode the master's target (the gizmo moves
+    it), else where its end effector is now (so switching to drag, or sending, starts from
+    the arm's pose, not from 0, 0, 0, which would fold it onto its base)."""
+    op = operator_of(master)
+    if op is not None and op["mode"] == "drag" and op["target"] is not None:
+        return op["target"]
+    chi = _vec3(master, "chi")
+    return [float(v) for v in chi] if np.all(np.isfinite(chi)) else None
+
+
+def script_status(master: Mapping[str, Any] | None) -> str:
+    """The operator script's timeline in one line."""
+    op = operator_of(master)
+    if op is None:
+        return "script: waiting for the master's telemetry"
+    t, rel = op["script_time_s"], op["release_s"]
+    at = "" if t is None else f"{t:.1f} s" + ("" if rel is None else f" of {rel:.1f} s")
+    if rel is not None and t is not None and t >= rel:
+        where = f"script ended at {rel:.1f} s (no operator force since): Reset replays it"
+    else:
+        where = f"script at {at}" if at else "script"
+    if op["mode"] == "script":
+        return where
+    return f"operator: {op['mode']} ({where}{'' if 'ended' in where else ', paused'})"
+
+
+# ---------------------------------------------------------------------------- netem text feedback
+
+
+class NetemTextFeedback:
+    """"applied" or "rejected: reason" for the netem text a user sent, per direction.
+
+    ``sent`` notes the relay's counters (``config_applied``, ``config_errors``) at the time
+    of sending; the first stats after that in which one of them moved decide. A relay that
+    does not count applied messages is taken to have applied the text when its error count
+    has not moved for ``settle_s``."""
+
+    def __init__(self, settle_s: float = 1.5):
+        self.settle_s = settle_s
+        self._pending: dict[str, tuple[str, int, int | None, float]] = {}
+        self.status: dict[str, str] = {}
+
+    @staticmethod
+    def _counts(netem: Mapping[str, Any] | None) -> tuple[int, int | None]:
+        net = netem or {}
+        applied = net.get("config_applied")
+        return int(net.get("config_errors") or 0), (int(applied) if isinstance(applied, int) else None)
+
+    def sent(self, direction: str, text: str, netem: Mapping[str, Any] | None, t_now: float) -> None:
+        errors, applied = self._counts(netem)
+        self._pending[direction] = (text, errors, applied, t_now)
+        self.status[direction] = f"sent `{text}`, waiting for the relay…"
+
+    def update(self, netem: Mapping[str, Any] | None, t_now: float) -> None:
+        if netem is None:
+            return
+        errors, applied = self._counts(netem)
+        for d, (text, e0, a0, t0) in list(self._pending.items()):
+            if errors > e0:
+                reason = netem.get("last_config_error") or "the relay gave no reason"
+                self.status[d] = f"**rejected**: {reason}"
+            elif (applied is not None and a0 is not None and applied > a0) or (
+                    a0 is None and t_now - t0 >= self.settle_s):
+                now = ((netem.get(d) or {}).get("netem")) or text
+                self.status[d] = f"**applied**: relay now `{now}`"
+            else:
+                continue
+            del self._pending[d]
 
 
 # ---------------------------------------------------------------------------- netem stats
@@ -520,7 +690,7 @@ def _fmt(v: Any, unit: str = "", digits: int = 1) -> str:
     if isinstance(v, bool):
         return "yes" if v else "no"
     if isinstance(v, float):
-        return f"{v:.{digits}f}{unit}"
+        return f"{v + 0.0 if round(v, digits) else 0.0:.{digits}f}{unit}"  # no "-0.0"
     return f"{v}{unit}"
 
 
@@ -530,34 +700,67 @@ def _dropped(link: Mapping[str, Any]) -> str:
     return ", ".join(items) if items else "0"
 
 
-def link_health_markdown(model: DashboardModel) -> str:
-    """Per-direction link health and per-side loop timing, as markdown tables."""
+def _count(msg: Mapping[str, Any] | None, *path: str) -> float:
+    v: Any = msg or {}
+    for k in path:
+        v = v.get(k) if isinstance(v, dict) else None
+    if isinstance(v, dict):  # a dict of counts (dropped by reason): their sum
+        v = sum(x for x in v.values() if isinstance(x, (int, float)))
+    return _num(v)
+
+
+def _delta(old, new, *path: str) -> float:
+    d = _count(new, *path) - _count(old, *path)
+    return d if math.isfinite(d) and d >= 0 else math.nan
+
+
+def _pct(part: float, whole: float) -> str:
+    if not (math.isfinite(part) and math.isfinite(whole)) or whole <= 0:
+        return "–"
+    return f"{100.0 * part / whole:.1f} % ({part:.0f} of {whole:.0f})"
+
+
+def link_health_markdown(model: DashboardModel, t_now: float | None = None) -> str:
+    """Per-direction link health (configured by the relay, then measured over the last
+    RECENT_S, then since the start) and per-side loop timing, as markdown tables."""
+    if t_now is None:
+        t_now = max([t for t in model.latest_t.values() if t is not None], default=0.0)
     net = model.netem or {}
+    net_old, _, net_span = model.recent("netem", t_now)
+    recent = f"last {RECENT_S:.0f} s"
     rows = {d: {} for d in DIRECTIONS}
     for d in DIRECTIONS:
-        recv = model.latest[RECEIVER[d]] or {}
+        recv_side = RECEIVER[d]
+        recv = model.latest[recv_side] or {}
+        old, _, span = model.recent(recv_side, t_now)
         link = recv.get("link") or {}
         em = net.get(d) or {}
         r = rows[d]
-        r["netem"] = f"`{em['netem']}`" if em.get("netem") else "–"
-        r["delay p50 / p99 (link)"] = f"{_fmt(link.get('delay_p50_ms'))} / {_fmt(link.get('delay_p99_ms'), ' ms')}"
+        r["configured (relay)"] = f"`{em['netem']}`" if em.get("netem") else "–"
+        r[f"delay at the receiver, p50 / p99 (its last {int(link.get('delay_samples') or 4096)} packets)"] = (
+            f"{_fmt(link.get('delay_p50_ms'))} / {_fmt(link.get('delay_p99_ms'), ' ms')}")
         d_ms = link.get("playout_delay_ms")
-        r["playout D (receiver)"] = _fmt(d_ms, " ms") if d_ms is not None else (
+        r["playout delay D (the delay its controller sees)"] = _fmt(d_ms, " ms") if d_ms is not None else (
             f"– ({link['mode']} mode)" if link.get("mode") else "–")
+        r[f"dropped by the relay, {recent}"] = _pct(_delta(net_old, net, d, "dropped_loss"),
+                                                     _delta(net_old, net, d, "sent")) if net_span > 0 else "–"
+        lost, got = _delta(old, recv, "link", "lost"), _delta(old, recv, "link", "received")
+        r[f"lost at the receiver, {recent}"] = _pct(lost, lost + got) if span > 0 else "–"
+        r[f"out of order / duplicates / rejected, {recent}"] = " / ".join(
+            _fmt(_delta(old, recv, "link", k), "", 0) for k in ("reordered", "duplicates", "dropped")
+        ) if span > 0 else "–"
+        r["since start: lost / out of order / duplicates"] = (
+            f"{_fmt(link.get('lost'))} / {_fmt(link.get('reordered'))} / {_fmt(link.get('duplicates'))}")
+        r["since start: rejected packets"] = _dropped(link) if link else "–"
         if link.get("delay_unmeasured"):
-            r["playout D (receiver)"] += f", {link['delay_unmeasured']} not measured (own stalls)"
-        r["delay p50 / p99 (relay)"] = f"{_fmt(em.get('delay_ms_p50'))} / {_fmt(em.get('delay_ms_p99'), ' ms')}"
-        sent = em.get("sent")
-        r["loss (relay)"] = (f"{_fmt(100.0 * em.get('loss_rate', 0.0), ' %', 2)} "
-                             f"({em.get('dropped_loss', 0)} of {sent})") if sent else "–"
-        r["lost (link)"] = _fmt(link.get("lost"))
-        r["reordered"] = f"{_fmt(link.get('reordered'))} (relay {_fmt(em.get('reordered'))})"
-        r["duplicates"] = f"{_fmt(link.get('duplicates'))} (relay {_fmt(em.get('duplicated'))})"
-        r["bad packets"] = _dropped(link) if link else "–"
+            r["since start: not in the delay figures"] = (
+                f"{link['delay_unmeasured']} (arrived late because the receiver itself had stalled)")
+        else:
+            r["since start: not in the delay figures"] = "0"
         safe = recv.get("safe") if recv else None
-        r["receiver safe state"] = ("**SAFE**" if safe else "ok") + (
-            f" ({link.get('safe_state_entries', 0)} entries)" if link else "") if recv else "–"
-    lines = ["| link | m → s | s → m |", "|---|---|---|"]
+        r["receiver"] = ("**SAFE STATE**" if safe else "ok") + (
+            f" (entered the safe state {link.get('safe_state_entries', 0)} times)" if link else "") if recv else "–"
+    lines = ["| link | master → slave | slave → master |", "|---|---|---|"]
     for key in rows["m2s"]:
         lines.append(f"| {key} | {rows['m2s'][key]} | {rows['s2m'][key]} |")
     lines += ["", "| loop | master | slave |", "|---|---|---|"]
@@ -568,8 +771,9 @@ def link_health_markdown(model: DashboardModel) -> str:
         lines.append(f"| {label} | {_fmt(loops['master'].get(key), unit)} | {_fmt(loops['slave'].get(key), unit)} |")
     rel = net.get("release_error_us") or {}
     if rel or net:
-        lines += ["", f"relay release error p50/p99/max: {_fmt(rel.get('p50'))} / {_fmt(rel.get('p99'))} / "
-                  f"{_fmt(rel.get('max'), ' us')}; config errors: {net.get('config_errors', 0)}"
+        lines += ["", f"relay: release error (late release) p50/p99/max {_fmt(rel.get('p50'))} / "
+                  f"{_fmt(rel.get('p99'))} / {_fmt(rel.get('max'), ' us')}; rejected settings: "
+                  f"{net.get('config_errors', 0)}"
                   + (f" (last: {net['last_config_error']})" if net.get("last_config_error") else "")]
     return "\n".join(lines)
 
