@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.dashboard import model as dm
+
 pytestmark = pytest.mark.browser
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -221,7 +223,7 @@ def test_page_loads_connects_and_draws_arms_and_plots(page, fake_system, tmp_pat
     orange = (np.abs(px - (230, 110, 20)).sum(axis=2) < 60).sum()
     assert blue > 200 and orange > 200, (blue, orange)
     state = _uplot_state(page)
-    assert len(state) == 6 and all(n > 5 for n, *_ in state), state
+    assert len(state) == len(dm.PLOTS) and all(n > 5 for n, *_ in state), state
     shot = tmp_path / "dashboard.png"
     page.screenshot(path=str(shot))
     dest = _artifact(shot)

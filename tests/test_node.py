@@ -173,6 +173,7 @@ def test_operator_script_pause_drag():
     arm = Arm()
     f = [op.force(arm) for _ in range(3)]
     assert np.allclose(f[2], scripted_force(sc.operator, 2 * sc.h_s))
+    assert op.telemetry()["operator"]["release_s"] == sc.operator.release_s  # the dashboard's script timeline
     assert op.handle(b'{"mode": "pause"}')
     assert np.all(op.force(arm) == 0) and op.script_steps == 3   # script clock frozen
     assert op.handle(json.dumps({"mode": "drag", "target": [1.5, 2.0, 0.5], "stiffness_npm": 100,
@@ -214,6 +215,7 @@ def test_relay_releases_at_due_time_and_counts_bad_config():
         relay.stop()
     st = relay.stats()
     assert out.count("m2s") == 20 and st["config_errors"] == 1 and st["last_config_error"]
+    assert st["config_applied"] == 1  # the dashboard's "applied" (issue 20)
     assert st["s2m"]["impairment"]["delay_ms"] == 1
     assert st["release_error_us"]["p50"] < 5000
 
