@@ -83,9 +83,9 @@ def _choose(page, label: str, option: str) -> None:
 
 
 def test_plots_keep_their_time_axis_after_another_tab(page):
-    """Issue 20, 2: back on Plots after another tab, every time axis was stuck at 0...1."""
+    """Issue 20, 2: back on Plots after ~35 s on another tab, every time axis was stuck at 0...1."""
     _open_tab(page, "Link health")
-    page.wait_for_timeout(3000)   # the charts are 0 px wide meanwhile and still get data
+    page.wait_for_timeout(40_000)   # the charts are 0 px wide meanwhile and still get data
     _open_tab(page, "Plots")
     ok = lambda: all(c["width"] > 0 and c["xmin"] is not None and c["xmin"] < -5 and abs(c["xmax"]) < 0.5
                      for c in _charts(page))
@@ -98,7 +98,7 @@ def test_plot_axes_legends_and_units(page):
     _open_tab(page, "Plots")
     labels = page.evaluate("""() => Object.values(window.__viserTestpoints.uplots).map(
         tp => tp.chart.axes.map(a => a.label || ''))""")  # drawn on the canvas, not in the DOM
-    assert len(labels) == len(dm.PLOTS) and all(a[0] == f"{dm.X_LABEL} (s)" for a in labels), labels
+    assert len(labels) == len(dm.PLOTS) and all(a[0] == "seconds before now (s)" for a in labels), labels
     assert sum("rad" in a for a in labels) == 1 and sum("mm" in a for a in labels) == 2, labels
     assert page.get_by_text("y_m (dashed)").count() == 1
     assert page.get_by_text("phi (rad, right)").count() == 1

@@ -43,7 +43,8 @@ CSS = {"master": "#1f77b4", "slave": "#e66e14", "master_alt": "#17becf", "slave_
 TRAIL_POINTS = 120          # fixed segment count: line-segment props keep their shape
 STATUS_EVERY_S = 0.2        # markdown (DOM) updates at 5 Hz; scene and plots every tick
 SLIDER_SYNC_HOLD_S = 2.0    # a slider the user touched is not overwritten from stats for this long
-INPUT_HOLD_S = 3.0          # nor a target input or the mode dropdown from the master's telemetry
+MODE_HOLD_S = 3.0           # nor the mode dropdown from the master's telemetry (it echoes within ~0.1 s)
+TARGET_HOLD_S = 10.0        # nor the target inputs while the user is typing them
 TARGET_UNITS = {"x": "m", "y": "m", "phi": "rad"}
 SCENE_KEY = ("3D view: **blue** master, **orange** slave, **grey** while a side is stale (its telemetry "
              "stopped) or in its safe state. The faint sphere and small axes: the reference X_d the side "
@@ -436,7 +437,7 @@ class Dashboard:
         self.ticks += 1
         self._tick_ms.append(now, [(time.perf_counter() - t_start) * 1e3])
 
-    def _held(self, what: str, now: float, hold_s: float = INPUT_HOLD_S) -> bool:
+    def _held(self, what: str, now: float, hold_s: float) -> bool:
         with self._lock:
             return now - self._touched.get(("operator", what), -1e9) < hold_s
 
@@ -444,7 +445,7 @@ class Dashboard:
         """The mode dropdown shows the master's real mode (its telemetry), e.g. script again
         after a reset; not while the user has just chosen one (the master has yet to echo it)."""
         op = dm.operator_of(self.model.latest["master"])
-        if op is None or op["mode"] == self.gui_mode.value or self._held("mode", now):
+        if op is None or op["mode"] == self.gui_mode.value or self._held("mode", now, MODE_HOLD_S):
             return
         if op["mode"] == "drag" and op["target"] is not None:
             self._gizmo_target_from_master = op["target"]
@@ -529,7 +530,7 @@ class Dashboard:
         self.gui_operator.content = (f"operator: mode **{self.gui_mode.value}**, "
                                      f"{self.posted['operator']} messages sent")
         target = dm.target_prefill(master)
-        if target is not None and not self._held("target", now):
+        if target is not None and not self._held("target", now, TARGET_HOLD_S):
             for h, v in zip(self.gui_target, target):
                 v = round(float(v), 3)
                 if abs(h.value - v) > 5e-4:
