@@ -85,7 +85,13 @@ def _choose(page, label: str, option: str) -> None:
 def test_plots_keep_their_time_axis_after_another_tab(page):
     """Issue 20, 2: back on Plots after ~35 s on another tab, every time axis was stuck at 0...1."""
     _open_tab(page, "Link health")
-    page.wait_for_timeout(40_000)   # the charts are 0 px wide meanwhile and still get data
+    # the charts are 0 px wide meanwhile and still get data: viser kept the x range relative to
+    # the data, and uPlot's range at 0 px (0...1) stayed once it was kept
+    ranges = []
+    for _ in range(8):
+        page.wait_for_timeout(5000)
+        ranges.append([(c["xmin"], c["xmax"]) for c in _charts(page)])
+    assert all(lo is not None and lo < -5 and abs(hi) < 0.5 for r in ranges for lo, hi in r), ranges
     _open_tab(page, "Plots")
     ok = lambda: all(c["width"] > 0 and c["xmin"] is not None and c["xmin"] < -5 and abs(c["xmax"]) < 0.5
                      for c in _charts(page))

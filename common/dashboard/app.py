@@ -105,6 +105,7 @@ class Dashboard:
         self.netem_feedback = dm.NetemTextFeedback()
         self._look: dict[str, tuple[str, str]] = {}   # the arms' drawn condition
         self._gizmo_target_from_master: list[float] | None = None
+        self._prefill_key: tuple | None = ()            # the master's (mode, target) the inputs show
 
         try:
             self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
@@ -506,7 +507,10 @@ class Dashboard:
 
     def _update_plots(self, now: float) -> None:
         axis = self.gui_axis.value
+        slow = (self.ticks // self.plot_every) % 2 == 1
         for spec in dm.PLOTS:
+            if slow and spec.name.startswith("delay_"):  # delays move slowly: half the plot rate
+                continue
             data = self.model.plot(spec, now, axis)
             if len(data[0]) < 2:
                 continue
@@ -529,8 +533,13 @@ class Dashboard:
                 h.content = script
         self.gui_operator.content = (f"operator: mode **{self.gui_mode.value}**, "
                                      f"{self.posted['operator']} messages sent")
-        target = dm.target_prefill(master)
+        # written when the master's (mode, target) changes (the gizmo moves the target), not
+        # continuously: a user typing a target in script mode keeps what they type
+        op = dm.operator_of(master)
+        key = None if op is None else (op["mode"], None if op["target"] is None else tuple(op["target"]))
+        target = dm.target_prefill(master) if key != self._prefill_key else None
         if target is not None and not self._held("target", now, TARGET_HOLD_S):
+            self._prefill_key = key
             for h, v in zip(self.gui_target, target):
                 v = round(float(v), 3)
                 if abs(h.value - v) > 5e-4:
