@@ -563,7 +563,8 @@ class Link:
         delay that did not change keep measuring it: a 2 ms miss costs no measurement."""
         merged = self._stall_to_ns >= from_ns
         self._stall_from_ns = min(from_ns, self._stall_from_ns) if merged else from_ns
-        self._stall_to_ns = to_ns + min(self._stall_guard_ns, max(0, to_ns - from_ns))
+        end = to_ns + min(self._stall_guard_ns, max(0, to_ns - from_ns))
+        self._stall_to_ns = max(self._stall_to_ns, end) if merged else end  # keep an extension
         if not merged:  # the delay before the stall (0 before any: every late sample is backlog)
             last = self._delays[self._delay_i - 1] if self._delay_n else 0
             self._stall_delay_ns = max(0, last) + self._stall_guard_ns
