@@ -234,15 +234,17 @@ def test_link_health_and_status_text():
     mdl = dm.DashboardModel()
     link = {"delay_p50_ms": 100.25, "delay_p99_ms": 130.0, "lost": 7, "reordered": 2, "duplicates": 3,
             "dropped": {"bad_crc": 4, "stale": 0}, "safe_state_entries": 1, "playout_delay_ms": 132.0,
-            "delay_unmeasured": 310, "received": 1000}
+            "delay_unmeasured": 310, "received": 1000, "delay_samples": 4096}
     loop = {"period_error_p50_us": -0.04, "period_error_p99_us": 55.5, "missed_deadlines": 9}
     mdl.ingest("slave", telemetry.encode(_tel("slave", [0, 0, 0], link=link, safe=True, loop=loop)), 1.0)
+    # the other direction with another sample count (the rows are the same: a bug once)
+    mdl.ingest("master", telemetry.encode(_tel("master", [0, 0, 0], link={"delay_samples": 30})), 1.0)
     net = {"m2s": {"netem": "delay 100ms", "sent": 1000, "dropped_loss": 12, "loss_rate": 0.012},
            "s2m": {}, "release_error_us": {"p50": 1, "p99": 2, "max": 3},
            "config_errors": 1, "last_config_error": "bad field"}
     mdl.ingest("netem", json.dumps(net).encode(), 1.0)
     text = dm.link_health_markdown(mdl, 1.0)
-    for piece in ("`delay 100ms`", "100.2 / 130.0 ms", "bad_crc 4", "**SAFE STATE**", "55.5 us",
+    for piece in ("`delay 100ms`", "100.2 / 130.0 ms (4096 packets)", "(30 packets)", "bad_crc 4", "**SAFE STATE**", "55.5 us",
                   "| missed deadlines | – | 9 |", "last: bad field", "| period error p50 | – | 0.0 us |",
                   "| playout delay D (the delay its controller sees) | 132.0 ms | – |",
                   "310 (arrived late because the receiver itself had stalled)"):
@@ -258,7 +260,7 @@ def test_link_health_and_status_text():
     assert "| dropped by the relay, last 5 s | 10.0 % (100 of 1000) |" in text, text
     assert "| lost at the receiver, last 5 s | 5.0 % (50 of 1000) |" in text, text
     status = dm.status_markdown(mdl, 1.5, tick_ms=2.5)
-    assert "**slave** 2 msgs" in status and "**master** 0 msgs (waiting)" in status and "tick 2.50 ms" in status
+    assert "**slave** 2 msgs" in status and "**master** 1 msgs" in status and "tick 2.50 ms" in status
     assert "stale 2.0 s" in dm.status_markdown(mdl, 9.0)
 
 

@@ -737,8 +737,10 @@ def link_health_markdown(model: DashboardModel, t_now: float | None = None) -> s
         em = net.get(d) or {}
         r = rows[d]
         r["configured (relay)"] = f"`{em['netem']}`" if em.get("netem") else "–"
-        r[f"delay at the receiver, p50 / p99 (its last {int(link.get('delay_samples') or 4096)} packets)"] = (
-            f"{_fmt(link.get('delay_p50_ms'))} / {_fmt(link.get('delay_p99_ms'), ' ms')}")
+        n = link.get("delay_samples")
+        r["delay at the receiver, p50 / p99 (over its last packets)"] = (
+            f"{_fmt(link.get('delay_p50_ms'))} / {_fmt(link.get('delay_p99_ms'), ' ms')}"
+            + (f" ({n} packets)" if isinstance(n, int) and n > 0 else ""))
         d_ms = link.get("playout_delay_ms")
         r["playout delay D (the delay its controller sees)"] = _fmt(d_ms, " ms") if d_ms is not None else (
             f"– ({link['mode']} mode)" if link.get("mode") else "–")
