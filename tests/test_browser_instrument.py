@@ -83,7 +83,13 @@ def _choose(page, label: str, option: str) -> None:
 
 
 def test_plots_keep_their_time_axis_after_another_tab(page):
-    """Issue 20, 2: back on Plots after ~35 s on another tab, every time axis was stuck at 0...1."""
+    """Issue 20, 2: back on Plots after ~35 s on another tab, every time axis was stuck at 0...1.
+    The cause: viser keeps an auto x range relative to the data, and a range taken while the
+    chart is 0 px wide (0...1) stays. Here that race did not always happen in 40 s, so the test
+    also checks the cause: no chart's x scale is auto-ranged (x is a fixed -window...0)."""
+    autos = page.evaluate("""() => Object.values(window.__viserTestpoints.uplots).map(tp => {
+        const a = tp.chart.scales.x.auto; return typeof a === 'function' ? a(tp.chart, false) : a; })""")
+    assert autos and not any(autos), autos
     _open_tab(page, "Link health")
     # the charts are 0 px wide meanwhile and still get data: viser kept the x range relative to
     # the data, and uPlot's range at 0 px (0...1) stayed once it was kept
