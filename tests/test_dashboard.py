@@ -280,7 +280,7 @@ def test_condition_stale_safe_and_shaded_rows():
     assert row[dm.COL["shade"]] == 0.0 and row[dm.COL["shade_m2s"]] == 0.0
     assert mdl.condition("master", 1.0 + dm.STALE_AFTER_S + 0.1) == "stale"
     row = mdl.sample(1.0 + dm.STALE_AFTER_S + 0.1)
-    assert row[dm.COL["shade_m2s"]] == 1.0 and row[dm.COL["shade_s2m"]] == 0.0  # the master sends m2s
+    assert row[dm.COL["shade_m2s"]] == 1.0 and row[dm.COL["shade_s2m"]] == 1.0  # a frozen side: both
     spec = next(p for p in dm.PLOTS if p.name == "delay_m2s")
     t, rows = mdl.history.arrays()
     data = dm.plot_data(spec, t, rows, t[-1])

@@ -253,7 +253,8 @@ def derive_row(master: Mapping[str, Any] | None, slave: Mapping[str, Any] | None
     ``chi_m_delayed`` is the master's task position T_m ago (from its history); ``stale``:
     which sides' telemetry stopped (``STALE_AFTER_S``). Missing values are NaN. The shade
     columns are 1 where a plot is shaded: ``shade`` when a side is stale or safe,
-    ``shade_<direction>`` when its sender is stale or its receiver safe.
+    ``shade_<direction>`` when either side is stale (a frozen receiver measures nothing) or
+    its receiver is safe.
     """
     row = np.full(len(COLUMNS), np.nan)
     chis = {}
@@ -284,6 +285,7 @@ def derive_row(master: Mapping[str, Any] | None, slave: Mapping[str, Any] | None
         row[COL[f"delay_p50_{d}"]] = _num(link.get("delay_p50_ms"))
         row[COL[f"delay_D_{d}"]] = _num(link.get("playout_delay_ms"))
         row[COL[f"shade_{d}"]] = 1.0 if (row[COL[f"stale_{SHORT[sender]}"]] == 1.0
+                                         or row[COL[f"stale_{SHORT[recv]}"]] == 1.0
                                          or row[COL[f"safe_{SHORT[recv]}"]] == 1.0) else 0.0
     return row
 
