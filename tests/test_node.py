@@ -174,6 +174,7 @@ def test_operator_script_pause_drag():
     arm = Arm()
     f = [op.force(arm) for _ in range(3)]
     assert np.allclose(f[2], scripted_force(sc.operator, 2 * sc.h_s))
+    assert op.telemetry()["operator"]["release_s"] == sc.operator.release_s  # the dashboard's script timeline
     assert op.handle(b'{"mode": "pause"}')
     assert np.all(op.force(arm) == 0) and op.script_steps == 3   # script clock frozen
     assert op.handle(json.dumps({"mode": "drag", "target": [1.5, 2.0, 0.5], "stiffness_npm": 100,
@@ -224,6 +225,7 @@ def test_relay_releases_at_due_time_and_counts_bad_config():
     st = relay.stats()
     assert sorted(got) == sorted(sent) and {d for d, _ in got.values()} == {"m2s"}
     assert st["config_errors"] == 1 and "delay" in st["last_config_error"]
+    assert st["config_applied"] == 1  # the dashboard's "applied" (issue 20)
     assert st["s2m"]["impairment"]["delay_ms"] == 1
     delays_ms = sorted((got[p][1] - t) / 1e6 for p, t in sent.items())
     assert delays_ms[0] >= 5.0 and delays_ms[len(delays_ms) // 2] < 6.0, delays_ms
