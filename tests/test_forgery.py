@@ -158,7 +158,7 @@ def test_forger_against_the_default_demo_changes_nothing(tmp_path):
     assert "fresh key for this run" in log
     assert all(n > 500 for n in sent.values()), sent
     slave, master = parts["slave"], parts["master"]
-    bad = slave["link"]["bad"]
+    bad = slave["link"]["dropped"]
     # untagged forgeries: missing_tag; a made-up tag: bad_tag; replays: duplicate/stale/too_old
     assert bad.get("missing_tag", 0) >= sent["new_nonce"] + sent["own_nonce_next_seq"] + sent["edge_of_range"]
     assert bad.get("bad_tag", 0) >= sent["fake_tag"]
@@ -189,7 +189,7 @@ def test_forger_without_a_key_is_bounded(tmp_path):
           f"{master['divergences']}, resets {slave['resets']}/{master['resets']}; slave speed max "
           f"{speed:.3f} m/s; x_d speed max {np.abs(tr['x_d_s'][:, 3:5]).max():.3f}; "
           f"slave |u| max {np.abs(tr['u_s']).max(axis=0)}")
-    assert slave["link"]["bad"].get("session_busy", 0) > 0  # new nonces while the master talks
+    assert slave["link"]["dropped"].get("session_busy", 0) > 0  # new nonces while the master talks
     assert slave["link"]["conflicts"] > 0 and tr["safe_s"].any()  # the master's own nonce: caught
     for p in (slave, master):
         assert p["divergences"] == 0 and p["resets"] == 0, p
