@@ -42,8 +42,10 @@ def _run_trio(out, stall: tuple[str, float, float] | None = None):
     common = ["--duration-s", str(RUN_S), "--out", str(out)]
     try:
         procs.start("slave", ["-m", "slave", *endpoints(ports, "slave"), *common, *RT])
-        procs.start("netem", ["-m", "netem", *endpoints(ports, "netem"), *common, "--delay-ms", str(DELAY_MS),
-                              "--spin-us", "50", "--realtime-priority"])
+        # the relay outlives the sides: it starts before the master, whose imports and kernels
+        # take 1-2 s on a loaded host, and both sides would end in their safe state otherwise
+        procs.start("netem", ["-m", "netem", *endpoints(ports, "netem"), "--duration-s", str(RUN_S + 3), "--out",
+                              str(out), "--delay-ms", str(DELAY_MS), "--spin-us", "50", "--realtime-priority"])
         procs.start("master", ["-m", "master", *endpoints(ports, "master"), *common, *RT])
         if stall is not None:
             who, at_s, for_ms = stall
