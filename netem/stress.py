@@ -1000,7 +1000,7 @@ def realtime_compare(grid: Grid, args, out: Path) -> list[dict]:
 def realtime_markdown(results: list[dict]) -> list[str]:
     out = ["## Real time (`bilateral demo`) vs lockstep", "",
            "Same scenario, constant delay, same duration; real time adds timing noise "
-           "(DESIGN.md: both modes must give the same trajectories up to it).", ""]
+           "(both modes must give the same trajectories up to it).", ""]
     for r in results:
         out += [f"### `{r['controller']}`, {r['condition']}, {r['duration_s']:g} s", ""]
         if r["error"]:

@@ -33,16 +33,19 @@ DELAY_MS = 100.0
 RUN_S = 17.0
 FORGE_FROM_S, VARIANT_S = 4.0, 1.5
 VARIANTS = ("new_nonce", "own_nonce_next_seq", "fake_tag", "replay", "nonce_every_100ms", "edge_of_range")
-BODY = struct.Struct("<4sBBHIIQq6d")  # README: magic, version, side, flags, seq, nonce, j, t_ns, X
+# README, version 2: magic, version, side, flags, seq, nonce, j, t_ns, X, force, wave, energy
+BODY = struct.Struct("<4sBBHIIQq6d3d2dd")
+HEAD = struct.Struct("<4sBBHIIQq6d")  # the first 80 bytes: up to X
 
 
 def _packet(seq, nonce, j, t_ns, x, flags=0, tag=b""):
-    body = BODY.pack(b"BLT1", 1, 1, flags, seq & 0xFFFFFFFF, nonce & 0xFFFFFFFF, j, t_ns, *x)
+    body = BODY.pack(b"BLT1", 2, 1, flags, seq & 0xFFFFFFFF, nonce & 0xFFFFFFFF, j, t_ns, *x, 0.0, 0.0, 0.0,
+                     0.0, 0.0, 0.0)
     return body + struct.pack("<I", zlib.crc32(body)) + tag
 
 
 def _fields(data):
-    _, _, _, flags, seq, nonce, j, t_ns, *x = BODY.unpack(bytes(data[:80]))
+    _, _, _, flags, seq, nonce, j, t_ns, *x = HEAD.unpack(bytes(data[:80]))
     return seq, nonce, j, t_ns, tuple(x), flags
 
 
