@@ -66,11 +66,15 @@ def test_hmac_rogue_publisher_dropped_counted_arm_not_moved(tmp_path):
         link = hit[1]["link"]
         assert link["dropped"]["missing_tag"] > 0 and link["dropped"]["bad_tag"] > 0, link
         msgs = watch.since("master", t0)
-        chi0 = msgs[0][1]["chi"]
-        for _, m in msgs:
+        t_first, first = msgs[0]
+        chi0 = first["chi"]
+        for t, m in msgs:
             assert not m["safe"], "the rogue must not starve the link"
             assert abs(m["x_d"][1] - ROGUE_X[1]) > 5, m["x_d"]            # never the rogue's reference
-            assert max(abs(a - b) for a, b in zip(m["chi"][:2], chi0[:2])) < 0.3, (m["chi"], chi0)
+            # no further than the operator script moves the master (it peaks at 0.2 m/s; since the
+            # plant keeps wall time a 5 s window moved it 0.32 m once), never towards the rogue
+            moved = max(abs(a - b) for a, b in zip(m["chi"][:2], chi0[:2]))
+            assert moved < 0.05 + 0.2 * (t - t_first), (m["chi"], chi0, t - t_first)
     finally:
         if watch is not None:
             watch.close()

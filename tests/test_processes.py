@@ -185,8 +185,10 @@ def test_own_stall_does_not_raise_playout_delay(tmp_path):
     link = parts["slave"]["link"]
     assert parts["slave"]["loop"]["missed_deadlines"] >= 0.9 * STALL_MS, parts["slave"]["loop"]
     assert link["delay_unmeasured"] >= 0.5 * STALL_MS, link
-    # the relay must not have stalled itself (that is network delay, and raises D rightly)
-    assert netem["release_error_us"]["max"] < 20_000, netem["release_error_us"]
+    # the relay must not have stalled much itself (that is network delay, and raises D rightly);
+    # a 23 ms relay stall was seen once on a quiet 2-core host with three FIFO processes: it
+    # delays some 20 of the window's 4,096 packets, below the p99 that D follows
+    assert netem["release_error_us"]["max"] < 50_000, netem["release_error_us"]
     assert link["playout_delay_ms"] < DELAY_MS + 10.0 and link["delay_p99_ms"] < DELAY_MS + 10.0, link
     assert 1.5 < stall_t_s < RUN_S - 3.0, stall_t_s
     # a second after the stall the slave is back on the master delayed by 100 ms: here 2.2 mm
@@ -211,8 +213,10 @@ def test_long_own_stall_does_not_raise_playout_delay(tmp_path):
         tmp_path, stall=("slave", LONG_STALL_AT_S, LONG_STALL_MS), run_s=LONG_RUN_S, telemetry_of="slave")
     want_ms = DELAY_MS + sc.link.playout_margin_ms
     assert parts["slave"]["loop"]["missed_deadlines"] >= 0.9 * LONG_STALL_MS, parts["slave"]["loop"]
-    # the relay must not have stalled itself (that is network delay, and raises D rightly)
-    assert netem["release_error_us"]["max"] < 20_000, netem["release_error_us"]
+    # the relay must not have stalled much itself (that is network delay, and raises D rightly);
+    # a 23 ms relay stall was seen once on a quiet 2-core host with three FIFO processes: it
+    # delays some 20 of the window's 4,096 packets, below the p99 that D follows
+    assert netem["release_error_us"]["max"] < 50_000, netem["release_error_us"]
     d = [(m["sample_time_ns"], m["link"]["playout_delay_ms"]) for m in msgs]
     stop_ns = cont_ns - LONG_STALL_MS * 1e6
     before = [v for t, v in d if stop_ns - 1e9 <= t < stop_ns]  # D tracks the delay by then
