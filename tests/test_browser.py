@@ -383,7 +383,9 @@ def test_end_to_end_with_real_relay_and_master(chromium, tmp_path):
         base = free_tcp_port()
     session = f"e2e{os.getpid()}"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    common_args = ["--base-port", str(base), "--session", session, "--duration-s", "60"]
+    # long enough for a slow browser: the processes are stopped at the end of the test anyway
+    # (a clean-clone CI run took the page past 60 s before the drag, and the master had ended)
+    common_args = ["--base-port", str(base), "--session", session, "--duration-s", "240"]
     procs = [subprocess.Popen([sys.executable, "-m", "common.cli", name, *common_args],
                               cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
              for name in ("netem", "master")]
