@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from common.errors import UserError
 from common.runtime.transport import Keys, ZenohConfig, free_tcp_port, open_session
@@ -51,7 +52,10 @@ def test_hmac_rogue_publisher_dropped_counted_arm_not_moved(tmp_path):
                                   connect=(f"tcp/127.0.0.1:{ports['master']}", f"tcp/127.0.0.1:{ports['slave']}")))
         assert watch.wait_for("master", lambda m: m["link"].get("accepted", 0) > 500 and not m["safe"], 20), \
             procs.log("master")
-        rogue = watch.session.declare_publisher(Keys().slave_state)
+        # BLOCK: under a loaded host the default DROP sheds the rogue's puts before they leave
+        # (a CI run got 4,190 of 5,280 to the master); the test is about what reaches it
+        rogue = watch.session.declare_publisher(Keys().slave_state,
+                                                congestion_control=zenoh.CongestionControl.BLOCK)
         t_end = time.monotonic() + 3.0
         sent = 0
         t0 = time.monotonic()
@@ -79,6 +83,16 @@ def test_hmac_rogue_publisher_dropped_counted_arm_not_moved(tmp_path):
         if watch is not None:
             watch.close()
         procs.stop_all()
+
+
+def _teardown(sessions, procs: Procs) -> None:
+    for s in sessions:
+        try:
+            s.close()
+        except Exception:
+            pass
+    procs.stop_all()
+    assert "Traceback" not in procs.log("router"), procs.log("router")
 
 
 def _write_users(tmp: Path) -> Path:
@@ -144,13 +158,7 @@ def test_router_acl_unauthorised_client_cannot_publish_state(tmp_path):
             s = open_session(ZenohConfig(mode="client", connect=(ep,), user="mallory", password="x"))
             sessions.append(s)
     finally:
-        for s in sessions:
-            try:
-                s.close()
-            except Exception:
-                pass
-        procs.stop_all()
-    assert "Traceback" not in procs.log("router"), procs.log("router")
+        _teardown(sessions, procs)
 
 
 def test_router_acl_each_arm_publishes_only_its_own_keys(tmp_path):
@@ -219,10 +227,4 @@ def test_router_acl_each_arm_publishes_only_its_own_keys(tmp_path):
                        keys.slave_state: [b"slave-own"], keys.slave_telemetry: [b"slave-own"]}, got
         assert min(counts.values()) >= 50, counts  # the own samples after the forged ones arrived
     finally:
-        for s in sessions:
-            try:
-                s.close()
-            except Exception:
-                pass
-        procs.stop_all()
-    assert "Traceback" not in procs.log("router"), procs.log("router")
+        _teardown(sessions, procs)
