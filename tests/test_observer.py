@@ -114,3 +114,18 @@ def test_observer_tracks_a_constant_disturbance():
 def test_gains_converge_in_a_few_hundred_steps():
     gains, _, converged = gain_schedule(ObserverConfig(), H)
     assert converged and 100 < len(gains) < 2000
+
+
+@pytest.mark.parametrize("form,radius", [("right", 0.965), ("constant", 0.286), ("kalman", 0.974),
+                                         ("printed", 2.62), ("symmetric", 1.07)])
+def test_17_read_with_a_factor_9_leaves_three_forms_stable(form, radius):
+    """Reading the "3n" of (17) as a factor (Q = 9 diag(h^4, h^2, 1) Q-bar) is the same as a
+    process_std three times the paper's, theta (36) following Q. That reading is not what
+    makes the printed method unstable: right, constant and kalman stay stable under it (so
+    the code reads "3n" as the matrix size for consistency of dimensions, not for stability)."""
+    cfg = ObserverConfig(form=form, process_std=3 * ObserverConfig().process_std, allow_unstable=True)
+    np.testing.assert_allclose(process_noise(cfg, H), 9 * process_noise(ObserverConfig(), H), rtol=1e-12)
+    L, _ = steady(cfg)
+    r = spectral_radius(error_dynamics(L, H))
+    assert r == pytest.approx(radius, abs=0.005)
+    assert (r < 1) == (form in ("right", "constant", "kalman"))
