@@ -93,7 +93,8 @@ class OperatorSource:
         self.cfg = cfg
         self.h_s = h_s
         self.mode = "script"
-        self.script_steps = 0
+        self.script_steps = 0      # periods of h spent in script mode: the script's clock
+        self._last_periods: int | None = None
         self.target = None
         self.stiffness_npm = stiffness_npm
         self.damping_nspm = damping_nspm
@@ -109,14 +110,20 @@ class OperatorSource:
     def reset(self) -> None:
         self.mode = "script"
         self.script_steps = 0
+        self._last_periods = None
         self.target = None
         self._hand = None
 
     def force(self, arm) -> np.ndarray:
         """F_h for this step (advances the script clock in script mode)."""
+        # the script runs on the arm's simulated time: periods a late loop integrated with its
+        # torque held (SideCore.catch_up) count, periods in another mode do not
+        periods = arm.periods
+        elapsed = 0 if self._last_periods is None else periods - self._last_periods
+        self._last_periods = periods
         if self.mode == "script":
+            self.script_steps += elapsed
             t = self.script_steps * self.h_s
-            self.script_steps += 1
             if self.cfg.profile == "hand":
                 st = arm.state()
                 if self._hand is None:

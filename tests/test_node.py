@@ -157,7 +157,8 @@ def test_control_reset_and_bad_control_counted():
     assert node.invalid_control == 2 and node.core.j == 31
     node.commands.append(("control", json.dumps({"command": "reset"}).encode()))
     node.step()
-    assert node.resets == 1 and node.core.j == 1 and node.force_source.script_steps == 1
+    # the step after the reset ran the script from its start (t = 0)
+    assert node.resets == 1 and node.core.j == 1 and node.force_source.script_steps == 0
 
 
 def test_operator_script_pause_drag():
@@ -165,6 +166,8 @@ def test_operator_script_pause_drag():
     op = OperatorSource(sc.operator, sc.h_s)
 
     class Arm:
+        periods = 0  # one period per force() call below, as a side steps its arm
+
         def state(self):
             class S:
                 chi = np.array([1.0, 2.0, 0.5])
@@ -172,16 +175,22 @@ def test_operator_script_pause_drag():
             return S()
 
     arm = Arm()
-    f = [op.force(arm) for _ in range(3)]
+
+    def force():
+        f = op.force(arm)
+        arm.periods += 1
+        return f
+
+    f = [force() for _ in range(3)]
     assert np.allclose(f[2], scripted_force(sc.operator, 2 * sc.h_s))
     assert op.telemetry()["operator"]["release_s"] == sc.operator.release_s  # the dashboard's script timeline
     assert op.handle(b'{"mode": "pause"}')
-    assert np.all(op.force(arm) == 0) and op.script_steps == 3   # script clock frozen
+    assert np.all(force() == 0) and op.script_steps == 2   # script clock frozen
     assert op.handle(json.dumps({"mode": "drag", "target": [1.5, 2.0, 0.5], "stiffness_npm": 100,
                                  "damping_nspm": 10}).encode())
-    assert np.allclose(op.force(arm), [100 * 0.5 - 10 * 0.1, 0.0, -0.01 * 10 * 0.2])
+    assert np.allclose(force(), [100 * 0.5 - 10 * 0.1, 0.0, -0.01 * 10 * 0.2])
     assert op.handle(b'{"mode": "script"}')
-    assert np.allclose(op.force(arm), scripted_force(sc.operator, 3 * sc.h_s))
+    assert np.allclose(force(), scripted_force(sc.operator, 3 * sc.h_s))
     for bad in (b"", b"[]", b'{"mode": "fly"}', b'{"mode": "drag"}', b'{"mode": "drag", "target": [1, 2]}',
                 b'{"mode": "drag", "target": [1, 2, NaN]}', b'{"mode": "pause", "stiffness_npm": -1}',
                 b'{"mode": "pause", "extra": 1}', b"\xff\xfe"):

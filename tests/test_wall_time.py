@@ -9,11 +9,13 @@ import numpy as np
 import pytest
 
 from common.control.observer import AESO, extended_matrices
+from common.control.side import SideCore
 from common.parts import side_parts
 from common.plant.arm import Arm
 from common.runtime.loop import FakeClock
 from common.runtime.side_loop import SideLoop
 from common.scenario import load_scenario
+from master.operator import OperatorSource, scripted_force
 
 
 def held_torque_reference(cfg, h_s, q, dq, t_s, held_c, n):
@@ -155,3 +157,20 @@ def test_trace_has_each_steps_simulated_time():
     tr = node.trace.arrays()
     # 7 ms late at the sleep, 6.8 ms after the deadline: 6 periods missed, integrated before step 10
     assert np.diff(tr["sim_ns"]).tolist() == [sc.h_ns] * 9 + [7 * sc.h_ns] + [sc.h_ns] * 4
+
+
+def test_operator_script_keeps_the_arms_time_across_a_late_loop():
+    """A late loop integrates the missed periods with the torque held (SideCore.catch_up):
+    the script's clock follows, so after a 200-period stall the operator's force is the
+    script's at the arm's simulated time, not 200 ms behind it."""
+    sc = load_scenario("paper")
+    core = SideCore(sc, "master", np.random.default_rng(0))
+    op = OperatorSource(sc.operator, sc.h_s)
+    x0 = core.own_state_estimate_tuple()
+    for k in range(500):
+        if k == 300:
+            assert core.catch_up(200) == 200
+        f = op.force(core.arm)
+        assert op.script_time_s == pytest.approx(core.arm.t_s, abs=1e-9)
+        core.step(x0, x0, f)
+    assert np.allclose(f, scripted_force(sc.operator, 699 * sc.h_s))

@@ -135,6 +135,7 @@ class Arm:
         self.skel.setVelocities(np.zeros(3))
         self.ddq = np.zeros(3)
         self.t_s = 0.0
+        self.periods = 0   # steps of h integrated, held ones included (t_s = periods h, as floats sum)
         self._state = None
         self._kin = None
         self._joint = None
@@ -221,6 +222,7 @@ class Arm:
         self.ddq = ddq = skel.getAccelerations()
         self._applied, self._applied_t_s = joint_torque, self.t_s  # a reference: callers own a buffer
         self.t_s = self.t_s + self.h_s
+        self.periods += 1
         self._state = None
         self._kin = None
         self._joint = None
