@@ -214,8 +214,9 @@ def test_real_clock_runs_about_300_steps_at_1khz():
     while clock.now_ns() - t_start < 300_000_000:
         lateness.append(loop.wait().lateness_ns)
     s = loop.stats()
-    # A noisy machine may miss deadlines; steps + misses still cover the 0.3 s grid.
-    assert 200 <= s["steps"] <= 302
+    # A loaded machine misses deadlines (129 steps of 300 once, with two cores busy beside
+    # it); steps + misses still cover the 0.3 s grid, whatever the load.
+    assert s["steps"] <= 302
     assert 295 <= s["steps"] + s["missed_deadlines"] <= 302
     # The spin never wakes before the deadline; half the wakes are within 20 us of it and
     # the median period is exact (measured, also with both cores busy: lateness median
