@@ -634,3 +634,128 @@ def test_conflicting_copy_of_a_sequence_number_distrusts_the_stream_without_key(
         assert lk.receive(raw(j, key=key), j * H_NS + DELAY)
         assert lk.reference(j * H_NS + DELAY).stale is (not keyed and j * H_NS + DELAY < now + 100 * MS)
     check_counts(lk)
+
+
+# ------------------------------------------------------------------ resets (issue 20)
+def _stream_of(lk: Link, session: int, js, t0_ns: int, key=None, seq0: int = 0, delay_ns: int = DELAY):
+    """Packets of one sender session: index js, stamped t0 + k h, seq from seq0."""
+    out = []
+    for k, j in enumerate(js):
+        t = t0_ns + k * H_NS
+        out.append(lk.receive(raw(j, seq=seq0 + k, t_ns=t, session=session, key=key), t + delay_ns))
+    return out
+
+
+@pytest.mark.parametrize("keyed", [False, True])
+@pytest.mark.parametrize("mode", ["latest", "playout"])
+def test_reset_drops_the_packets_sent_before_it_and_takes_the_new_nonce(keyed, mode):
+    """Both sides reset at R; the peer's packets sent before R are still in flight (300 ms):
+    dropped as pre_reset by their nonce, and the peer's new nonce (seq and index from 0)
+    opens the new session: the reference never shows a pre-reset sample."""
+    key = KEY if keyed else None
+    d = 300 * MS
+    lk = link(mode=mode, key=key, playout_delay_ms=310.0)
+    r = 1000 * MS  # the reset, on both sides
+    assert all(_stream_of(lk, 111, range(1000), 0, key=key, delay_ns=d))
+    lk.reference(r)
+    lk.reset(r)
+    assert lk.resets == 1 and lk.accepted == 0 and lk.received == 0
+    # in flight: what the peer sent in its last 300 ms before the reset, then its new session
+    flight = [raw(1000 + k, seq=1000 + k, t_ns=r - d + k * H_NS, session=111, key=key) for k in range(300)]
+    new = [raw(k, seq=k, t_ns=r + k * H_NS, session=222, key=key) for k in range(400)]
+    far = []
+    for k, data in enumerate(flight + new):
+        now = r + k * H_NS
+        lk.receive(data, now)
+        ref = lk.reference(now)
+        if ref.valid:
+            far.append(abs(ref.x_d[0] - x_of(ref.sample_index)[0]))
+            assert ref.sample_index < 400  # never a pre-reset sample (index 1000+)
+    assert lk.dropped["pre_reset"] == 300 and lk.accepted == 400
+    assert lk.peer_restarts == 0 and lk.stats()["dropped"]["pre_reset"] == 300
+    assert far and max(far) == 0.0
+    # replays of the old session later on: still pre_reset (or too_old past max_age_ms)
+    assert not lk.receive(flight[-1], r + 700 * MS) and lk.dropped["pre_reset"] == 301
+    check_counts(lk)
+
+
+@pytest.mark.parametrize("keyed", [False, True])
+def test_one_sided_reset_takes_the_unchanged_peer_again_after_the_bound(keyed):
+    """Only this side got the reset: the peer's nonce does not change. Its packets stamped
+    after R + reset_grace_ms + max_clock_skew_ms are taken: no blacklist for ever."""
+    key = KEY if keyed else None
+    lk = link(key=key, reset_grace_ms=100.0, max_clock_skew_ms=50.0)
+    r = 1000 * MS
+    _stream_of(lk, 111, range(1000), 0, key=key)
+    lk.reset(r)
+    bound = r + 150 * MS
+    res = _stream_of(lk, 111, range(1000, 1400), r - DELAY + H_NS, key=key, seq0=1000)
+    ts = [r - DELAY + (k + 1) * H_NS for k in range(400)]
+    assert res == [t > bound for t in ts]
+    assert lk.dropped["pre_reset"] == sum(t <= bound for t in ts) and lk.accepted > 0
+    ref = lk.reference(ts[-1] + DELAY)
+    assert ref.usable and ref.sample_index == 1399
+    check_counts(lk)
+
+
+def test_peer_that_reset_first_is_not_dropped():
+    """The peer got the command earlier and its new nonce was already taken: a stream that
+    began within the margin before R is post-reset, kept; the older nonce is remembered."""
+    lk = link(key=KEY)
+    r = 1000 * MS
+    _stream_of(lk, 111, range(900), 0, key=KEY)
+    _stream_of(lk, 222, range(60), r - 60 * MS, key=KEY)  # the peer reset 60 ms before us
+    assert lk.peer_restarts == 1
+    lk.reset(r)
+    assert lk.receive(raw(60, seq=60, t_ns=r, session=222, key=KEY), r + DELAY)
+    assert not lk.receive(raw(900, seq=900, t_ns=r - 100 * MS, session=111, key=KEY), r + DELAY + 1)
+    assert lk.dropped["pre_reset"] == 1
+    check_counts(lk)
+
+
+def test_peer_process_restart_in_the_reset_window_is_taken():
+    lk = link(key=KEY)
+    r = 1000 * MS
+    _stream_of(lk, 111, range(1000), 0, key=KEY)
+    lk.reset(r)
+    # the peer process restarted meanwhile: a nonce the link never had
+    assert all(_stream_of(lk, 333, range(50), r + 20 * MS, key=KEY))
+    assert lk.dropped["pre_reset"] == 0 and lk.reference(r + 70 * MS + DELAY).sample_index == 49
+
+
+def test_remembered_nonces_are_bounded_and_given_up_past_max_age():
+    lk = link(key=KEY, max_age_ms=2000.0)
+    t = 0
+    for n in range(1, 30):  # a reset every 100 ms, a new peer nonce each time
+        _stream_of(lk, n, range(5), t, key=KEY)
+        t += 100 * MS
+        lk.reset(t)
+        assert len(lk._pre_reset) <= 16
+    _stream_of(lk, 1000, range(5), t, key=KEY)
+    t += 3000 * MS  # past max_age_ms after the last bound: all but the latest given up
+    lk.reset(t)
+    assert set(lk._pre_reset) == {1000}
+
+
+@pytest.mark.parametrize("keyed", [False, True])
+def test_stranger_cannot_use_the_reset_rule(keyed):
+    """Keyless: a stranger's packets with a remembered nonce are dropped (they cannot move
+    the reference) and do not keep the real peer's new nonce out; keyed: a stranger's
+    packets never pass the tag, whatever nonce they carry."""
+    key = KEY if keyed else None
+    lk = link(key=key)
+    r = 1000 * MS
+    _stream_of(lk, 111, range(1000), 0, key=key)
+    lk.reset(r)
+    forged = raw(5000, seq=5000, t_ns=r + 10 * MS, session=111, x=(0.3,) * 6)  # untagged
+    assert not lk.receive(forged, r + 10 * MS)
+    assert lk.dropped["missing_tag" if keyed else "pre_reset"] == 1
+    assert all(_stream_of(lk, 222, range(100), r + 5 * MS, key=key))  # the real peer's new nonce
+    ref = lk.reference(r + 104 * MS + DELAY)
+    assert ref.usable and ref.sample_index == 99
+    check_counts(lk)
+
+
+def test_reset_grace_validated():
+    with pytest.raises(ConfigError, match="reset_grace_ms"):
+        LinkConfig(reset_grace_ms=-1.0)

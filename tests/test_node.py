@@ -160,6 +160,43 @@ def test_control_reset_and_bad_control_counted():
     assert node.resets == 1 and node.core.j == 1 and node.force_source.script_steps == 1
 
 
+def test_reset_command_new_session_and_pre_reset_packets_dropped():
+    """A reset takes a new nonce (seq and j from 0, as a restart) and the side's link drops
+    the peer's packets sent before the reset still in flight (300 ms), by their nonce: the
+    reference stays at the start pose until the peer's post-reset stream arrives."""
+    sc, node, states, _ = _loop(side="slave", overrides=["link.mode=latest"])
+    peer = StateSender(Side.MASTER, Codec(None), 7)
+    delay = 300_000_000
+    flight = []  # (arrival_ns, bytes)
+    far = (0.5, 0.4, 0.1, 0.0, 0.0, 0.0)  # where the peer was before the reset
+
+    def run(n, x):
+        for _ in range(n):
+            t = node.clock.now_ns()
+            flight.append((t + delay, peer.encode(node.core.j, t, x, False)))
+            while flight and flight[0][0] <= t:
+                node.inbox.append(flight.pop(0))
+            node.step()
+
+    run(600, far)
+    assert node.link.accepted > 200
+    nonce = node.sender.nonce
+    node.commands.append(("control", json.dumps({"command": "reset"}).encode()))
+    peer.new_session(8)  # the peer's reset at the same time
+    n_before = len(states)
+    start = tuple(node.x0.tolist())
+    refs = []
+    for _ in range(400):
+        run(1, start)
+        refs.append(hold_reference(node.link, node.x0, node.clock.now_ns())[0])
+    first = decode(states[n_before])
+    assert node.resets == 1 and node.sender.nonce != nonce
+    assert (first.session, first.seq, first.sample_index) == (node.sender.nonce, 0, 0)
+    assert node.link.dropped["pre_reset"] >= 290 and node.link.accepted > 0
+    assert node.link.stats()["dropped"]["pre_reset"] == node.summary()["link"]["dropped"]["pre_reset"]
+    assert max(np.abs(np.asarray(r) - start).max() for r in refs) < 1e-9  # never `far`
+
+
 def test_operator_script_pause_drag():
     sc = load_scenario("paper")
     op = OperatorSource(sc.operator, sc.h_s)

@@ -127,6 +127,7 @@ class SideLoop:
         self.stalled_steps = 0
         self.max_late_ns = 0
         self._wall_end_ns = 0
+        self._now_ns: int | None = None  # the current step's wake time (a reset command's time)
 
     # -- control ---------------------------------------------------------------
     def handle_control(self, data: bytes) -> bool:
@@ -142,14 +143,25 @@ class SideLoop:
             self.invalid_control += 1
             self.last_control_error = str(exc)[:200]
             return False
-        self.reset()
+        self.reset(self._now_ns)
         return True
 
-    def reset(self) -> None:
-        """Arm, observer, controller, link and force source back to the start."""
-        sc = self.scenario
+    def reset(self, now_ns: int | None = None) -> None:
+        """The run-level reset (both sides get it): arm, observer, controller, link and force
+        source back to the start, and a new session: a new nonce, sequence numbers from 0,
+        and the link drops what the peer sent before its reset (``Link.reset``, at
+        ``now_ns``: the step's wake time, default the clock now)."""
+        self.link.reset(self.clock.now_ns() if now_ns is None else now_ns)
+        old = self.sender.nonce
+        nonce = old
+        while nonce == old or nonce == 0:
+            nonce = secrets.randbits(32)
+        self.sender.new_session(nonce)
+        self._restart()
+
+    def _restart(self) -> None:
+        """This side back to the start; the link and the sender are the caller's."""
         self.core.reset()
-        self.link = Link(sc.link, sc.h_s, self.peer, self.key)
         self.inbox.clear()
         self.x0 = self.core.own_state_estimate()
         self.force_source.reset()
@@ -196,6 +208,7 @@ class SideLoop:
             late = timing.lateness_ns + timing.missed * self.h_ns  # after the step's own deadline
             if late > self.max_late_ns:
                 self.max_late_ns = late
+        self._now_ns = now
         self._drain()
         core = self.core
         j = core.j
@@ -266,7 +279,9 @@ class SideLoop:
         u = float(np.nan_to_num(np.abs(rec.u), nan=np.inf).max())
         log(self.side_name, f"diverged at t = {self.core.j * self.h_s:.3f} s (|u| = {u:.3g} N, bound "
                             f"{self._u_bound:g} N): resetting this side", err=True)
-        self.reset()
+        # one-sided: the peer's stream is still the stream (no pre-reset drops), same nonce
+        self.link = Link(self.scenario.link, self.scenario.h_s, self.peer, self.key)
+        self._restart()
 
     def telemetry_message(self, j: int, now_ns: int, rec, q, safe: bool, t_ns: int | None = None) -> dict:
         """t_ns: the side's simulated time at step j (default j h: no step was late)."""

@@ -50,6 +50,43 @@ reads the stream can use its nonce anyway. What it sends then reuses sequence nu
 peer sends too: a ``conflict``, after which the stream is distrusted; and the limiter
 bounds what gets through before that.)
 
+Resets (``reset(now_ns)``, the run-level reset both sides get on the control key). Each
+side starts over and takes a new session nonce (``StateSender.new_session``: sequence numbers
+from 0, as after a process restart). Without more, the peer's packets sent before its reset,
+still in flight (300 ms through a delaying relay), would open the reset link's new session and
+the arm would jump to where the peer was before the reset (15 cm, issue 20). So a reset link
+remembers the nonces it had (the last ``_NONCES_KEPT`` it took) and drops their packets stamped
+up to R + ``reset_grace_ms`` + ``max_clock_skew_ms`` (R: the reset, on the receiver's clock) as
+``pre_reset``; the first packet of another nonce opens the session, as at start.
+- Why a bound in sample time, not in arrival time or "until the peer shows a new nonce": a
+  packet the peer sent before its own reset R' is stamped before R'; the command reaches the
+  two sides within the grace (both read the control key directly, not through the relay), so
+  R' <= R + grace and every such packet is caught, however long it was delayed (no bound on the
+  network delay is needed; beyond ``max_age_ms`` it is ``too_old`` anyway, which is also when an
+  entry is given up at the next reset). And the bound ends the blacklist by itself:
+- A reset seen by only one side (the peer missed the command): its nonce does not change; its
+  packets stamped after the bound are taken again, as at a start (the reference goes to where
+  the peer is: it did not reset). Until then the side holds its start pose, for grace + skew +
+  the delay (450 ms at 300 ms). A remembered nonce is never blacklisted for ever.
+- The peer reset first (the command reached it earlier): if the link already took its new
+  nonce, that stream began within the margin before R: it is post-reset and not remembered.
+- A peer process restart in the window: a new random nonce, never remembered, taken as at start
+  (2^-32 that it equals a remembered one: it would wait for the bound).
+- Ordering: the side drains the packets that arrived before the command into the old link,
+  then resets; anything after goes to the new link. Packets sent before the reset arrive after
+  it (that is the problem) and are dropped by nonce, not by arrival order.
+- Keyed: only the real peer can send a remembered nonce, so ``pre_reset`` drops only its
+  pre-reset packets and replays of them; a stranger cannot add a nonce to the list (only the
+  nonces this link took, at a reset) nor get its stream taken (no tag). Keyless: anyone can
+  send a remembered nonce, which is dropped (it cannot move the arm), and the peer's new nonce
+  is random and never on the list, so this does not make the link drop the real peer. As at a
+  process start, a stranger without a key that sends a fresh nonce right after a reset can
+  open the session first; the real peer is then ``session_busy`` until the stranger has been
+  silent for the watchdog period, and the limiter bounds what the stranger gets through (the
+  keyless rules above; a key closes this).
+- A side's own divergence reset (``SideLoop``) is one-sided by nature: it gets a new link
+  without this (the peer's stream is still the stream) and keeps its nonce.
+
 Drop reasons (``dropped``): every decode reason of ``common.wire.packet``, and
 ``wrong_side`` (not from ``peer``), ``from_future`` (sample time > now +
 max_clock_skew_ms), ``too_old`` (now - sample time > max_age_ms),
@@ -57,7 +94,8 @@ max_clock_skew_ms), ``too_old`` (now - sample time > max_age_ms),
 the newest, or inconsistent with it), ``session_busy`` (no key: a restart while the
 current session talks), ``conflict`` (a copy of a sequence number with other values:
 a forgery; without a key the stream is then not trusted, its reference stale, for
-``watchdog_timeout_ms``), ``late`` (playout: a newer sample was
+``watchdog_timeout_ms``), ``pre_reset`` (a nonce the link had before its reset, stamped
+before the bound: sent before the reset, see Resets), ``late`` (playout: a newer sample was
 already released), ``buffer_full`` (playout), ``internal_error`` (a bug; 0).
 
 Receiver stalls: ``receiver_stalled(from_ns, to_ns)`` (the side calls it when its loop
@@ -123,6 +161,11 @@ class LinkConfig:
     watchdog_timeout_ms: float = 500.0
     # sample time > now + this -> "from_future" (clock offset between the hosts)
     max_clock_skew_ms: float = 50.0
+    # after Link.reset at R: the peer's packets with a nonce the link had, stamped up to
+    # R + this + max_clock_skew_ms, are "pre_reset" (the peer's own reset may come this much
+    # later: the command reaches the two sides at different times); later ones are taken
+    # again (a reset the peer did not see). See "Resets" in the module docstring.
+    reset_grace_ms: float = 100.0
     # measured delay (now - sample time) > this -> "too_old"; bounds replays in time
     max_age_ms: float = 2000.0
     # |any state value| > this -> "out_of_range" (keeps extrapolation finite; m, rad, m/s)
@@ -153,6 +196,7 @@ class LinkConfig:
         _check_ms("stall_guard_ms", self.stall_guard_ms, allow_zero=True)
         _check_ms("watchdog_timeout_ms", self.watchdog_timeout_ms, allow_zero=False)
         _check_ms("max_clock_skew_ms", self.max_clock_skew_ms, allow_zero=True)
+        _check_ms("reset_grace_ms", self.reset_grace_ms, allow_zero=True)
         _check_ms("max_age_ms", self.max_age_ms, allow_zero=False)
         _check_ms("max_abs_state", self.max_abs_state, allow_zero=False)
         _check_count("playout_buffer_size", self.playout_buffer_size, 1)
@@ -233,6 +277,7 @@ _ZEROS = _frozen([0.0] * 6)
 _ZEROS_T = (0.0,) * 6
 _U32 = 1 << 32
 _HALF = 1 << 31
+_NONCES_KEPT = 8  # session nonces a link remembers for a reset (Link.reset)
 
 # entries stored per sample: (sample_time_ns, sample_index, x tuple, flags, epoch);
 # epoch counts the peer sessions seen by this link (not the wire nonce)
@@ -249,6 +294,7 @@ class Link:
         self.h_s = float(h_s)
         self.peer = Side(peer)
         self._h_ns = max(1, round(self.h_s * 1e9))
+        self._key = key
         self._codec = Codec(key)
         self._keyed = key is not None
         self._decode = self._codec.decode_fields
@@ -277,6 +323,12 @@ class Link:
         self.peer_force: tuple = (0.0, 0.0, 0.0)
         self.peer_wave: tuple = (0.0, 0.0)
         self.peer_energy_j = 0.0
+
+        # Resets: nonce -> sample time up to which its packets are "pre_reset" (Link.reset),
+        # and the nonces this link took since its start or reset, with their first sample time
+        self._pre_reset: dict[int, int] = {}
+        self._nonces: dict[int, int] = {}
+        self.resets = 0
 
         # peer session: newest (time, index) seen, sequence tracking
         self._have_peer = False
@@ -380,6 +432,11 @@ class Link:
         if not (-m <= x[0] <= m and -m <= x[1] <= m and -m <= x[2] <= m
                 and -m <= x[3] <= m and -m <= x[4] <= m and -m <= x[5] <= m):
             return "out_of_range"
+        pre = self._pre_reset
+        if pre:
+            until = pre.get(session)
+            if until is not None and t <= until:
+                return "pre_reset"  # sent before the reset (Link.reset)
 
         if not self._have_peer:
             self._new_session(now_ns, False, seq, j, t, x, flags, session)
@@ -506,6 +563,11 @@ class Link:
             self.peer_restarts += 1
         self._have_peer = True
         self._session = session
+        nonces = self._nonces
+        if session not in nonces:  # its first sample time: kept over resynchronisations
+            if len(nonces) >= _NONCES_KEPT:
+                del nonces[next(iter(nonces))]
+            nonces[session] = t
         self._newest_t = t
         self._newest_j = j
         self._seq_high = self._seq_first = seq
@@ -521,6 +583,30 @@ class Link:
             self._pending.append(entry)
         else:
             self._cur = entry
+
+    def reset(self, now_ns: int) -> None:
+        """A run-level reset at ``now_ns`` (both sides get the command): the link starts over
+        as a new one (counters included) but drops the peer's packets sent before the reset,
+        by nonce: the nonces it had take the drop reason ``pre_reset`` for packets stamped up
+        to ``now_ns + reset_grace_ms + max_clock_skew_ms``. Not for the current nonce if its
+        first packet is stamped within that margin before ``now_ns``: the peer's own
+        post-reset stream (its reset came first) or a new process. Entries whose bound is
+        older than ``max_age_ms`` are given up: their packets are ``too_old`` anyway. See
+        "Resets" in the module docstring."""
+        c = self.config
+        margin = round((c.reset_grace_ms + c.max_clock_skew_ms) * 1e6)
+        until = now_ns + margin
+        keep = {n: u for n, u in self._pre_reset.items() if u >= now_ns - self._max_age_ns}
+        for nonce, first_t in self._nonces.items():
+            if nonce == self._session and self._have_peer and first_t >= now_ns - margin:
+                continue  # the peer's stream began around the reset: already post-reset
+            keep[nonce] = until
+        while len(keep) > 2 * _NONCES_KEPT:  # bounded: the oldest bounds go first
+            del keep[min(keep, key=keep.__getitem__)]
+        resets = self.resets + 1
+        self.__init__(c, self.h_s, self.peer, self._key)
+        self._pre_reset = keep
+        self.resets = resets
 
     def _unwrap(self, seq: int) -> int:
         high = self._seq_high
@@ -745,6 +831,8 @@ class Link:
             "mode": self.config.mode,
             "playout_delay_ms": self._d_ns / 1e6 if self._playout else None,
             "conflicts": self.conflicts,
+            "resets": self.resets,
+            "pre_reset_nonces": len(self._pre_reset),
             "implausible": self.limiter.implausible,
             "limited": self.limiter.limited,
         }

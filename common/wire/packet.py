@@ -78,7 +78,7 @@ DECODE_REASONS = (
 # Reasons the link layer drops a well-formed packet for (see common.wire.link).
 LINK_REASONS = (
     "wrong_side", "from_future", "too_old", "out_of_range", "duplicate", "stale",
-    "late", "buffer_full", "internal_error", "session_busy", "conflict",
+    "late", "buffer_full", "internal_error", "session_busy", "conflict", "pre_reset",
 )
 REASONS = DECODE_REASONS + LINK_REASONS
 

@@ -1,4 +1,8 @@
-"""The sending side of the state packet: sequence numbers, session nonce, SAFE flag."""
+"""The sending side of the state packet: sequence numbers, session nonce, SAFE flag.
+
+A sender's session is its nonce: random per process start, and a new one at each run-level
+reset (``new_session``), with the sequence numbers from 0 again, as after a restart: the
+peer's link tells the packets sent before the reset by their nonce (``common.wire.link``)."""
 from __future__ import annotations
 
 from common.wire.packet import _ZERO2, _ZERO3, FLAG_SAFE_STATE, Codec, Side, StatePacket
@@ -13,6 +17,14 @@ class StateSender:
         self.side = Side(side)
         self.codec = codec
         self.nonce = nonce & 0xFFFFFFFF
+        self.seq = 0
+
+    def new_session(self, nonce: int) -> None:
+        """Start a new session: ``nonce`` (u32, not 0 and not the current one), seq from 0."""
+        nonce &= 0xFFFFFFFF
+        if nonce == 0 or nonce == self.nonce:
+            raise ValueError(f"a new session needs a new non-zero nonce, got {nonce}")
+        self.nonce = nonce
         self.seq = 0
 
     def packet(self, j: int, sample_time_ns: int, x_hat, safe: bool, force=_ZERO3, wave=_ZERO2,
