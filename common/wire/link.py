@@ -70,6 +70,10 @@ up to R + ``reset_grace_ms`` + ``max_clock_skew_ms`` (R: the reset, on the recei
   the delay (450 ms at 300 ms). A remembered nonce is never blacklisted for ever.
 - The peer reset first (the command reached it earlier): if the link already took its new
   nonce, that stream began within the margin before R: it is post-reset and not remembered.
+- The peer reset later than the grace (its loop stalled, the command was slow): what it sent
+  between the bound and its own reset is taken, as after a one-sided reset, and its new nonce
+  then replaces it as a restart (with a key at once; without, once the old nonce has been silent
+  for the watchdog period). The grace is the bound on this skew that the rule relies on.
 - A peer process restart in the window: a new random nonce, never remembered, taken as at start
   (2^-32 that it equals a remembered one: it would wait for the bound).
 - Ordering: the side drains the packets that arrived before the command into the old link,
