@@ -7,9 +7,12 @@ seeded from ``scenario.network.seed`` (the same seeds as the lockstep simulator)
 Threads: zenoh's callback threads only ``send`` arrivals into the emulators (under one
 lock, stamped with the monotonic clock read inside the lock so the emulators' time never
 goes backwards) and wake the release thread when the new packet is due sooner than what
-it waits for. The release thread sleeps until ``spin_us`` before the earliest due time,
-spins, polls both emulators and publishes what is due; the release error (actual publish
-time - due time) is kept for p50/p99/max. A stats thread publishes ``netem/stats`` at 10 Hz.
+it waits for. The release thread sleeps until the spin window before the earliest due time,
+spins, polls both emulators and publishes what is due, and goes on without sleeping while the
+next due time of either direction is within the window (``Relay.release_burst``); the release
+error (actual publish time - due time) is kept for p50/p99/max. The window follows how late
+the thread's timed sleeps wake (``common.runtime.loop.AdaptiveSpin``: the p99 lateness minus
+``--spin-allowance-us``, at least the median, at most ``--spin-us``). A stats thread publishes ``netem/stats`` at 10 Hz.
 
 Live reconfiguration on ``netem/config``: JSON ``{"m2s": "delay 100ms 10ms" | {"delay_ms":
 120, ...}, "s2m": ...}``; text replaces a direction's impairment, a table is merged onto the
@@ -35,6 +38,8 @@ from netem.network import NetworkFlags, add_network_arguments
 
 DIRECTIONS = ("m2s", "s2m")
 STATS_RATE_HZ = 10.0
+# the release error a wake-up may keep at its p99 (AdaptiveSpin), of the 250 us target
+SPIN_ALLOWANCE_US = 150.0
 
 
 def apply_config(current: Impairment, value) -> Impairment:
@@ -105,12 +110,17 @@ class Relay:
     (``publish(direction, bytes)``), so it runs without Zenoh in tests."""
 
     def __init__(self, network, publish, spin_us: float = 200.0, clock_ns=time.monotonic_ns,
-                 on_release=None, realtime: bool = False):
+                 on_release=None, realtime: bool = False,
+                 spin_allowance_us: float | None = SPIN_ALLOWANCE_US):
         seed_m2s, seed_s2m = derive_seeds(network.seed, 2)   # as the lockstep
         self.emulators = {"m2s": Emulator(network.m2s, seed_m2s), "s2m": Emulator(network.s2m, seed_s2m)}
         self.publish = publish
         self.on_release = on_release
         self.spin_ns = int(spin_us * 1e3)
+        from common.runtime.loop import AdaptiveSpin
+        self.spin = AdaptiveSpin(self.spin_ns, None if spin_allowance_us is None else int(spin_allowance_us * 1e3))
+        self.spin_total_ns = 0
+        self.wakes = 0
         self.clock_ns = clock_ns
         self.cond = threading.Condition()
         self._waiting_until: int | None = None
@@ -165,16 +175,39 @@ class Relay:
             from common.runtime.loop import set_realtime_priority
             _, self.realtime_message = set_realtime_priority()
         clock = self.clock_ns
+        spin = self.spin
         while not self._stop:
             with self.cond:
                 due = self._next_due()
                 now = clock()
-                if due is None or due - now > self.spin_ns:
+                spin_ns = spin.update()
+                if due is None or due - now > spin_ns:
                     self._waiting_until = due
-                    timeout = 0.05 if due is None else min(0.05, (due - self.spin_ns - now) / 1e9)
-                    self.cond.wait(timeout)
+                    timeout = 0.05 if due is None else min(0.05, (due - spin_ns - now) / 1e9)
+                    if not self.cond.wait(timeout) and due is not None and timeout < 0.05:
+                        spin.add(clock() - (due - spin_ns))   # a timed wake-up: how late it was
                     self._waiting_until = None
                     continue
+            self.release_burst()
+
+    def release_burst(self) -> int:
+        """One wake-up's releases, both directions: spin to the earliest due time, publish
+        what is due, and go on so (spinning, with no sleep in between) while the next due
+        time in either direction is within the spin window (``spin.spin_ns``) of now. Never
+        before a packet's due time. Returns how many packets were published."""
+        clock = self.clock_ns
+        n = 0
+        self.wakes += 1
+        while not self._stop:
+            with self.cond:
+                due = self._next_due()
+            if due is None:
+                return n
+            t = clock()
+            if due - t > self.spin.spin_ns:
+                return n
+            if t < due:
+                self.spin_total_ns += due - t
             while clock() < due:   # spin the last stretch, outside the lock
                 pass
             with self.cond:
@@ -188,9 +221,11 @@ class Relay:
                         self.published[d] += 1
                     except Exception:
                         self.publish_errors += 1
+                    n += 1
                     self.errors.add(t - due_ns)
                     if self.on_release is not None:
                         self.on_release(d, payload)
+        return n
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self.run_release, name="netem-release", daemon=True)
@@ -222,6 +257,10 @@ class Relay:
         for d, ring in rings.items():
             out[d]["delay_ms_p50"], out[d]["delay_ms_p99"] = delay_percentiles_ms(ring)
         out["release_error_us"] = errors.stats()
+        sp = self.spin
+        out["spin"] = {"spin_us": sp.spin_ns / 1e3, "wakes": self.wakes, "spin_s": self.spin_total_ns / 1e9,
+                       "sleep_late_p50_us": None if sp.late_p50_ns is None else sp.late_p50_ns / 1e3,
+                       "sleep_late_p99_us": None if sp.late_p99_ns is None else sp.late_p99_ns / 1e3}
         return out
 
 
@@ -234,7 +273,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--spin-us", type=float, default=200.0,
                         help="spin this long before each release instead of sleeping (default 200, as the sides: "
                         "a sleeping thread here wakes 40 us late at p50 and 140-190 us at p99; each direction "
-                        "releases 1000 packets/s, so this is up to 40%% of a core)")
+                        "releases 1000 packets/s, so this is up to 40%% of a core); the most it spins, see "
+                        "--spin-allowance-us")
+    parser.add_argument("--spin-allowance-us", type=_allowance, default=SPIN_ALLOWANCE_US, metavar="US|off",
+                        help="spin only as long as the p99 of the recent wake-up lateness minus this, at least "
+                             "its median and at most --spin-us (common.runtime.loop.AdaptiveSpin; default 150 of "
+                             "the 250 us release-error p99 target); 'off': always --spin-us")
+
+
+def _allowance(text: str) -> float | None:
+    return None if text == "off" else float(text)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -248,6 +296,8 @@ def run(args: argparse.Namespace) -> int:
     network = NetworkFlags.from_args(args).apply(sc.network)
     if not args.spin_us >= 0:
         raise UserError("--spin-us must be >= 0")
+    if args.spin_allowance_us is not None and not args.spin_allowance_us >= 0:
+        raise UserError("--spin-allowance-us must be >= 0 or 'off'")
     zcfg = zenoh_config_for("netem", args, sc.zenoh)
     keys = Keys.for_config(zcfg)
     out_keys = {"m2s": keys.net_master_state, "s2m": keys.net_slave_state}
@@ -286,7 +336,8 @@ def run(args: argparse.Namespace) -> int:
                 except PacketError as exc:  # corrupted on purpose by the emulator
                     recorder.write(chans[d], {"error": exc.reason})
 
-        relay = Relay(network, lambda d, b: pubs[d].put(b), spin_us=args.spin_us, on_release=on_release)
+        relay = Relay(network, lambda d, b: pubs[d].put(b), spin_us=args.spin_us, on_release=on_release,
+                      spin_allowance_us=args.spin_allowance_us)
         subs = [session.declare_subscriber(keys.master_state, lambda s: relay.arrive("m2s", s.payload.to_bytes())),
                 session.declare_subscriber(keys.slave_state, lambda s: relay.arrive("s2m", s.payload.to_bytes())),
                 session.declare_subscriber(keys.netem_config, lambda s: relay.configure(s.payload.to_bytes()))]

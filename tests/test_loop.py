@@ -240,3 +240,81 @@ def test_fair_slice_request_is_reported_and_never_raises():
     loop = RateLoop(1_000_000, FakeClock(), fair_slice_us=100.0)
     assert loop.slice_ok == ok and loop.stats()["fair_slice"] == ok
     assert RateLoop(1_000_000, FakeClock()).slice_message == "not requested"
+
+
+# -- the adaptive spin (AdaptiveSpin): spin only as long as the measured lateness needs --------
+
+def test_adaptive_spin_is_the_p99_lateness_minus_the_allowance_at_least_the_median():
+    from common.runtime.loop import AdaptiveSpin
+
+    def fed(lates, allowance=50_000, max_ns=200_000):
+        sp = AdaptiveSpin(max_ns, allowance, window=100, every=10)
+        for v in lates:
+            sp.add(v)
+        return sp, sp.update()
+
+    sp = AdaptiveSpin(200_000, 50_000, window=100, every=10)
+    for _ in range(99):
+        sp.add(40_000)
+    assert sp.update() == 200_000          # fewer than a window: the full spin
+    # p99 150 us -> spin 100 us: a 150 us late wake-up lands 50 us (the allowance) late
+    assert fed([40_000] * 98 + [150_000] * 2)[1] == 100_000
+    assert fed([30_000] * 100)[1] == 30_000        # quiet host: the median, not 0
+    assert fed([400_000] * 100)[1] == 200_000      # loaded host: never beyond max_ns
+    assert fed([-5] * 100)[1] == 0                 # a wake-up before its target counts as on time
+    assert fed([400_000] * 100, allowance=None)[1] == 200_000   # fixed spin
+    assert fed([30_000] * 100, allowance=None)[1] == 200_000
+    sp, spin = fed([30_000] * 100)
+    assert (sp.late_p50_ns, sp.late_p99_ns) == (30_000, 30_000)
+    for _ in range(9):   # recomputed every 10 wakes, not before
+        sp.add(300_000)
+    assert sp.update() == 30_000
+    sp.add(300_000)
+    assert sp.update() == 200_000 and sp.late_p99_ns == 300_000
+    with pytest.raises(ValueError):
+        AdaptiveSpin(100, -1)
+
+
+def test_adaptive_spin_cuts_the_spin_on_a_quiet_clock_and_keeps_the_grid():
+    """Every coarse sleep wakes 30 us late. A fixed 200 us spin then spins 170 us a period;
+    the adaptive one (after its 1000-wake window) 0, and both wake exactly on the grid."""
+    def run(allowance):
+        clock, loop = make(spin_ns=200_000, spin_allowance_ns=allowance)
+        t0 = clock.now_ns()
+        wakes = []
+        for i in range(2000):
+            clock.inject_stall(30_000)
+            wakes.append(loop.wait().wake_ns)
+            clock.advance(100_000)
+        assert wakes == [t0 + i * P for i in range(2000)]
+        return loop
+
+    fixed, adaptive = run(None), run(50_000)
+    assert fixed.spin.spin_ns == 200_000 and adaptive.spin.spin_ns == 30_000
+    s_fixed, s_adaptive = fixed.stats(), adaptive.stats()
+    assert s_fixed["spin_share"] == pytest.approx(0.170, abs=1e-3)
+    assert s_adaptive["spin_share"] < 0.09            # 170 us for the first 1000, 0 after
+    assert s_adaptive["spin_us"] == 30.0 and s_adaptive["sleep_late_p99_us"] == 30.0
+    assert s_fixed["period_error_p99_us"] == s_adaptive["period_error_p99_us"] == 0.0
+
+
+def test_adaptive_spin_only_on_the_real_clock_by_default():
+    from common.runtime.loop import SPIN_ALLOWANCE_NS
+
+    assert RateLoop(P, FakeClock()).spin.allowance_ns is None   # lockstep: nothing to adapt to
+    assert RateLoop(P, MonotonicClock()).spin.allowance_ns == SPIN_ALLOWANCE_NS
+    assert RateLoop(P, MonotonicClock(), spin_allowance_ns=None).spin.allowance_ns is None
+
+
+def test_ring_quantiles_match_numpy():
+    from array import array
+
+    import numpy as np
+
+    from common.runtime.loop import ring_quantiles
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 7, 2000):
+        a = array("q", rng.integers(-10**6, 10**6, size=n + 5).tolist())
+        want = np.percentile(np.array(a[:n]), [50, 99])
+        assert ring_quantiles(a, n) == pytest.approx(want.tolist(), abs=1e-6)

@@ -3,7 +3,8 @@
 ``RateLoop.wait()`` returns once per period on a fixed grid of deadlines t0 + n*P.
 With ``MonotonicClock`` it sleeps until ``spin_ns`` before the deadline, then spins:
 on these VMs plain sleeps wake late by tens to hundreds of us, the spin makes the
-p50 period exact (FACTS.md). With ``FakeClock`` time moves only when the loop sleeps
+p50 period exact (FACTS.md). On the real clock the spin adapts (``AdaptiveSpin``): at most
+``spin_ns``, only as long as the recent wake-up lateness needs for a 50 us p99 residue. With ``FakeClock`` time moves only when the loop sleeps
 or the test says so, so the same loop runs in lockstep, exactly and as fast as the CPU
 allows -- lockstep and real time differ only in the clock.
 
@@ -133,6 +134,69 @@ class FakeClock:
         self._stall_ns += int(ns)
 
 
+class AdaptiveSpin:
+    """How long to spin before a deadline, from how late the sleeps before it woke. Pure.
+
+    A sleep that ends ``spin_ns`` before a deadline and wakes ``late`` ns after its target
+    lands on the deadline exactly when ``late <= spin_ns``, and spins ``spin_ns - late``.
+    ``add(late)`` takes each wake-up's lateness. Once ``window`` are in, and again every
+    ``every`` wakes, ``update()`` sets ``spin_ns`` to the larger of
+
+    - the ``quantile`` (p99) of the last ``window`` latenesses minus ``allowance_ns``: the
+      lateness the caller accepts at that quantile (a side: half its 100 us p99 target), and
+    - their median: a sleep shorter than the median lateness is late more often than not,
+      and the median wake-up stays exact,
+
+    within ``[0, max_ns]``. Until then, and always with ``allowance_ns=None``, ``spin_ns``
+    is ``max_ns`` (a fixed spin). With the lateness of a quiet host here (40 us p50, 140-190 us
+    p99) a side spins 90-140 us instead of 200; on a loaded one (p99 beyond ``max_ns`` plus
+    the allowance) it spins ``max_ns``.
+    """
+
+    __slots__ = ("max_ns", "allowance_ns", "quantile", "spin_ns", "late_p50_ns", "late_p99_ns", "_ring", "_n",
+                 "_w", "_every", "_due")
+
+    def __init__(self, max_ns: int, allowance_ns: int | None, *, window: int = 1000, every: int = 250,
+                 quantile: float = 0.99):
+        if max_ns < 0:
+            raise ValueError(f"max_ns must be >= 0, got {max_ns}")
+        if allowance_ns is not None and allowance_ns < 0:
+            raise ValueError(f"allowance_ns must be >= 0 or None, got {allowance_ns}")
+        if window < 1 or every < 1 or not 0.0 <= quantile <= 1.0:
+            raise ValueError("window and every must be >= 1, quantile in [0, 1]")
+        self.max_ns = int(max_ns)
+        self.allowance_ns = None if allowance_ns is None else int(allowance_ns)
+        self.quantile = quantile
+        self.spin_ns = self.max_ns
+        self.late_p50_ns = self.late_p99_ns = None   # of the last window, at the last update
+        self._ring = array("q", bytes(8 * window))
+        self._n = 0
+        self._w = window
+        self._every = every
+        self._due = False
+
+    def add(self, late_ns: int) -> None:
+        """One wake-up's lateness (ns after the sleep's target; < 0 counts as 0)."""
+        self._ring[self._n % self._w] = late_ns if late_ns > 0 else 0
+        self._n += 1
+        if self._n >= self._w and (self._n - self._w) % self._every == 0:
+            self._due = True
+
+    def update(self) -> int:
+        """Recompute ``spin_ns`` (and the lateness quantiles) if due (~30 us: call it where
+        there is slack, before a sleep, not after a wake)."""
+        if self._due:
+            self._due = False
+            p50, p99, q = ring_quantiles(self._ring, self._w, (0.5, 0.99, self.quantile))
+            self.late_p50_ns, self.late_p99_ns = int(p50), int(p99)
+            if self.allowance_ns is not None:
+                self.spin_ns = min(self.max_ns, max(self.late_p50_ns, int(q) - self.allowance_ns))
+        return self.spin_ns
+
+    def samples(self) -> int:
+        return self._n
+
+
 class StepTiming:
     """Timing of the step ``wait()`` just released. One instance per loop, overwritten by
     every ``wait()`` (no allocation per step): copy the fields you want to keep."""
@@ -170,6 +234,7 @@ class RateLoop:
         window: int = 10_000,
         realtime_priority: int = 50,
         fair_slice_us: float = 0.0,
+        spin_allowance_ns: int | None | str = "auto",
     ):
         if int(period_ns) <= 0:
             raise ValueError(f"period_ns must be > 0, got {period_ns}")
@@ -180,6 +245,10 @@ class RateLoop:
         self.period_ns = int(period_ns)
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.spin_ns = int(spin_ns)
+        if spin_allowance_ns == "auto":   # adaptive on the real clock only (lockstep: no lateness)
+            spin_allowance_ns = SPIN_ALLOWANCE_NS if isinstance(self.clock, MonotonicClock) else None
+        self.spin = AdaptiveSpin(self.spin_ns, spin_allowance_ns)
+        self.spin_total_ns = 0   # time spent spinning (sleep's end to the deadline)
         self.timing = StepTiming()
         self._errors_ns = array("q", bytes(8 * window))  # ring buffer of period errors
         self._window = window
@@ -197,6 +266,8 @@ class RateLoop:
         """Forget the grid and the statistics; the next ``wait()`` starts a new grid."""
         self._next_deadline_ns: int | None = None
         self._last_wake_ns = 0
+        self._t0_ns = 0
+        self.spin_total_ns = 0
         self._n_errors = 0
         self._max_error_ns = 0
         self.steps = 0
@@ -217,9 +288,16 @@ class RateLoop:
         deadline = self._next_deadline_ns
         now = clock.now_ns()
         if now < deadline:
-            coarse_ns = deadline - self.spin_ns - now
+            spin = self.spin
+            coarse_ns = deadline - spin.update() - now
             if coarse_ns > 0:
                 clock.sleep_ns(coarse_ns)
+                woke = clock.now_ns()
+                spin.add(woke - (now + coarse_ns))
+                if woke < deadline:
+                    self.spin_total_ns += deadline - woke
+            else:
+                self.spin_total_ns += deadline - now
             clock.spin_until_ns(deadline)
             now = clock.now_ns()
         elif 0 < now - deadline < period:
@@ -231,6 +309,8 @@ class RateLoop:
             deadline += missed * period
             self.missed_deadlines += missed
         t = self.timing
+        if self.steps == 0:
+            self._t0_ns = now
         t.step = self.steps
         t.deadline_ns = deadline
         t.wake_ns = now
@@ -254,15 +334,15 @@ class RateLoop:
         """Time left now before ``wait()`` starts to spin for the next deadline (< 0: late)."""
         if self._next_deadline_ns is None:
             return 0
-        return self._next_deadline_ns - self.spin_ns - self.clock.now_ns()
+        return self._next_deadline_ns - self.spin.spin_ns - self.clock.now_ns()
 
     def stats(self) -> dict:
         """Period error (actual - nominal period) p50/p99 over the window, max over the run."""
         n = min(self._n_errors, self._window)
         if n:
-            errs = sorted(self._errors_ns[:n])
-            p50 = _quantile(errs, 0.50) / 1e3
-            p99 = _quantile(errs, 0.99) / 1e3
+            # a partition, not a sort: the sides call this for every telemetry message (50 Hz),
+            # and sorted() of their 2000-entry window was 2 % of a core (40 us against 400)
+            p50, p99 = (v / 1e3 for v in ring_quantiles(self._errors_ns, n))
             mx = self._max_error_ns / 1e3
         else:
             p50 = p99 = mx = 0.0
@@ -276,16 +356,34 @@ class RateLoop:
             "period_us": self.period_ns / 1e3,
             "realtime": self.realtime_ok,
             "fair_slice": self.slice_ok,
+            # the spin before each deadline (AdaptiveSpin): now, its share of the wall time, and
+            # how late the sleeps before it woke (p50/p99 of the last 1000, us)
+            "spin_us": self.spin.spin_ns / 1e3,
+            "spin_share": self.spin_total_ns / max(1, self._last_wake_ns - self._t0_ns) if self.steps > 1 else 0.0,
+            "sleep_late_p50_us": None if self.spin.late_p50_ns is None else self.spin.late_p50_ns / 1e3,
+            "sleep_late_p99_us": None if self.spin.late_p99_ns is None else self.spin.late_p99_ns / 1e3,
         }
 
 
-def _quantile(sorted_values, q: float) -> float:
-    """Linear-interpolated quantile (numpy's default) of an already sorted sequence."""
-    n = len(sorted_values)
-    pos = q * (n - 1)
-    lo = int(pos)
-    hi = min(lo + 1, n - 1)
-    return sorted_values[lo] + (sorted_values[hi] - sorted_values[lo]) * (pos - lo)
+# The lateness a side's wake-up may keep at its p99 (AdaptiveSpin): half the 100 us p99
+# period-error target. See the README (Benchmarks, "Where the CPU goes").
+SPIN_ALLOWANCE_NS = 50_000
+
+
+def ring_quantiles(ring, n: int, qs=(0.50, 0.99)) -> list[float]:
+    """Quantiles of the first ``n`` > 0 entries of an int64 buffer (array('q')), numpy's
+    linear interpolation, by one ``np.partition`` (10x faster than sorted() at 2000)."""
+    import numpy as np
+
+    pos = [q * (n - 1) for q in qs]
+    ks = sorted({k for p in pos for k in (int(p), min(int(p) + 1, n - 1))})
+    a = np.partition(np.frombuffer(ring, dtype=np.int64, count=n), ks)
+    out = []
+    for p in pos:
+        lo = int(p)
+        v_lo = float(a[lo])
+        out.append(v_lo + (float(a[min(lo + 1, n - 1)]) - v_lo) * (p - lo))
+    return out
 
 
 def set_realtime_priority(priority: int = 50) -> tuple[bool, str]:
