@@ -73,6 +73,8 @@ def bench_realtime(duration_s: float, fifo: bool, out_dir: Path, scenario_name: 
     res["relay_release_error_p50_us"] = rel.get("p50")
     res["relay_release_error_p99_us"] = rel.get("p99")
     res["relay_release_error_max_us"] = rel.get("max")
+    # the relay's adaptive spin (netem.relay): its window at the end, wake-ups, time spun
+    res["relay_spin"] = netem.get("spin")
     sides = [res[s] for s in ("master", "slave") if res[s]]
     res["missed_deadlines"] = sum(s["missed_deadlines"] for s in sides) if sides else None
     res["missed_fraction"] = max(s["missed_fraction"] for s in sides) if sides else None
