@@ -64,6 +64,9 @@ def test_telemetry_waits_for_slack_before_the_next_deadline():
         node.step()
     assert [json.loads(t)["j"] for t in tels[2:]] == [30, 50, 70]
     assert node.summary()["telemetry_deferred_steps"] == node.telemetry_deferred > 0
+    # the loop's spin reaches the summary (lockstep clock: a fixed spin, the configured one)
+    loop = node.summary()["loop"]
+    assert loop["spin_us"] == sc.realtime.spin_us and loop["sleep_late_p99_us"] is None, loop
 
 
 def test_packet_published_before_the_step_is_the_steps_estimate():

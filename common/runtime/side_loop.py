@@ -338,6 +338,10 @@ class SideLoop:
         loop = self.loop.stats()
         out = {k: loop[k] for k in ("period_error_p50_us", "period_error_p99_us", "period_error_max_us",
                                     "missed_deadlines", "late_steps", "steps", "realtime")}
+        # the adaptive spin (common.runtime.loop.AdaptiveSpin): its length now, its share of the
+        # wall time and how late the sleeps before it woke
+        out.update({k: loop[k] for k in ("spin_us", "spin_share", "sleep_late_p50_us", "sleep_late_p99_us")
+                    if k in loop})
         if len(self.period_errors_ns):
             e = np.frombuffer(self.period_errors_ns, dtype=np.int64)
             p50, p99 = np.percentile(e, [50, 99])
