@@ -263,7 +263,8 @@ def test_page_loads_connects_and_draws_arms_and_plots(page, fake_system, tmp_pat
     assert view.sum() > 0.5 * view.size, view.sum()  # measured 64 % of the page
     assert px[view].std(axis=0).max() > 10, "3D view looks blank (uniform pixels)"
     # the arms, in the 3D view alone: pixels near the master's blue and the slave's orange
-    # link colours (measured 1,102 and 1,020; 0 and 0 with the arms hidden)
+    # link colours (measured 670 and 631 with the batched arms, 1,102 and 1,020 before; 0 and 0
+    # with the arms hidden)
     blue = _colour_count(px, view, (31, 119, 180))
     orange = _colour_count(px, view, (230, 110, 20))
     print("COLOURS", blue, orange, int(view.sum()))
@@ -434,6 +435,7 @@ def test_end_to_end_with_real_relay_and_master(chromium, tmp_path):
     finally:
         if pg is not None:
             pg.close()
+        ops_sub.undeclare()
         dash.close()
         zs.close()
         for p in procs:

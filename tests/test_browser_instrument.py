@@ -5,7 +5,8 @@ after another tab (2), the mode out of step after a reset (3), target inputs at 
 no stale/safe cue (5), link health jargon and cumulative figures (6), netem text failing
 silently (7), a pause shared without saying so (8), nothing telling a newcomer the script
 has ended (9), unlabelled plot axes (10), the panel hiding the slave in a narrow window (11),
-and the delay timeline. Pixel checks look at the 3D view only, never at the panel. Fixtures
+a scene washed out for seconds after each load and no key for the 3D view (12), and the delay
+timeline. Pixel checks look at the 3D view only, never at the panel. Fixtures
 and helpers are those of tests/test_browser.py (fake peers in this process).
 """
 from __future__ import annotations
@@ -16,17 +17,23 @@ import numpy as np
 import pytest
 
 from common.dashboard import model as dm
-from tests.test_browser import (  # noqa: F401  (fixtures)
+from tests import test_browser as _browser
+from tests.test_browser import (
+    _colour_count,
     _open,
     _open_tab,
     _row_input,
     _scene_canvas,
+    _scene_view,
     _set_input,
     _shot,
     _wait,
-    chromium,
-    fake_system,
 )
+
+# tests/test_browser.py's module fixtures, made this module's by name (imported, the test
+# parameters of the same name re-defined the imports: ruff F811)
+chromium = _browser.chromium
+fake_system = _browser.fake_system
 
 pytestmark = pytest.mark.browser
 
@@ -269,3 +276,60 @@ def test_narrow_window_shows_both_arms_beside_the_panel(chromium, fake_system, t
         pg.screenshot(path=str(tmp_path / "narrow.png"))
     finally:
         pg.close()
+
+
+# ---------------------------------------------------------------------------- 12
+
+
+def _view_stats(page) -> tuple[float, float]:
+    """Mean and standard deviation of the 3D view's pixels (the view alone, no panel)."""
+    px, view = _scene_view(page)
+    v = px[view].astype(float)
+    return float(v.mean()), float(v.std())
+
+
+def test_scene_is_not_washed_out_after_load(chromium, fake_system):
+    """Issue 20, 12: for seconds after each load the scene was washed out. The cause: viser
+    shows its canvas at 5 % opacity until its environment map has loaded (seconds in a
+    software-rendered tab); the dashboard lights the scene itself and sets no map. Measured
+    on the old code: the view's pixel spread (std) 1.1-4.0 just after load, 15 later; now 19
+    and 18."""
+    pg = _open(chromium, fake_system[0].url)
+    try:
+        early = _view_stats(pg)      # as soon as the page is connected
+        pg.wait_for_timeout(8000)
+        late = _view_stats(pg)
+        print("VIEW early", early, "late", late)
+        assert late[1] > 8.0, late                          # the later view has contrast (arms, grid)
+        assert early[1] > 0.7 * late[1], (early, late)      # and so had the first one
+        assert abs(early[0] - late[0]) < 4.0, (early, late)
+    finally:
+        pg.close()
+
+
+def test_3d_view_has_a_key_for_the_sphere_trails_and_grey_arms(page):
+    """Issue 20, 12: the 3D view's key (a panel note stood in for it): labels in the scene,
+    under the arms, say what the reference sphere, each trail colour and a grey arm mean,
+    beside glyphs drawn like them; they are in the page's scene and in the view's pixels."""
+    texts = page.evaluate("""() => { const s = window.__viserSceneTree.getState(); const out = {};
+        for (const [k, n] of Object.entries(s)) if (k.startsWith('/key/') && n.message.type === 'LabelMessage')
+            out[k] = [n.message.props.text, n.effectiveVisibility !== false];
+        return out; }""")
+    shown = " | ".join(t for t, visible in texts.values() if visible)
+    for words in ("reference X_d", "sphere", "left master, right slave", "last 3 s", "grey arm", "stale",
+                  "safe state"):
+        assert words in shown, (words, texts)
+    nodes = page.evaluate("() => Object.keys(window.__viserSceneTree.getState()).filter(k => k.startsWith('/key/'))")
+    assert {"/key/ref/sphere0", "/key/ref/sphere1", "/key/trail/lines", "/key/grey/link"} <= set(nodes), nodes
+    # in the view: the key's text (dark pixels) and its grey arm under the grid, where nothing
+    # else is drawn (viser's axes widget in the corner left out); 0 and 0 without the key
+    px, view = _scene_view(page)
+    rows, cols = np.flatnonzero(view.any(axis=1)), np.flatnonzero(view.any(axis=0))
+    lower = view.copy()
+    lower[: rows[0] + int(0.75 * (rows[-1] - rows[0]))] = False
+    lower[:, : cols[0] + 80] = False
+    dark = int(((px.max(axis=2) < 120) & lower).sum())
+    grey = _colour_count(px, lower, (160, 160, 160))
+    print("KEY dark px", dark, "grey px", grey, "of", int(lower.sum()))
+    assert dark > 150, dark
+    assert grey > 100, grey

@@ -257,7 +257,8 @@ def test_link_health_and_status_text():
     net["m2s"].update(sent=2000, dropped_loss=112, loss_rate=0.056)
     mdl.ingest("netem", json.dumps(net).encode(), 7.0)
     text = dm.link_health_markdown(mdl, 7.0)
-    assert "| dropped by the relay, last 5 s | 10.0 % (100 of 1000) |" in text, text
+    assert "| dropped by the relay, last 5 s | 10.0 % (100 of 1000): loss 100 |" in text, text
+    assert "| since start: dropped by the relay | loss 112 |" in text, text
     assert "| lost at the receiver, last 5 s | 5.0 % (50 of 1000) |" in text, text
     status = dm.status_markdown(mdl, 1.5, tick_ms=2.5)
     assert "**slave** 2 msgs" in status and "**master** 1 msgs" in status and "tick 2.50 ms" in status
@@ -327,6 +328,64 @@ def test_operator_state_prefill_and_script_status():
     assert dm.script_status(msg).startswith("operator: drag (script ended")
     msg["operator"].update(mode="bogus")
     assert dm.operator_of(msg) is None
+
+
+def test_link_health_shows_every_drop_reason_of_the_link_and_the_relay():
+    """Each reason the receiver's link drops a packet for (common.wire.link stats()["dropped"])
+    and each drop counter of the relay (netem.core stats(): dropped_loss, _limit, _outage,
+    _corrupt; dropped_corrupt was missing) is in the Link health table, since the start and
+    over the recent window."""
+    from common.wire.packet import REASONS
+    from netem.core import Emulator
+    from netem.impairment import Impairment
+
+    relay_keys = [k for k in Emulator(Impairment(), seed=1).stats() if k.startswith("dropped_")]
+    assert {"dropped_loss", "dropped_limit", "dropped_outage", "dropped_corrupt"} <= set(relay_keys)
+    mdl = dm.DashboardModel()
+    link = {"received": 5000, "dropped": {r: 0 for r in REASONS}}
+    em = {"netem": "delay 10ms", "sent": 1000, **{k: 0 for k in relay_keys}}
+    mdl.ingest("slave", telemetry.encode(_tel("slave", [0, 0, 0], link=link)), 1.0)
+    mdl.ingest("netem", json.dumps({"m2s": em, "s2m": {}}).encode(), 1.0)
+    assert "| since start: dropped by the relay | 0 |" in dm.link_health_markdown(mdl, 1.0)
+    link["dropped"] = {r: 100 + i for i, r in enumerate(REASONS)}
+    em.update({k: 10 + i for i, k in enumerate(relay_keys)}, sent=2000)
+    mdl.ingest("slave", telemetry.encode(_tel("slave", [0, 0, 0], link=link)), 7.0)
+    mdl.ingest("netem", json.dumps({"m2s": em, "s2m": {}}).encode(), 7.0)
+    text = dm.link_health_markdown(mdl, 7.0)
+    rejected = next(line for line in text.splitlines() if line.startswith("| since start: rejected packets"))
+    for i, r in enumerate(REASONS):
+        assert f"{r} {100 + i}" in rejected, (r, rejected)
+    since = next(line for line in text.splitlines() if line.startswith("| since start: dropped by the relay"))
+    recent = next(line for line in text.splitlines() if line.startswith("| dropped by the relay, last 5 s"))
+    for i, k in enumerate(relay_keys):
+        name = dm.RELAY_DROP_NAMES.get(k, k.removeprefix("dropped_"))
+        assert f"{name} {10 + i}" in since and f"{name} {10 + i}" in recent, (k, since, recent)
+    assert "corrupted" in since
+    total = sum(10 + i for i in range(len(relay_keys)))
+    assert f"({total} of 1000)" in recent, recent
+
+
+def test_link_health_of_the_fake_relay_shows_its_corrupted_drops(peers):
+    """The fake source's relay drops corrupted packets (as netem's corrupt_mode = "drop"):
+    the dashboard's table says so, through Zenoh and the render thread."""
+    from common.dashboard.app import Dashboard
+    from common.dashboard.fake import FakePeers
+    from common.runtime.transport import free_tcp_port
+
+    a, b, keys = peers
+    dash = Dashboard(a, keys, port=free_tcp_port())
+    fake = FakePeers(b, keys)
+    fake.impairment["m2s"]["corrupt_pct"] = 20.0
+    try:
+        dash.start()
+        fake.start()
+        assert _wait(lambda: "corrupted " in dash.gui_link.content, 15.0), dash.gui_link.content
+        line = next(x for x in dash.gui_link.content.splitlines() if x.startswith("| since start: dropped by"))
+        assert line.split("|")[2].strip().startswith("corrupted"), line   # m2s only
+        assert line.split("|")[3].strip() == "0", line
+    finally:
+        fake.close()
+        dash.close()
 
 
 def test_netem_text_feedback_applied_or_rejected():
@@ -473,3 +532,59 @@ def test_contact_telemetry_rows_and_the_wall_segment():
     np.testing.assert_allclose(seg, [[2.8, -1.0], [2.8, 1.0]])
     assert dm.wall_segment({"side": "slave"}) is None
     assert dm.wall_segment({"wall": {"normal": [0, 0], "point_m": [1, 2]}}) is None
+
+
+def test_a_tick_sends_only_what_changed_in_a_few_batched_messages(peers):
+    """Issue 14, 3: the render tick sends only what changed and batches the arms. Counted at
+    viser's outgoing queue (every message a client would get), with the fake source: while
+    the arms move a tick sends a handful of scene messages (both arms in batched nodes, 22
+    before: one per joint, frame and pose field); at an instant with nothing new it sends none
+    (the plots went out again each plot tick before, unchanged)."""
+    from common.dashboard.app import Dashboard
+    from common.dashboard.fake import FakePeers
+    from common.runtime.transport import free_tcp_port
+
+    a, b, keys = peers
+    dash = Dashboard(a, keys, port=free_tcp_port())   # ticks driven here, not by its thread
+    fake = FakePeers(b, keys)
+    sent: list[str] = []
+    ws = dash.server._websock_server
+    queue = ws.queue_message
+
+    def counting(message):
+        sent.append(type(message).__name__)
+        queue(message)
+
+    ws.queue_message = counting
+    scene_types = ("SceneNodeUpdateMessage", "SetPositionMessage", "SetOrientationMessage",
+                   "SetSceneNodeVisibilityMessage")
+    try:
+        fake.start()
+        assert _wait(lambda: dash.inbox.drain() or False, 10.0)
+        per_tick = []
+        for _ in range(45):   # 1.5 s of live telemetry: the arms move every tick
+            sent.clear()
+            dash.tick()
+            per_tick.append(list(sent))
+            time.sleep(1 / 30)
+        scene = [sum(t in scene_types for t in tick) for tick in per_tick[5:]]
+        assert max(scene) <= 7 and np.median(scene) >= 4, scene     # moving, and batched
+        plots = [tick.count("GuiUpdateMessage") for tick in per_tick[5:]]
+        assert 0 < np.median(plots), plots
+        fake.close()
+        time.sleep(0.2)
+        dash.tick()
+        now = time.monotonic()
+        for _ in range(2 * dash.plot_every):   # every plot (spread over the ticks) draws this instant
+            dash.tick(now)
+        quiet = []
+        for _ in range(6):    # the same instant again, nothing new: nothing to send
+            sent.clear()
+            dash.tick(now)
+            quiet.append(list(sent))
+        assert all(not q for q in quiet), quiet
+    finally:
+        ws.queue_message = queue
+        if fake._thread.is_alive():
+            fake.close()
+        dash.close()

@@ -46,14 +46,31 @@ SHADE_CSS = "rgba(110, 110, 110, 0.22)"
 CSS = {"master": "#1f77b4", "slave": "#e66e14", "master_alt": "#17becf", "slave_alt": "#d62728",
        "sync": "#2ca02c", "track": "#9467bd", None: "#555555"}
 TRAIL_POINTS = 120          # fixed segment count: line-segment props keep their shape
-STATUS_EVERY_S = 0.2        # markdown (DOM) updates at 5 Hz; scene and plots every tick
+STATUS_EVERY_S = 0.2        # status markdown (DOM) at 5 Hz; scene every tick, plots at --plot-hz
+LINK_EVERY_S = 0.5          # the link health table (5 s windows) at 2 Hz, never on a status tick
+POS_TOL_M = 5e-4            # a node moved less than this since it was sent is not sent (1 px ~ 2 cm)
+QUAT_TOL = 5e-4             # likewise an orientation (quaternion components, ~1 mrad)
+JOINT_RADII_M = (0.13, 0.13, 0.13, 0.09)
+REF_RADIUS_M = 0.22
+REF_OPACITY = 0.35
+EE_AXES_M, REF_AXES_M = 0.7, 0.45
+WALL_RGB = (200, 60, 60)
 SLIDER_SYNC_HOLD_S = 2.0    # a slider the user touched is not overwritten from stats for this long
 MODE_HOLD_S = 3.0           # nor the mode dropdown from the master's telemetry (it echoes within ~0.1 s)
 TARGET_HOLD_S = 10.0        # nor the target inputs while the user is typing them
 TARGET_UNITS = {"x": "m", "y": "m", "phi": "rad"}
-SCENE_KEY = ("3D view: **blue** master, **orange** slave, **grey** while a side is stale (its telemetry "
-             "stopped) or in its safe state. The faint sphere and small axes: the reference X_d the side "
-             "tracks; the thin line: its tip over the last 3 s.")
+SCENE_KEY = ("3D view: **blue** master, **orange** slave; the key under the arms says what the "
+             "spheres, the thin lines and grey arms mean.")
+# The key drawn in the scene under the arms (the grid ends at y = -6): (row, text); its glyphs
+# are the scene's own (the faint reference sphere and trail in each side's light colour, a
+# grey arm, the slave's wall once it is drawn).
+KEY_X_M, KEY_Y_M, KEY_ROW_M = -8.2, -7.0, 0.95
+KEY_ROWS = (
+    ("ref", "reference X_d (faint sphere, small axes): the pose each side tracks, left master, right slave"),
+    ("trail", "thin line: that side's end-effector tip over the last 3 s"),
+    ("grey", "grey arm: that side is stale (no telemetry for 0.5 s) or in its safe state"),
+    ("wall", "red line: the slave's wall"),
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -99,6 +116,72 @@ def control_allowed(loopback: bool, token: str | None, ws_path: str | None) -> b
     return hmac.compare_digest(ws_path.rstrip("/").encode(), f"/{token}".encode())
 
 
+def light_color(rgb) -> tuple[int, int, int]:
+    """A side's light colour (its reference sphere and trail): 55 % toward white."""
+    return tuple(int(c + (255 - c) * 0.55) for c in rgb)
+
+
+def linear_u8(rgb) -> np.ndarray:
+    """sRGB colours (0-255, any shape ending in 3) as linear-light uint8. Viser's client takes
+    per-vertex line colours and batched-mesh colours as linear (three.js's working colour
+    space) but a single colour as sRGB: sent as they are, the batched arms came out pale
+    (blue (31, 119, 180) shown as (98, 182, 219))."""
+    c = np.asarray(rgb, dtype=float) / 255.0
+    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return np.round(lin * 255.0).astype(np.uint8)
+
+
+def icosphere(subdivisions: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V, 3) float32, faces (F, 3) uint32) of a unit icosphere, for batched spheres."""
+    t = (1.0 + 5 ** 0.5) / 2.0
+    verts = [(-1, t, 0), (1, t, 0), (-1, -t, 0), (1, -t, 0), (0, -1, t), (0, 1, t), (0, -1, -t), (0, 1, -t),
+             (t, 0, -1), (t, 0, 1), (-t, 0, -1), (-t, 0, 1)]
+    faces = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4), (11, 10, 2),
+             (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9), (4, 9, 5),
+             (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]
+    v = [np.array(p, dtype=float) / np.linalg.norm(p) for p in verts]
+    mid: dict[tuple[int, int], int] = {}   # an edge's midpoint vertex (edges of every level)
+
+    def middle(a: int, b: int) -> int:
+        key = (min(a, b), max(a, b))
+        if key not in mid:
+            m = v[a] + v[b]
+            v.append(m / np.linalg.norm(m))
+            mid[key] = len(v) - 1
+        return mid[key]
+
+    for _ in range(subdivisions):
+        new_faces = []
+        for a, b, c in faces:
+            ab, bc, ca = middle(a, b), middle(b, c), middle(c, a)
+            new_faces += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
+        faces = new_faces
+    return np.array(v, dtype=np.float32), np.array(faces, dtype=np.uint32)
+
+
+class ChangeSender:
+    """Assigns a viser handle's property only when it changed since it was last sent (beyond
+    ``tol``, by the largest component): an unchanged node costs neither an update message
+    nor viser's cast and comparison. ``sent`` and ``skipped`` count the assignments."""
+
+    def __init__(self) -> None:
+        self._last: dict[tuple[int, str], np.ndarray] = {}
+        self.sent = 0
+        self.skipped = 0
+
+    def set(self, handle, prop: str, value: np.ndarray, tol: float = 0.0) -> bool:
+        key = (id(handle), prop)
+        old = self._last.get(key)
+        if old is not None and old.shape == value.shape and (
+                np.array_equal(old, value) if tol == 0.0 else float(np.max(np.abs(old - value))) <= tol):
+            self.skipped += 1
+            return False
+        setattr(handle, prop, value)
+        self._last[key] = np.array(value, copy=True)
+        self.sent += 1
+        return True
+
+
 class Dashboard:
     """The Viser server, its scene and GUI, the Zenoh subscriptions and the render thread."""
 
@@ -122,7 +205,10 @@ class Dashboard:
         self.ticks = 0
         self.posted = {"netem_config": 0, "operator": 0, "control": 0}
         self.post_errors = 0
-        self._tick_ms = dm.TimeRing(256, 1)
+        self._tick_ms = dm.TimeRing(256, 2)   # wall and thread-CPU milliseconds per tick
+        self.sender = ChangeSender()
+        self._plot_sent: dict[str, tuple] = {}   # plot -> the window it last showed
+        self._last_link = -1.0
         self._t0 = time.monotonic()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -229,41 +315,97 @@ class Dashboard:
     # ------------------------------------------------------------------ scene
 
     def _build_scene(self) -> None:
+        """Both arms in five batched nodes (links, joints, end-effector and reference frames,
+        reference spheres, trails), so a frame is a handful of update messages, not one per
+        joint; the lights set before any client renders (no environment map: viser shows the
+        canvas at 5 % opacity until one has loaded, seconds in a software-rendered tab)."""
         sc = self.server.scene
         sc.set_up_direction("+y")
+        sc.configure_environment_map(hdri=None)
+        sc.add_light_ambient("/lights/ambient", intensity=1.2)
         # both arms (bases at +-3.5 m, reach 4.6 m) in view in the free area beside the docked panel
         self.server.initial_camera.position = (0.0, -0.6, 16.0)
         self.server.initial_camera.look_at = (0.0, -0.6, 0.0)
         sc.add_grid("/grid", width=18.0, height=11.0, plane="xy", position=(0.0, -0.5, -0.3),
                     cell_size=0.5, section_size=1.0, shadow_opacity=0.0)
-        self.arm_nodes: dict[str, dict[str, Any]] = {}
+        self.arm_labels: dict[str, Any] = {}
+        self._arm: dict[str, tuple | None] = {side: None for side in dm.SIDES}
+        self._arms_drawn: tuple = (None,) * len(dm.SIDES)
         for side in dm.SIDES:
             off = np.asarray(BASE_OFFSET[side])
-            color = COLORS[side]
-            light = tuple(int(c + (255 - c) * 0.55) for c in color)
-            n: dict[str, Any] = {}
             sc.add_box(f"/{side}/base", dimensions=(0.5, 0.3, 0.3), color=(90, 90, 90), position=tuple(off))
-            n["label"] = sc.add_label(f"/{side}/label", side, position=tuple(off + (-0.3, 0.55, 0.0)))
-            n["links"] = sc.add_line_segments(
-                f"/{side}/links", points=self._link_points(dm.joint_positions((0.0, 0.0, 0.0)), off),
-                colors=color, thickness=0.14)
-            n["joints"] = [sc.add_icosphere(f"/{side}/joint{i}", radius=0.13 if i < 3 else 0.09,
-                                            color=color, cast_shadow=False, position=tuple(off))
-                          for i in range(4)]
-            n["ee"] = sc.add_frame(f"/{side}/ee", axes_length=0.7, axes_radius=0.04, position=tuple(off))
-            n["ref"] = sc.add_frame(f"/{side}/ref", axes_length=0.45, axes_radius=0.02,
-                                    origin_color=light, position=tuple(off), visible=False)
-            n["ref_ball"] = sc.add_icosphere(f"/{side}/ref_ball", radius=0.22, color=light, opacity=0.35,
-                                             cast_shadow=False, position=tuple(off), visible=False)
-            n["trail"] = sc.add_line_segments(
-                f"/{side}/trail", points=np.zeros((TRAIL_POINTS - 1, 2, 3), dtype=np.float32),
-                colors=light, thickness=0.04, visible=False)
-            n["seen"] = False
-            self.arm_nodes[side] = n
+            self.arm_labels[side] = sc.add_label(f"/{side}/label", side, position=tuple(off + (-0.3, 0.55, 0.0)))
+        n_side = len(dm.SIDES)
+        zero_pose = dm.joint_positions((0.0, 0.0, 0.0))
+        bases = np.array([BASE_OFFSET[side] for side in dm.SIDES], dtype=float)
+        self.links = sc.add_line_segments(
+            "/arms/links", points=np.concatenate([self._link_points(zero_pose, b) for b in bases]),
+            colors=self._side_rows(3, [COLORS[side] for side in dm.SIDES])[:, None, :].repeat(2, axis=1),
+            thickness=0.14)
+        verts, faces = icosphere()
+        self.joints = sc.add_batched_meshes_simple(
+            "/arms/joints", verts, faces, batched_wxyzs=np.tile((1.0, 0.0, 0.0, 0.0), (4 * n_side, 1)),
+            batched_positions=np.repeat(bases, 4, axis=0), batched_scales=np.tile(JOINT_RADII_M, n_side),
+            batched_colors=self._side_rows(4, [COLORS[side] for side in dm.SIDES]), lod="off", cast_shadow=False,
+            receive_shadow=False)
+        # rows 0..n-1: the end effectors, n..2n-1: the references (scale 0 until a side has one)
+        self.frames = sc.add_batched_axes(
+            "/arms/frames", batched_wxyzs=np.tile((1.0, 0.0, 0.0, 0.0), (2 * n_side, 1)),
+            batched_positions=np.concatenate([bases, bases]), batched_scales=np.zeros(2 * n_side),
+            axes_length=EE_AXES_M, axes_radius=0.04)
+        self.ref_balls = sc.add_batched_meshes_simple(
+            "/arms/ref_balls", verts, faces, batched_wxyzs=np.tile((1.0, 0.0, 0.0, 0.0), (n_side, 1)),
+            batched_positions=bases.copy(), batched_scales=np.zeros(n_side),
+            batched_colors=linear_u8([light_color(COLORS[side]) for side in dm.SIDES]),
+            opacity=REF_OPACITY, lod="off", cast_shadow=False, receive_shadow=False)
+        self.trails = sc.add_line_segments(
+            "/arms/trails", points=np.concatenate([self._trail_points(b[None, :2] * 0, b) for b in bases]),
+            colors=self._side_rows(TRAIL_POINTS - 1, [light_color(COLORS[side]) for side in dm.SIDES]
+                                   )[:, None, :].repeat(2, axis=1),
+            thickness=0.04, visible=False)
+        self._build_key()
         self.gizmo = sc.add_transform_controls(
             "/operator_target", scale=1.2, active_axes=(True, True, False), depth_test=False,
             position=tuple(BASE_OFFSET["master"]), visible=False)
         self.gizmo.on_update(self._on_gizmo)
+
+    def _build_key(self) -> None:
+        """The legend of the 3D view, drawn in the scene under the arms with the scene's own
+        glyphs: each side's reference sphere and trail colour, a grey arm, the slave's wall
+        (shown once the wall is drawn). Static: it costs no update after this."""
+        sc = self.server.scene
+        x0, light = KEY_X_M, [light_color(COLORS[side]) for side in dm.SIDES]
+        self.key_labels: dict[str, Any] = {}
+        self.key_nodes: dict[str, list] = {"ref": [], "trail": [], "grey": [], "wall": []}
+        for i, (what, text) in enumerate(KEY_ROWS):
+            y = KEY_Y_M - i * KEY_ROW_M
+            visible = what != "wall"
+            self.key_labels[what] = sc.add_label(f"/key/{what}/label", text, position=(x0 + 1.9, y, 0.0),
+                                                 anchor="center-left", visible=visible)
+            if what == "ref":
+                for j, c in enumerate(light):
+                    self.key_nodes[what].append(sc.add_icosphere(
+                        f"/key/ref/sphere{j}", radius=REF_RADIUS_M, color=c, opacity=REF_OPACITY,
+                        cast_shadow=False, position=(x0 + 0.8 * j, y, 0.0)))
+            elif what == "trail":
+                pts = np.array([[[x0 - 0.3 + 0.8 * j, y, 0.0], [x0 + 0.3 + 0.8 * j, y, 0.0]] for j in range(2)])
+                self.key_nodes[what].append(sc.add_line_segments(
+                    "/key/trail/lines", points=pts.astype(np.float32),
+                    colors=linear_u8(light)[:, None, :].repeat(2, axis=1), thickness=0.04))
+            elif what == "grey":
+                self.key_nodes[what].append(sc.add_line_segments(
+                    "/key/grey/link", points=np.array([[[x0 - 0.3, y, 0.0], [x0 + 1.1, y, 0.0]]], dtype=np.float32),
+                    colors=GREY, thickness=0.14))
+            else:
+                self.key_nodes[what].append(sc.add_line_segments(
+                    "/key/wall/line", points=np.array([[[x0 - 0.3, y, 0.0], [x0 + 1.1, y, 0.0]]], dtype=np.float32),
+                    colors=WALL_RGB, thickness=0.08, visible=visible))
+
+    @staticmethod
+    def _side_rows(per_side: int, values) -> np.ndarray:
+        """(per_side * sides, 3) uint8, linear light (``linear_u8``): each side's sRGB colour
+        repeated for its rows."""
+        return np.repeat(linear_u8(values), per_side, axis=0)
 
     @staticmethod
     def _link_points(pts2: np.ndarray, off: np.ndarray) -> np.ndarray:
@@ -471,16 +613,19 @@ class Dashboard:
             self._stop.wait(max(0.0, delay))
 
     def tick_stats(self) -> dict:
+        """Ticks so far; p50/p99/max of a tick's wall time and p50/p99 of its thread CPU time
+        (ms, the last 256 ticks): wall minus CPU is time the thread waited for a core."""
         _, v = self._tick_ms.arrays()
         if not len(v):
             return {"ticks": self.ticks}
-        v = v[:, 0]
-        return {"ticks": self.ticks, "p50_ms": float(np.percentile(v, 50)),
-                "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max())}
+        wall, cpu = v[:, 0], v[:, 1]
+        return {"ticks": self.ticks, "p50_ms": float(np.percentile(wall, 50)),
+                "p99_ms": float(np.percentile(wall, 99)), "max_ms": float(wall.max()),
+                "cpu_p50_ms": float(np.percentile(cpu, 50)), "cpu_p99_ms": float(np.percentile(cpu, 99))}
 
     def tick(self, now: float | None = None) -> None:
-        """One frame: drain, sample, and send all updates in one atomic batch."""
-        t_start = time.perf_counter()
+        """One frame: drain, sample, and send what changed in one atomic batch."""
+        t_start, c_start = time.perf_counter(), time.thread_time()
         now = time.monotonic() if now is None else now
         with self._lock:
             texts, self._texts_sent = self._texts_sent, []
@@ -504,13 +649,17 @@ class Dashboard:
             if pause_label is not None:
                 self.gui_pause.label = pause_label
             self._update_scene(now, to_master, gizmo_target)
-            if not paused and self.ticks % self.plot_every == 0:
+            if not paused:
                 self._update_plots(now)
+            # the markdown blocks on ticks of their own: no tick does both
             if now - self._last_status >= STATUS_EVERY_S:
                 self._last_status = now
                 self._update_text(now, paused)
+            elif now - self._last_link >= LINK_EVERY_S:
+                self._last_link = now
+                self._update_link(now)
         self.ticks += 1
-        self._tick_ms.append(now, [(time.perf_counter() - t_start) * 1e3])
+        self._tick_ms.append(now, [(time.perf_counter() - t_start) * 1e3, (time.thread_time() - c_start) * 1e3])
 
     def _held(self, what: str, now: float, hold_s: float) -> bool:
         with self._lock:
@@ -526,53 +675,90 @@ class Dashboard:
             self._gizmo_target_from_master = op["target"]
         self.gui_mode.value = op["mode"]  # server-side: its callback sees client None and posts nothing
 
-    def _update_look(self, side: str, now: float) -> None:
-        """Grey a stale or safe arm; its label says which."""
+    def _update_look(self, side: str, now: float) -> bool:
+        """Grey a stale or safe arm; its label says which. True when the look changed."""
         cond = self.model.condition(side, now)
         look = "grey" if cond in ("stale", "safe") else "colour"
         if self._look.get(side) == (look, cond):
-            return
+            return False
         self._look[side] = (look, cond)
-        n = self.arm_nodes[side]
-        color = GREY if look == "grey" else COLORS[side]
-        n["links"].colors = np.array(color, dtype=np.uint8)
-        for j in n["joints"]:
-            j.color = color
-        n["label"].text = side if cond in ("ok", "waiting") else f"{side} ({'STALE' if cond == 'stale' else 'SAFE'})"
+        text = side if cond in ("ok", "waiting") else f"{side} ({'STALE' if cond == 'stale' else 'SAFE'})"
+        if self.arm_labels[side].text != text:
+            self.arm_labels[side].text = text
+        return True
+
+    def _arm_colors(self) -> list[tuple[int, int, int]]:
+        return [GREY if self._look.get(side, ("colour",))[0] == "grey" else COLORS[side] for side in dm.SIDES]
 
     def _update_scene(self, now: float, gizmo_to_master: bool, gizmo_target) -> None:
+        """The arms' batched nodes, each sent only when it moved (POS_TOL_M, QUAT_TOL) or its
+        colour changed; the trails at every other tick."""
+        send = self.sender
         if not getattr(self, "_wall_drawn", False):
             seg = dm.wall_segment(self.model.latest["slave"])
-            if seg is not None:  # the slave's wall, drawn once in its frame
+            if seg is not None:  # the slave's wall, drawn once in its frame, and its key row
                 off = np.asarray(BASE_OFFSET["slave"])
                 self.server.scene.add_line_segments(
-                    "/slave/wall", points=self._link_points(seg, off), colors=(200, 60, 60), thickness=0.08)
+                    "/slave/wall", points=self._link_points(seg, off), colors=WALL_RGB, thickness=0.08)
+                self.key_labels["wall"].visible = True
+                for h in self.key_nodes["wall"]:
+                    h.visible = True
                 self._wall_drawn = True
+        looks = False
         for side in dm.SIDES:
             arm = self.model.arm(side)
-            if arm is None:
-                continue
-            self._update_look(side, now)
-            pts, pose, x_d = arm
-            n = self.arm_nodes[side]
-            off = np.asarray(BASE_OFFSET[side])
-            n["links"].points = self._link_points(pts, off)
-            for i, j in enumerate(n["joints"]):
-                j.position = (float(pts[i, 0] + off[0]), float(pts[i, 1] + off[1]), float(off[2]))
-            n["ee"].position = (float(pose[0] + off[0]), float(pose[1] + off[1]), float(off[2]))
-            n["ee"].wxyz = dm.yaw_quaternion(float(pose[2]))
-            if x_d is not None:
-                p = (float(x_d[0] + off[0]), float(x_d[1] + off[1]), float(off[2]))
-                n["ref"].position = p
-                n["ref"].wxyz = dm.yaw_quaternion(float(x_d[2]))
-                n["ref_ball"].position = p
-                if not n["ref"].visible:
-                    n["ref"].visible = n["ref_ball"].visible = True
-            trail = self.model.trail(side, now)
-            if len(trail) >= 2:
-                n["trail"].points = self._trail_points(trail, off)
-                if not n["trail"].visible:
-                    n["trail"].visible = True
+            if arm is not None:
+                self._arm[side] = arm
+                looks |= self._update_look(side, now)
+        if looks:
+            colors = self._arm_colors()
+            send.set(self.links, "colors", self._side_rows(3, colors)[:, None, :].repeat(2, axis=1))
+            send.set(self.joints, "batched_colors", self._side_rows(4, colors))
+        arms = tuple(self._arm[side] for side in dm.SIDES)
+        moved = any(a is not b for a, b in zip(arms, self._arms_drawn))  # a new message
+        self._arms_drawn = arms
+        if moved:
+            links, joints, fpos, fwxyz, fscale, bpos, bscale = [], [], [], [], [], [], []
+            refs = []
+            for side in dm.SIDES:
+                off = np.asarray(BASE_OFFSET[side])
+                arm = self._arm[side]
+                if arm is None:  # not heard from yet: drawn folded at its base, no frames
+                    pts, pose, x_d = dm.joint_positions((0.0, 0.0, 0.0)) * 0.0, np.zeros(3), None
+                else:
+                    pts, pose, x_d = arm
+                links.append(self._link_points(pts, off))
+                joints.append(np.column_stack([pts, np.zeros(len(pts))]) + off)
+                fpos.append((pose[0] + off[0], pose[1] + off[1], off[2]))
+                fwxyz.append(dm.yaw_quaternion(float(pose[2])))
+                fscale.append(0.0 if arm is None else 1.0)
+                refs.append(x_d)
+            for side, x_d in zip(dm.SIDES, refs):
+                off = np.asarray(BASE_OFFSET[side])
+                p = off if x_d is None else (x_d[0] + off[0], x_d[1] + off[1], off[2])
+                fpos.append(p)
+                fwxyz.append(dm.yaw_quaternion(0.0 if x_d is None else float(x_d[2])))
+                fscale.append(0.0 if x_d is None else REF_AXES_M / EE_AXES_M)
+                bpos.append(p)
+                bscale.append(0.0 if x_d is None else REF_RADIUS_M)
+            send.set(self.links, "points", np.concatenate(links).astype(np.float32), POS_TOL_M)
+            send.set(self.joints, "batched_positions", np.concatenate(joints).astype(np.float32), POS_TOL_M)
+            send.set(self.frames, "batched_positions", np.array(fpos, dtype=np.float32), POS_TOL_M)
+            send.set(self.frames, "batched_wxyzs", np.array(fwxyz, dtype=np.float32), QUAT_TOL)
+            send.set(self.frames, "batched_scales", np.array(fscale, dtype=np.float32))
+            send.set(self.ref_balls, "batched_positions", np.array(bpos, dtype=np.float32), POS_TOL_M)
+            send.set(self.ref_balls, "batched_scales", np.array(bscale, dtype=np.float32))
+        if self.ticks % 2 == 0:  # trails at half the tick rate (they lag the tip by <= 1 tick)
+            trails, any_trail = [], False
+            for side in dm.SIDES:
+                off = np.asarray(BASE_OFFSET[side])
+                trail = self.model.trail(side, now)
+                any_trail |= len(trail) >= 2
+                trails.append(self._trail_points(trail if len(trail) else np.zeros((1, 2)), off))
+            if any_trail:
+                send.set(self.trails, "points", np.concatenate(trails), POS_TOL_M)
+                if not self.trails.visible:
+                    self.trails.visible = True
         drag = self.gui_mode.value == "drag"
         if gizmo_target is None and self._gizmo_target_from_master is not None:
             gizmo_target, self._gizmo_target_from_master = self._gizmo_target_from_master, None
@@ -586,17 +772,28 @@ class Dashboard:
         if self.gizmo.visible != drag:
             self.gizmo.visible = drag
 
+    def _plot_due(self, index: int, spec) -> bool:
+        """Plots are spread over the ticks: each at --plot-hz (the delay timelines, which move
+        slowly, at half that), a share of them each tick rather than all on one."""
+        period = self.plot_every * (2 if spec.name.startswith("delay_") else 1)
+        return (self.ticks - index) % period == 0
+
     def _update_plots(self, now: float) -> None:
+        due = [spec for i, spec in enumerate(dm.PLOTS) if self._plot_due(i, spec)]
+        if not due:
+            return
+        window = self.model.plot_window(now)
+        t = window[0]
+        if len(t) < 2:
+            return
         axis = self.gui_axis.value
-        slow = (self.ticks // self.plot_every) % 2 == 1
-        for spec in dm.PLOTS:
-            if slow and spec.name.startswith("delay_"):  # delays move slowly: half the plot rate
-                continue
-            data = self.model.plot(spec, now, axis)
-            if len(data[0]) < 2:
+        shown = (len(t), float(t[0]), float(t[-1]), now, axis)  # what a plot drawn now would show
+        for spec in due:
+            if self._plot_sent.get(spec.name) == shown:  # nothing new since it was sent
                 continue
             h = self.plots[spec.name]
-            h.data = data
+            h.data = self.model.plot(spec, now, axis, window)
+            self._plot_sent[spec.name] = shown
             title = spec.title.format(a=axis)
             if h.title != title:
                 h.title = title
@@ -604,16 +801,18 @@ class Dashboard:
     def _update_text(self, now: float, paused: bool) -> None:
         st = self.tick_stats()
         self.gui_status.content = dm.status_markdown(self.model, now, st.get("p50_ms"))
-        self.gui_link.content = dm.link_health_markdown(self.model, now)
-        self.gui_paused.content = ("plots: **paused for every viewer** of this dashboard" if paused
-                                   else "plots: live (Pause holds them for every viewer)")
+        paused_text = ("plots: **paused for every viewer** of this dashboard" if paused
+                       else "plots: live (Pause holds them for every viewer)")
+        if self.gui_paused.content != paused_text:
+            self.gui_paused.content = paused_text
         master = self.model.latest["master"]
         script = dm.script_status(master)
         for h in (self.gui_script, self.gui_script_op):
             if h.content != script:
                 h.content = script
-        self.gui_operator.content = (f"operator: mode **{self.gui_mode.value}**, "
-                                     f"{self.posted['operator']} messages sent")
+        operator = f"operator: mode **{self.gui_mode.value}**, {self.posted['operator']} messages sent"
+        if self.gui_operator.content != operator:
+            self.gui_operator.content = operator
         # written when the master's (mode, target) changes (the gizmo moves the target), not
         # continuously: a user typing a target in script mode keeps what they type
         op = dm.operator_of(master)
@@ -629,6 +828,12 @@ class Dashboard:
             text = f"{d} netem text: " + self.netem_feedback.status.get(d, "nothing sent yet")
             if h.content != text:
                 h.content = text
+
+    def _update_link(self, now: float) -> None:
+        """The link health table, the relay's settings line and the sliders synced to them."""
+        link = dm.link_health_markdown(self.model, now)
+        if self.gui_link.content != link:
+            self.gui_link.content = link
         net = self.model.netem
         if net is not None:
             parts = []
@@ -642,7 +847,9 @@ class Dashboard:
                     v = min(max(v, lo), hi)
                     if not held and abs(h.value - v) > 1e-9:
                         h.value = v  # fires callbacks with client None: ignored
-            self.gui_relay.content = "relay now: " + " · ".join(parts)
+            relay = "relay now: " + " · ".join(parts)
+            if self.gui_relay.content != relay:
+                self.gui_relay.content = relay
 
     # ------------------------------------------------------------------ shutdown
 
@@ -691,7 +898,8 @@ def run(args: argparse.Namespace) -> int:
         dash.close()
         if "p50_ms" in st:
             print(f"bilateral dashboard: {st['ticks']} ticks, tick p50 {st['p50_ms']:.2f} ms, "
-                  f"p99 {st['p99_ms']:.2f} ms", flush=True)
+                  f"p99 {st['p99_ms']:.2f} ms (its CPU time p50 {st['cpu_p50_ms']:.2f} ms, "
+                  f"p99 {st['cpu_p99_ms']:.2f} ms)", flush=True)
     finally:
         session.close()
     return 0

@@ -59,6 +59,9 @@ class FakePeers:
         self.enable = {"master": master, "slave": slave, "relay": relay}
         self.lock = threading.Lock()
         self.impairment = {d: {k: 0.0 for k in IMPAIRMENT_FIELDS} for d in ("m2s", "s2m")}
+        # the relay's drop counters (netem.core's names), grown by the loss and corrupt percentages
+        self.drops = {d: {"dropped_loss": 0.0, "dropped_limit": 0.0, "dropped_outage": 0.0, "dropped_corrupt": 0.0}
+                      for d in ("m2s", "s2m")}
         self.mode = "script"
         self.target = list(self.HOME)
         self.stiffness = 200.0
@@ -174,8 +177,11 @@ class FakePeers:
         out = {}
         for d in ("m2s", "s2m"):
             imp = dict(self.impairment[d])
-            out[d] = {"sent": self.published, "delivered": self.published, "dropped_loss": 0,
-                      "duplicated": 0, "corrupted": 0, "reordered": 0, "loss_rate": 0.0,
+            drops = self.drops[d]
+            out[d] = {"sent": self.published, "delivered": self.published - sum(drops.values()),
+                      **{k: int(v) for k, v in drops.items()},
+                      "duplicated": 0, "corrupted": int(drops["dropped_corrupt"]), "reordered": 0,
+                      "loss_rate": drops["dropped_loss"] / self.published if self.published else 0.0,
                       "delay_ms_p50": imp["delay_ms"], "delay_ms_p99": imp["delay_ms"] + imp["jitter_ms"],
                       "netem": netem_text(imp), "impairment": imp}
         out["release_error_us"] = {"p50": 20.0, "p99": 80.0, "max": 300.0}
@@ -200,6 +206,9 @@ class FakePeers:
                     self.chi_m = self.chi_m + alpha * (np.asarray(target) - self.chi_m)
                 chi_m = self.chi_m.copy()
                 delay_s = self.impairment["m2s"]["delay_ms"] / 1e3
+                for d, imp in self.impairment.items():
+                    self.drops[d]["dropped_loss"] += imp["loss_pct"] / 100.0
+                    self.drops[d]["dropped_corrupt"] += imp["corrupt_pct"] / 100.0
                 stats = self._stats() if j % self.stats_every == 0 else None
             self._hist.append((t, chi_m))
             chi_s = chi_m

@@ -144,20 +144,37 @@ class TimeRing:
         return self._t[order], self._v[order]
 
     def window(self, span_s: float, t_now: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Samples with t_now - span_s <= t <= t_now, oldest first (t_now: the newest)."""
-        t, v = self.arrays()
-        if not len(t):
-            return t, v
+        """Samples with t_now - span_s <= t <= t_now, oldest first (t_now: the newest); only
+        the rows kept are copied."""
+        n, cap = self._n, self.capacity
+        if n < cap:
+            order = None
+            t = self._t[:n]
+        else:
+            order = np.concatenate((np.arange(self._next, cap), np.arange(self._next)))
+            t = self._t[order]
+        if not n:
+            return t.copy(), self._v[:0].copy()
         end = t[-1] if t_now is None else t_now
-        keep = (t >= end - span_s) & (t <= end)
-        return t[keep], v[keep]
+        sel = np.flatnonzero((t >= end - span_s) & (t <= end))
+        return t[sel], self._v[sel if order is None else order[sel]]
 
     def value_at(self, t_query: float) -> np.ndarray | None:
         """Row linearly interpolated at t_query (held at the ends); None when empty."""
-        t, v = self.arrays()
-        if not len(t):
+        n, cap = self._n, self.capacity
+        if not n:
             return None
-        return np.array([np.interp(t_query, t, v[:, k]) for k in range(v.shape[1])])
+        order = np.arange(n) if n < cap else np.concatenate((np.arange(self._next, cap), np.arange(self._next)))
+        t = self._t[order]
+        i = int(np.searchsorted(t, t_query, side="right"))  # t[i-1] <= t_query < t[i]
+        if i <= 0 or n == 1:
+            return self._v[order[0]].copy()
+        if i >= n:
+            return self._v[order[-1]].copy()
+        t0, t1 = t[i - 1], t[i]
+        a, b = self._v[order[i - 1]], self._v[order[i]]
+        w = 0.0 if t1 <= t0 else (t_query - t0) / (t1 - t0)
+        return a + (b - a) * w
 
 
 class Inbox:
@@ -484,6 +501,7 @@ class DashboardModel:
         self.trails = {s: TimeRing(int(trail_s * telemetry_hz * margin) + 8, 2) for s in SIDES}
         # (arrival, message) every 0.25 s over RECENT_S and a bit: counters' recent deltas
         self._snapshots: dict[str, collections.deque] = {t: collections.deque() for t in self.TOPICS}
+        self._arm_cache: dict[str, tuple] = {}   # side -> (message, its arm)
 
     # -- input
 
@@ -539,7 +557,7 @@ class DashboardModel:
     def sample(self, t_now: float) -> np.ndarray | None:
         """Append one plot row at t_now (None until some side has spoken)."""
         m, s = self.latest["master"], self.latest["slave"]
-        if m is None and s is None:
+        if (m is None and s is None) or self.history.last_time() == t_now:  # one row per instant
             return None
         delay = self.tracking_delay_s()
         chi_m_delayed = self.master_chi.value_at(t_now - delay) if len(self.master_chi) else None
@@ -549,8 +567,14 @@ class DashboardModel:
         self.samples += 1
         return row
 
-    def plot(self, spec: PlotSpec, t_now: float, axis: str = "x") -> tuple[np.ndarray, ...]:
-        t, rows = self.history.window(self.window_s, t_now)
+    def plot_window(self, t_now: float) -> tuple[np.ndarray, np.ndarray]:
+        """(times, rows) of the plot window ending at t_now: one copy shared by every plot
+        of a frame."""
+        return self.history.window(self.window_s, t_now)
+
+    def plot(self, spec: PlotSpec, t_now: float, axis: str = "x",
+             window: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, ...]:
+        t, rows = self.plot_window(t_now) if window is None else window
         return plot_data(spec, t, rows, t_now, axis)
 
     def trail(self, side: str, t_now: float) -> np.ndarray:
@@ -593,6 +617,15 @@ class DashboardModel:
         msg = self.latest[side]
         if msg is None:
             return None
+        cached = self._arm_cache.get(side)
+        if cached is not None and cached[0] is msg:  # the same message: the same arm
+            return cached[1]
+        out = self._arm_of(msg)
+        self._arm_cache[side] = (msg, out)
+        return out
+
+    @staticmethod
+    def _arm_of(msg: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
         q = msg.get("q")
         lengths = msg.get("link_lengths_m") or DEFAULT_LINK_LENGTHS_M
         try:
@@ -734,6 +767,26 @@ def _fmt(v: Any, unit: str = "", digits: int = 1) -> str:
     return f"{v}{unit}"
 
 
+# the relay's drop counters (netem.core.Emulator.stats: dropped_<reason>) by a plain name;
+# a counter not named here is shown by its own name
+RELAY_DROP_NAMES = {"dropped_loss": "loss", "dropped_limit": "queue limit", "dropped_outage": "outage",
+                    "dropped_corrupt": "corrupted"}
+
+
+def relay_drop_reasons(direction_stats: Mapping[str, Any] | None) -> list[str]:
+    """The relay's drop counters in one direction's stats: every ``dropped_*`` key (the
+    known ones first), so a reason the relay adds is shown too."""
+    keys = [k for k in (direction_stats or {}) if k.startswith("dropped_")]
+    known = [k for k in RELAY_DROP_NAMES if k in keys]
+    return known + sorted(k for k in keys if k not in RELAY_DROP_NAMES)
+
+
+def _reasons_text(counts: Mapping[str, float]) -> str:
+    """"loss 4, corrupted 1": the non-zero counts by reason ("" when all are 0)."""
+    return ", ".join(f"{RELAY_DROP_NAMES.get(k, k.removeprefix('dropped_'))} {_fmt(float(v), '', 0)}"
+                     for k, v in counts.items() if math.isfinite(v) and v > 0)
+
+
 def _dropped(link: Mapping[str, Any]) -> str:
     d = link.get("dropped") or {}
     items = [f"{k} {v}" for k, v in sorted(d.items()) if v]
@@ -784,8 +837,16 @@ def link_health_markdown(model: DashboardModel, t_now: float | None = None) -> s
         d_ms = link.get("playout_delay_ms")
         r["playout delay D (the delay its controller sees)"] = _fmt(d_ms, " ms") if d_ms is not None else (
             f"– ({link['mode']} mode)" if link.get("mode") else "–")
-        r[f"dropped by the relay, {recent}"] = _pct(_delta(net_old, net, d, "dropped_loss"),
-                                                     _delta(net_old, net, d, "sent")) if net_span > 0 else "–"
+        reasons = relay_drop_reasons(em)
+        if net_span > 0:
+            by = {k: _delta(net_old, net, d, k) for k in reasons}
+            total = sum(v for v in by.values() if math.isfinite(v)) if by else math.nan
+            r[f"dropped by the relay, {recent}"] = _pct(total, _delta(net_old, net, d, "sent")) + (
+                ": " + _reasons_text({k: v for k, v in by.items() if math.isfinite(v)}) if total > 0 else "")
+        else:
+            r[f"dropped by the relay, {recent}"] = "–"
+        r["since start: dropped by the relay"] = (
+            _reasons_text({k: _num(em.get(k)) for k in reasons}) or "0") if em else "–"
         lost, got = _delta(old, recv, "link", "lost"), _delta(old, recv, "link", "received")
         r[f"lost at the receiver, {recent}"] = _pct(lost, lost + got) if span > 0 else "–"
         r[f"out of order / duplicates / rejected, {recent}"] = " / ".join(
