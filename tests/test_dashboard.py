@@ -537,7 +537,7 @@ def test_contact_telemetry_rows_and_the_wall_segment():
 def test_a_tick_sends_only_what_changed_in_a_few_batched_messages(peers):
     """Issue 14, 3: the render tick sends only what changed and batches the arms. Counted at
     viser's outgoing queue (every message a client would get), with the fake source: while
-    the arms move a tick sends a handful of scene messages (both arms in batched nodes, 22
+    the arms move a tick sends a handful of scene messages (both arms in batched nodes, 16
     before: one per joint, frame and pose field); at an instant with nothing new it sends none
     (the plots went out again each plot tick before, unchanged)."""
     from common.dashboard.app import Dashboard

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import threading
 import time
@@ -718,36 +719,36 @@ class Dashboard:
         moved = any(a is not b for a, b in zip(arms, self._arms_drawn))  # a new message
         self._arms_drawn = arms
         if moved:
-            links, joints, fpos, fwxyz, fscale, bpos, bscale = [], [], [], [], [], [], []
-            refs = []
-            for side in dm.SIDES:
-                off = np.asarray(BASE_OFFSET[side])
+            n = len(dm.SIDES)
+            links = np.zeros((3 * n, 2, 3), dtype=np.float32)
+            joints = np.zeros((4 * n, 3), dtype=np.float32)
+            fpos, fwxyz = np.zeros((2 * n, 3), dtype=np.float32), np.zeros((2 * n, 4), dtype=np.float32)
+            fscale, bscale = np.zeros(2 * n, dtype=np.float32), np.zeros(n, dtype=np.float32)
+            for k, side in enumerate(dm.SIDES):
+                off = BASE_OFFSET[side]
                 arm = self._arm[side]
-                if arm is None:  # not heard from yet: drawn folded at its base, no frames
-                    pts, pose, x_d = dm.joint_positions((0.0, 0.0, 0.0)) * 0.0, np.zeros(3), None
-                else:
+                j = joints[4 * k:4 * k + 4]
+                j[:] = off                     # not heard from yet: folded at its base, no frames
+                fpos[k] = fpos[n + k] = off
+                fwxyz[k, 0] = fwxyz[n + k, 0] = 1.0
+                if arm is not None:
                     pts, pose, x_d = arm
-                links.append(self._link_points(pts, off))
-                joints.append(np.column_stack([pts, np.zeros(len(pts))]) + off)
-                fpos.append((pose[0] + off[0], pose[1] + off[1], off[2]))
-                fwxyz.append(dm.yaw_quaternion(float(pose[2])))
-                fscale.append(0.0 if arm is None else 1.0)
-                refs.append(x_d)
-            for side, x_d in zip(dm.SIDES, refs):
-                off = np.asarray(BASE_OFFSET[side])
-                p = off if x_d is None else (x_d[0] + off[0], x_d[1] + off[1], off[2])
-                fpos.append(p)
-                fwxyz.append(dm.yaw_quaternion(0.0 if x_d is None else float(x_d[2])))
-                fscale.append(0.0 if x_d is None else REF_AXES_M / EE_AXES_M)
-                bpos.append(p)
-                bscale.append(0.0 if x_d is None else REF_RADIUS_M)
-            send.set(self.links, "points", np.concatenate(links).astype(np.float32), POS_TOL_M)
-            send.set(self.joints, "batched_positions", np.concatenate(joints).astype(np.float32), POS_TOL_M)
-            send.set(self.frames, "batched_positions", np.array(fpos, dtype=np.float32), POS_TOL_M)
-            send.set(self.frames, "batched_wxyzs", np.array(fwxyz, dtype=np.float32), QUAT_TOL)
-            send.set(self.frames, "batched_scales", np.array(fscale, dtype=np.float32))
-            send.set(self.ref_balls, "batched_positions", np.array(bpos, dtype=np.float32), POS_TOL_M)
-            send.set(self.ref_balls, "batched_scales", np.array(bscale, dtype=np.float32))
+                    j[:, :2] += pts
+                    fpos[k, :2] += pose[:2]
+                    fwxyz[k, 0], fwxyz[k, 3] = math.cos(pose[2] / 2.0), math.sin(pose[2] / 2.0)
+                    fscale[k] = 1.0
+                    if x_d is not None:
+                        fpos[n + k, :2] += x_d[:2]
+                        fwxyz[n + k, 0], fwxyz[n + k, 3] = math.cos(x_d[2] / 2.0), math.sin(x_d[2] / 2.0)
+                        fscale[n + k], bscale[k] = REF_AXES_M / EE_AXES_M, REF_RADIUS_M
+                links[3 * k:3 * k + 3, 0], links[3 * k:3 * k + 3, 1] = j[:-1], j[1:]
+            send.set(self.links, "points", links, POS_TOL_M)
+            send.set(self.joints, "batched_positions", joints, POS_TOL_M)
+            send.set(self.frames, "batched_positions", fpos, POS_TOL_M)
+            send.set(self.frames, "batched_wxyzs", fwxyz, QUAT_TOL)
+            send.set(self.frames, "batched_scales", fscale)
+            send.set(self.ref_balls, "batched_positions", fpos[n:], POS_TOL_M)
+            send.set(self.ref_balls, "batched_scales", bscale)
         if self.ticks % 2 == 0:  # trails at half the tick rate (they lag the tip by <= 1 tick)
             trails, any_trail = [], False
             for side in dm.SIDES:
