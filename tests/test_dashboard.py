@@ -556,6 +556,7 @@ def test_a_tick_sends_only_what_changed_in_a_few_batched_messages(peers):
         queue(message)
 
     ws.queue_message = counting
+    dash._watched = lambda: True   # as if a browser were connected (a tick with none sends nothing)
     scene_types = ("SceneNodeUpdateMessage", "SetPositionMessage", "SetOrientationMessage",
                    "SetSceneNodeVisibilityMessage")
     try:
@@ -588,3 +589,42 @@ def test_a_tick_sends_only_what_changed_in_a_few_batched_messages(peers):
         if fake._thread.is_alive():
             fake.close()
         dash.close()
+
+
+def test_a_tick_with_no_browser_connected_samples_and_sends_no_scene_or_plots(peers):
+    """With nobody watching the render tick sends no scene and no plots (most of the
+    dashboard's CPU in a demo with no browser; the status text still goes out), but the model
+    keeps sampling, so the first browser gets the plots' history and the arms where they are
+    on its first tick."""
+    from common.dashboard.app import Dashboard
+    from common.dashboard.fake import FakePeers
+    from common.runtime.transport import free_tcp_port
+
+    a, b, keys = peers
+    dash = Dashboard(a, keys, port=free_tcp_port())
+    fake = FakePeers(b, keys)
+    sent: list[str] = []
+    ws = dash.server._websock_server
+    queue = ws.queue_message
+    ws.queue_message = lambda message: (sent.append((type(message).__name__, getattr(message, "uuid", None))),
+                                        queue(message))
+    try:
+        fake.start()
+        assert _wait(lambda: dash.inbox.drain() or False, 10.0)
+        assert not dash.server.get_clients()
+        for _ in range(30):
+            dash.tick()
+            time.sleep(1 / 30)
+        plot_ids = {h._impl.uuid for h in dash.plots.values()}
+        assert plot_ids and not [m for m in sent if m[0] != "GuiUpdateMessage" or m[1] in plot_ids], sent
+        assert dash.unwatched_ticks == 30 and dash.model.samples > 20
+        assert dash.model.latest["master"] is not None and dash.model.latest["slave"] is not None
+        dash._watched = lambda: True   # a browser connects
+        dash.tick()
+        assert {m[0] for m in sent} & {"SceneNodeUpdateMessage", "SetPositionMessage"}, sent
+    finally:
+        ws.queue_message = queue
+        if fake._thread.is_alive():
+            fake.close()
+        dash.close()
+

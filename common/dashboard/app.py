@@ -204,6 +204,7 @@ class Dashboard:
         self.model = dm.DashboardModel(window_s=window_s, sample_hz=rate_hz)
         self.inbox = dm.Inbox()
         self.ticks = 0
+        self.unwatched_ticks = 0   # ticks with no browser connected: sampled, nothing sent
         self.posted = {"netem_config": 0, "operator": 0, "control": 0}
         self.post_errors = 0
         self._tick_ms = dm.TimeRing(256, 2)   # wall and thread-CPU milliseconds per tick
@@ -646,12 +647,18 @@ class Dashboard:
             self.model.clear()
         self._follow_master_mode(now)
         self.model.sample(now)
+        # nobody looks: no scene and no plots (most of a tick's cost); the model keeps sampling,
+        # so the first browser gets the plots' history, and its first tick sends what changed
+        watched = self._watched()
+        if not watched:
+            self.unwatched_ticks += 1
         with self.server.atomic():
             if pause_label is not None:
                 self.gui_pause.label = pause_label
-            self._update_scene(now, to_master, gizmo_target)
-            if not paused:
-                self._update_plots(now)
+            if watched:
+                self._update_scene(now, to_master, gizmo_target)
+                if not paused:
+                    self._update_plots(now)
             # the markdown blocks on ticks of their own: no tick does both
             if now - self._last_status >= STATUS_EVERY_S:
                 self._last_status = now
@@ -661,6 +668,10 @@ class Dashboard:
                 self._update_link(now)
         self.ticks += 1
         self._tick_ms.append(now, [(time.perf_counter() - t_start) * 1e3, (time.thread_time() - c_start) * 1e3])
+
+    def _watched(self) -> bool:
+        """A browser is connected (viser's client handles)."""
+        return bool(self.server.get_clients())
 
     def _held(self, what: str, now: float, hold_s: float) -> bool:
         with self._lock:
