@@ -24,13 +24,29 @@ DELAY = ["--set", 'network.m2s="delay 300ms"', "--set", 'network.s2m="delay 300m
 KEY = "hmac-key-for-the-reset-test-0123456789"
 MOVED_M = 0.08      # reset once the master is this far from its start (mid-motion)
 WINDOW_STEPS = 600  # a side's first 0.6 s after its reset: what was in flight (0.3 s), then the new stream
-START_TOL_M = 0.015  # off the peer's post-reset start: its first observer estimates and motion (7.4 mm seen)
+# off the peer's post-reset start: its first observer estimates and its motion in the window,
+# more when the two resets are further apart on a loaded host (7.4 mm seen, 15.4 once)
+START_TOL_M = 0.025
 PATH_STEPS = 1500   # the first 1.5 s after a side's reset ...
-PATH_TOL_M = 0.003  # ... x_d is on the peer's post-reset path (0.8 mm seen; a pre-reset sample: 50-80 mm)
+PATH_TOL_M = 0.004  # ... x_d is on the peer's post-reset path (0.8-2.6 mm seen; a pre-reset sample: 50-80 mm)
 
 
 def _dist(a, b) -> float:
     return math.hypot(a[0] - b[0], a[1] - b[1])
+
+
+def _dist_to_path(a, path) -> float:
+    """From a to the polyline through the points of path (x, y): the peer's path between two
+    telemetry samples (50 Hz) is a segment, not two points 4 mm apart at 0.2 m/s."""
+    if len(path) == 1:
+        return _dist(a, path[0])
+    best = math.inf
+    for p, q in zip(path, path[1:]):
+        dx, dy = q[0] - p[0], q[1] - p[1]
+        n2 = dx * dx + dy * dy
+        u = 0.0 if n2 == 0 else min(1.0, max(0.0, ((a[0] - p[0]) * dx + (a[1] - p[1]) * dy) / n2))
+        best = min(best, math.hypot(a[0] - p[0] - u * dx, a[1] - p[1] - u * dy))
+    return best
 
 
 @pytest.mark.parametrize("keyed", [False, True], ids=["keyless", "keyed"])
@@ -69,8 +85,12 @@ def test_reset_mid_motion_through_300ms_delay_no_jump_to_pre_reset_position(tmp_
             # and later: x_d is a sample the peer sent after its reset (telemetry at 50 Hz samples
             # that path), or this side's own start pose held before the first one
             hold = min(after, key=lambda m: m["j"])["x_d"]
-            path_off = max(min([_dist(m["x_d"], p["chi_hat"]) for p in peer_after if p["j"] <= m["j"]]
-                               + [_dist(m["x_d"], hold)]) for m in after if m["j"] <= PATH_STEPS)
+            peer_path = sorted(peer_after, key=lambda p: p["j"])
+            # the peer's path up to this side's step (the script comes back near its pre-reset
+            # positions later), and the next sample, so that the last segment is whole
+            path_off = max(min(_dist_to_path(m["x_d"], [p["chi_hat"] for p in peer_path if p["j"] <= m["j"] + 20]),
+                               _dist(m["x_d"], hold))
+                           for m in after if m["j"] <= PATH_STEPS)
             pre_reset_gap = _dist(before[-1]["chi"], peer_start)  # where the peer was at the reset
             dropped = after[-1]["link"]["dropped"]
             report[side] = {"x_d_off_peer_start_max_mm": round(off * 1e3, 2), "messages": len(window),
@@ -82,7 +102,7 @@ def test_reset_mid_motion_through_300ms_delay_no_jump_to_pre_reset_position(tmp_
         dump = {w: [m for _, m in watch.since(w, t_reset - 1.0)] for w in ("master", "slave")}
         (tmp_path / "telemetry.json").write_text(json.dumps(dump))
         for side, r in report.items():
-            assert r["peer_pre_reset_gap_mm"] > 50, (side, r)  # the test can tell a jump
+            assert r["peer_pre_reset_gap_mm"] > 2 * START_TOL_M * 1e3, (side, r)  # the test can tell a jump
             assert r["messages"] >= 10, (side, r)
             assert r["x_d_off_peer_start_max_mm"] < START_TOL_M * 1e3, (side, r)
             assert r["x_d_off_peer_post_reset_path_max_mm"] < PATH_TOL_M * 1e3, (side, r)
