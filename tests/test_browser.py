@@ -7,7 +7,7 @@ and ``bilateral master`` processes. Screenshots go to the pytest tmp dir and are
 to ``$BILATERAL_ARTIFACTS`` (default ``out/artifacts/``).
 
 Without /usr/bin/chromium the tests skip, except under CI (``CI=true``), where they fail.
-FACTS.md: ``get_by_label`` finds viser number inputs but not text inputs or the number
+Measured here: ``get_by_label`` finds viser number inputs but not text inputs or the number
 box beside a slider, so those are found through their label's row; the 3D canvas is
 not in the DOM, so it is compared as element screenshots over time.
 """

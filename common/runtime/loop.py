@@ -3,8 +3,9 @@
 ``RateLoop.wait()`` returns once per period on a fixed grid of deadlines t0 + n*P.
 With ``MonotonicClock`` it sleeps until ``spin_ns`` before the deadline, then spins:
 on these VMs plain sleeps wake late by tens to hundreds of us, the spin makes the
-p50 period exact (FACTS.md). On the real clock the spin adapts (``AdaptiveSpin``): at most
-``spin_ns``, only as long as the recent wake-up lateness needs for a 50 us p99 residue. With ``FakeClock`` time moves only when the loop sleeps
+p50 period exact (README, Benchmarks). On the real clock the spin adapts (``AdaptiveSpin``):
+at most ``spin_ns``, only as long as the recent wake-up lateness needs for a 50 us p99
+residue. With ``FakeClock`` time moves only when the loop sleeps
 or the test says so, so the same loop runs in lockstep, exactly and as fast as the CPU
 allows -- lockstep and real time differ only in the clock.
 
@@ -389,7 +390,7 @@ def ring_quantiles(ring, n: int, qs=(0.50, 0.99)) -> list[float]:
 def set_realtime_priority(priority: int = 50) -> tuple[bool, str]:
     """Ask for SCHED_FIFO at ``priority`` for this thread; (ok, message), never raises.
 
-    As root it removed the missed deadlines of two 1 kHz loops on a 2-core VM (FACTS.md).
+    As root it removed most missed deadlines of two 1 kHz loops on a 2-core VM (README, Benchmarks).
     Linux's RT throttling (95% by default) keeps a spinning FIFO loop from freezing it.
     """
     if not hasattr(os, "sched_setscheduler") or not hasattr(os, "SCHED_FIFO"):
