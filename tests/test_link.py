@@ -759,3 +759,23 @@ def test_stranger_cannot_use_the_reset_rule(keyed):
 def test_reset_grace_validated():
     with pytest.raises(ConfigError, match="reset_grace_ms"):
         LinkConfig(reset_grace_ms=-1.0)
+
+
+def test_a_fresh_link_with_short_receiver_stalls_still_takes_its_delay():
+    """A link with no delay measured yet (a side just reset after a divergence) whose receiver
+    keeps missing a deadline now and then: the stall rule compared each sample's delay with "the
+    delay before the stall", 0 then, so every packet in flight was backlog, every miss re-armed
+    it, and D stayed at its 300 ms start value (seen in CI after a 3 s stall and a divergence
+    reset). Before any measurement the reference is D's start value: a 100 ms stream measures."""
+    lk = link("playout", playout_auto=True, playout_delay_ms=300.0, playout_margin_ms=5.0, stall_guard_ms=5.0)
+    delay = 100 * MS
+    for j in range(400):
+        now = j * H_NS + delay
+        if j % 2 == 0:   # a missed deadline every other step, the first before any packet (a reset is slow)
+            lk.receiver_stalled(now - 2 * H_NS, now)
+        lk.receive(raw(j), now)
+        lk.reference(now)
+    # the first sample measures (later ones fall in the stall windows, as in any link) and D
+    # follows the stream instead of staying at 300 ms
+    assert lk.stats()["delay_samples"] >= 1, lk.stats()
+    assert lk.playout_delay_ns == pytest.approx(delay + 5 * MS, abs=1 * MS)

@@ -153,7 +153,7 @@ def test_lockstep_and_realtime_agree(trio):
     sample times jitter by the period error, a missed deadline is integrated with the torque
     held instead of controlled (the sim clock keeps wall time), and the slave starts a
     fraction of a second away from the master. At the master's ~0.1 m/s that is a few mm;
-    we allow 1.5 cm (< 5 % of the 0.3 m the hand moves) and 30 % on the sync-error RMS, each
+    we allow 1.5 cm (< 5 % of the 0.3 m the hand moves) and 45 % on the sync-error RMS, each
     plus what a stall measured in the run explains (``_stall_allowance_m``)."""
     sc, parts, tr, netem = trio
     from common.metrics import compute
@@ -167,8 +167,10 @@ def test_lockstep_and_realtime_agree(trio):
         assert err.max() < 0.015 + _stall_allowance_m(tr, parts, netem), (k, err.max())
     m_rt = compute(tr, sc.h_s, DELAY_MS / 1e3, sc.operator.release_s)
     assert m_rt["status"] == ls.metrics["status"] == "ok"
-    # 300 ms stalls took it to 1.36x (slave), 1.65x (relay: D covers the stall) and 0.96x (master)
-    assert m_rt["sync_error_rms_m"] == pytest.approx(ls.metrics["sync_error_rms_m"], rel=0.3,
+    # 300 ms stalls took it to 1.36x (slave), 1.65x (relay: D covers the stall) and 0.96x (master);
+    # with no stall, 0.0114-0.0119 against the lockstep's 0.0087 (1.37x) in 5 of 12 runs on 12-20,
+    # on the code before that day's changes too: the slave's start offset varies from run to run
+    assert m_rt["sync_error_rms_m"] == pytest.approx(ls.metrics["sync_error_rms_m"], rel=0.45,
                                                      abs=_stall_allowance_m(tr, parts, netem))
 
 

@@ -558,6 +558,8 @@ class Link:
         if t < self._stall_sent_before_ns and delay > self._stall_delay_ns:
             self._stall_to_ns = max(self._stall_to_ns, now_ns + self._stall_guard_ns)
             return True
+        if not self._delay_n:   # nothing measured yet: only a delay beyond D's start value is backlog
+            return False
         return now_ns <= self._stall_to_ns
 
     def _new_session(self, now_ns: int, restart: bool, seq: int, j: int, t: int, x: tuple, flags: int,
@@ -729,13 +731,17 @@ class Link:
         more than ``stall_guard_ms`` is backlog too, whenever it is stamped, and extends the
         window to a guard past its stamp (samples sent after the stall that queued behind the
         backlog; before this, a 3 s stall raised D to ~2 s). Samples in flight over a network
-        delay that did not change keep measuring it: a 2 ms miss costs no measurement."""
+        delay that did not change keep measuring it: a 2 ms miss costs no measurement.
+        Before any delay is measured (a link just started or reset) the reference is D's start
+        value (``playout_delay_ms``) and the window alone makes no sample backlog: with 0 there
+        and the window, a receiver that missed a deadline every few steps took every packet for
+        backlog, and D never left its start value (a side reset after a divergence, in CI)."""
         merged = self._stall_to_ns >= from_ns
         self._stall_from_ns = min(from_ns, self._stall_from_ns) if merged else from_ns
         end = to_ns + min(self._stall_guard_ns, max(0, to_ns - from_ns))
         self._stall_to_ns = max(self._stall_to_ns, end) if merged else end  # keep an extension
-        if not merged:  # the delay before the stall (0 before any: every late sample is backlog)
-            last = self._delays[self._delay_i - 1] if self._delay_n else 0
+        if not merged:  # the delay before the stall (before any: D's start value)
+            last = self._delays[self._delay_i - 1] if self._delay_n else self._d_ns
             self._stall_delay_ns = max(0, last) + self._stall_guard_ns
         self._stall_sent_before_ns = to_ns
 
