@@ -64,8 +64,10 @@ def test_hmac_rogue_publisher_dropped_counted_arm_not_moved(tmp_path):
                 rogue.put(data)
                 sent += 1
             time.sleep(0.005)
+        # not all of them reach the master on a loaded host, even with BLOCK (70-79 % did in two
+        # clean-clone CI runs); what reaches it is dropped and counted
         hit = watch.wait_for("master", lambda m: m["link"]["dropped"]["missing_tag"]
-                             + m["link"]["dropped"]["bad_tag"] >= 0.9 * sent, 5)
+                             + m["link"]["dropped"]["bad_tag"] >= 0.5 * sent, 5)
         assert hit is not None, (sent, watch.since("master", t0)[-1][1]["link"])
         link = hit[1]["link"]
         assert link["dropped"]["missing_tag"] > 0 and link["dropped"]["bad_tag"] > 0, link

@@ -226,7 +226,10 @@ def test_long_own_stall_does_not_raise_playout_delay(tmp_path):
     assert len(before) > 20 and len(after) > 50, (len(before), len(after))
     # D is p99 + margin: a scheduling hiccup of this loaded host before the stall may have
     # raised it already (112 ms in one run); the stall must not raise it further
-    high_ms = max(want_ms, before[-1]) + 5.0
+    # (+8: the 3 s of held torque can make the slave diverge on resuming; its reset starts a
+    # fresh link whose first second's p99 includes this host's hiccups: D 109 ms against 103.8
+    # before, once in CI; the bug this pins raised D to ~2,000 ms)
+    high_ms = max(want_ms, before[-1]) + 8.0
     assert all(want_ms - 5.0 < v < high_ms for v in after), (before[-1], max(after), after[:20])
     assert want_ms - 5.0 < parts["slave"]["link"]["playout_delay_ms"] < high_ms, parts["slave"]["link"]
 
