@@ -133,31 +133,12 @@ def linear_u8(rgb) -> np.ndarray:
 
 
 def icosphere(subdivisions: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """(vertices (V, 3) float32, faces (F, 3) uint32) of a unit icosphere, for batched spheres."""
-    t = (1.0 + 5 ** 0.5) / 2.0
-    verts = [(-1, t, 0), (1, t, 0), (-1, -t, 0), (1, -t, 0), (0, -1, t), (0, 1, t), (0, -1, -t), (0, 1, -t),
-             (t, 0, -1), (t, 0, 1), (-t, 0, -1), (-t, 0, 1)]
-    faces = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4), (11, 10, 2),
-             (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9), (4, 9, 5),
-             (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]
-    v = [np.array(p, dtype=float) / np.linalg.norm(p) for p in verts]
-    mid: dict[tuple[int, int], int] = {}   # an edge's midpoint vertex (edges of every level)
+    """(vertices (V, 3) float32, faces (F, 3) uint32) of a unit icosphere, for batched spheres
+    (trimesh, which viser depends on)."""
+    import trimesh
 
-    def middle(a: int, b: int) -> int:
-        key = (min(a, b), max(a, b))
-        if key not in mid:
-            m = v[a] + v[b]
-            v.append(m / np.linalg.norm(m))
-            mid[key] = len(v) - 1
-        return mid[key]
-
-    for _ in range(subdivisions):
-        new_faces = []
-        for a, b, c in faces:
-            ab, bc, ca = middle(a, b), middle(b, c), middle(c, a)
-            new_faces += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
-        faces = new_faces
-    return np.array(v, dtype=np.float32), np.array(faces, dtype=np.uint32)
+    mesh = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
+    return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.uint32)
 
 
 class ChangeSender:
