@@ -228,9 +228,24 @@ def _row_input(page, label: str):
     return row.locator("input:not([type=hidden])").first
 
 
-def _set_input(loc, value) -> None:
-    loc.fill(str(value))   # viser sends a number box's value as it changes
-    loc.press("Enter")
+def _set_input(loc, value, tries: int = 3) -> None:
+    """Type a value into a text or number box (viser sends it as it changes) and check the
+    box shows it. On a loaded host a fill now and then lands before the box is ready and
+    the box keeps its old value: type it again, as a user would."""
+    want = str(value)
+    for _ in range(tries):
+        loc.fill(want)
+        loc.press("Enter")
+        if _wait(lambda: _same_text(loc.input_value(), want), 2.0):
+            return
+    raise AssertionError(f"the box shows {loc.input_value()!r} after {tries} fills of {want!r}")
+
+
+def _same_text(shown: str, want: str) -> bool:
+    try:
+        return float(shown) == float(want)
+    except ValueError:
+        return shown == want
 
 
 def _open_tab(page, name: str) -> None:
@@ -244,10 +259,19 @@ def _gizmo_shown(page):
         return n ? n.effectiveVisibility : null; }""")
 
 
-def _choose(page, label: str, option: str) -> None:
-    """Pick an option of a viser dropdown (a Mantine Select)."""
-    page.get_by_label(label).first.click()
-    page.get_by_role("option", name=option, exact=True).click()
+def _choose(page, label: str, option: str, tries: int = 3) -> None:
+    """Pick an option of a viser dropdown (a Mantine Select) and check the page shows it.
+    On a loaded host the open list can move between Playwright's check and its click, and
+    the click lands on the option next to it (seen: "drag" posted instead of "pause"):
+    pick it again, as a user would."""
+    box = page.get_by_label(label).first
+    for _ in range(tries):
+        box.click()
+        page.get_by_role("option", name=option, exact=True).click()
+        if _wait(lambda: box.input_value() == option, 2.0):
+            return
+        page.keyboard.press("Escape")
+    raise AssertionError(f"{label!r} shows {box.input_value()!r} after {tries} picks of {option!r}")
 
 
 # ---------------------------------------------------------------------------- tests
@@ -328,7 +352,7 @@ def test_delay_control_in_the_page_changes_the_relays_reported_delay(page, fake_
 
 
 def test_operator_target_and_mode_move_the_master(page, fake_system):
-    _, fake, _, master = fake_system
+    dash, fake, _, master = fake_system
     _open_tab(page, "Operator")
     target = (1.5, -2.8, -0.3)
     for axis, v in zip(("x", "y", "phi"), target):
@@ -340,7 +364,8 @@ def test_operator_target_and_mode_move_the_master(page, fake_system):
     # the gizmo shows in drag mode, in the page's own scene tree (not the server's flag)
     assert _wait(lambda: _gizmo_shown(page) is True), _gizmo_shown(page)
     _choose(page, "operator mode", "pause")
-    assert _wait(lambda: fake.mode == "pause")
+    assert _wait(lambda: fake.mode == "pause"), (fake.mode_log[-5:], time.monotonic(), dash.gui_mode.value,
+                                                 page.get_by_label("operator mode").first.input_value())
     assert _wait(lambda: _gizmo_shown(page) is False), _gizmo_shown(page)
     _choose(page, "operator mode", "script")
     assert _wait(lambda: fake.mode == "script")

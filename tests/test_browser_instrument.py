@@ -19,6 +19,7 @@ import pytest
 from common.dashboard import model as dm
 from tests import test_browser as _browser
 from tests.test_browser import (
+    _choose,
     _colour_count,
     _open,
     _open_tab,
@@ -79,11 +80,6 @@ def _colour_pixels(px: np.ndarray, rgb) -> int:
 
 def _select_value(page, label: str) -> str:
     return page.get_by_label(label).first.input_value()
-
-
-def _choose(page, label: str, option: str) -> None:
-    page.get_by_label(label).first.click()
-    page.get_by_role("option", name=option, exact=True).click()
 
 
 # ---------------------------------------------------------------------------- 2, 10, delay timeline
@@ -179,7 +175,8 @@ def test_target_inputs_prefilled_from_the_master_and_follow_the_gizmo(page, fake
         time.sleep(0.05)
     assert _wait(lambda: np.allclose(values(), target, atol=1e-3), 10.0), values()
     _choose(page, "operator mode", "script")
-    assert _wait(lambda: fake.mode == "script", 10.0)
+    assert _wait(lambda: fake.mode == "script", 10.0), (fake.mode_log[-6:], time.monotonic(), dash.gui_mode.value,
+                                                        _select_value(page, "operator mode"))
 
 
 def test_script_timeline_and_its_end_are_shown(page, fake_system):

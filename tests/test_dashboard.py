@@ -628,3 +628,35 @@ def test_a_tick_with_no_browser_connected_samples_and_sends_no_scene_or_plots(pe
             fake.close()
         dash.close()
 
+
+
+def test_the_mode_dropdown_keeps_a_pick_the_master_has_yet_to_echo(peers):
+    """viser sets a picked value before it calls the dropdown's callback. A render tick in
+    between saw "the master is in drag, the dropdown says script, no hold yet", put the
+    dropdown back to drag, and the callback then posted drag: a pick of script or pause
+    became drag (seen in a loaded browser test). The dropdown follows a change of the
+    master's mode, or a difference that lasts MODE_HOLD_S, not one just seen."""
+    from common.dashboard import app
+    from common.dashboard.app import Dashboard
+    from common.runtime.transport import free_tcp_port
+
+    a, _, keys = peers
+    dash = Dashboard(a, keys, port=free_tcp_port())   # no render thread: ticks driven here
+    try:
+        def master_says(mode):
+            dash.model.latest["master"] = {"operator": {"mode": mode, "target": [1.0, -2.0, 0.0]}}
+
+        t = 100.0
+        master_says("drag")
+        dash._follow_master_mode(t)
+        assert dash.gui_mode.value == "drag"              # a change of the master's mode: followed
+        dash.gui_mode.value = "script"                    # the user's pick, before its callback ran
+        dash._follow_master_mode(t + 0.03)
+        assert dash.gui_mode.value == "script"            # on the old code: back to drag
+        dash._follow_master_mode(t + 0.03 + app.MODE_HOLD_S)
+        assert dash.gui_mode.value == "drag"              # a pick the master never took: undone
+        master_says("script")                             # a reset: the master back in script
+        dash._follow_master_mode(t + 10.0)
+        assert dash.gui_mode.value == "script"
+    finally:
+        dash.close()

@@ -202,6 +202,8 @@ class Dashboard:
         self._gizmo_to_master = False
         self._gizmo_target: list[float] | None = None
         self._touched: dict[tuple[str, str], float] = {}
+        self._master_mode: str | None = None          # the master's mode at the last tick
+        self._mode_differs_since: float | None = None  # since when the dropdown shows another
         self._pause_label: str | None = None
         self.loopback = is_loopback_host(host)
         self.token = secrets.token_urlsafe(16) if allow_remote_control and not self.loopback else None
@@ -660,10 +662,24 @@ class Dashboard:
 
     def _follow_master_mode(self, now: float) -> None:
         """The mode dropdown shows the master's real mode (its telemetry), e.g. script again
-        after a reset; not while the user has just chosen one (the master has yet to echo it)."""
+        after a reset; not while the user has just chosen one (the master has yet to echo it).
+
+        It follows a change of the master's mode, or a difference that has lasted MODE_HOLD_S
+        (a choice the master never took), not a difference just seen: viser sets a picked
+        value before it calls ``_on_mode``, and following then would overwrite the user's pick
+        before its hold starts, and ``_on_mode`` would post the master's old mode."""
         op = dm.operator_of(self.model.latest["master"])
-        if op is None or op["mode"] == self.gui_mode.value or self._held("mode", now, MODE_HOLD_S):
+        if op is None:
             return
+        changed, self._master_mode = op["mode"] != self._master_mode, op["mode"]
+        if op["mode"] == self.gui_mode.value:
+            self._mode_differs_since = None
+            return
+        if self._mode_differs_since is None:
+            self._mode_differs_since = now
+        if self._held("mode", now, MODE_HOLD_S) or not (changed or now - self._mode_differs_since >= MODE_HOLD_S):
+            return
+        self._mode_differs_since = None
         if op["mode"] == "drag" and op["target"] is not None:
             self._gizmo_target_from_master = op["target"]
         self.gui_mode.value = op["mode"]  # server-side: its callback sees client None and posts nothing

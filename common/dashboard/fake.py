@@ -63,6 +63,7 @@ class FakePeers:
         self.drops = {d: {"dropped_loss": 0.0, "dropped_limit": 0.0, "dropped_outage": 0.0, "dropped_corrupt": 0.0}
                       for d in ("m2s", "s2m")}
         self.mode = "script"
+        self.mode_log: list[tuple[float, str]] = []  # (monotonic s, mode) of each operator message
         self.target = list(self.HOME)
         self.stiffness = 200.0
         self.chi_m = np.array(self.HOME)
@@ -119,6 +120,7 @@ class FakePeers:
             msg = json.loads(sample.payload.to_bytes())
             with self.lock:
                 self.mode = msg["mode"]
+                self.mode_log.append((time.monotonic(), self.mode))
                 if "target" in msg:
                     self.target = [float(v) for v in msg["target"]]
                 if "stiffness_npm" in msg:
