@@ -28,7 +28,13 @@ JIT_ENABLED = not numba.config.DISABLE_JIT
 KERNELS: set[tuple[str, str]] = set()
 
 
+# every kernel's numba dispatcher (its ``signatures`` are the versions compiled so far)
+DISPATCHERS: list = []
+
+
 def kernel(fn):
     """A step kernel: compiled with numba (cached on disk), or plain Python when JIT is off."""
     KERNELS.add((fn.__code__.co_filename.replace("\\", "/"), fn.__name__))
-    return numba.njit(cache=True)(fn)
+    compiled = numba.njit(cache=True)(fn)
+    DISPATCHERS.append(compiled)
+    return compiled

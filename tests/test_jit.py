@@ -78,3 +78,36 @@ def test_compile_kernels_compiles_once_per_process():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, capture_output=True, text=True,
                          timeout=120).stdout.split()
     assert out == ["True", "1", "0.0", "1"]
+
+
+def test_no_kernel_compiles_after_compile_kernels_not_even_in_a_catch_up():
+    """On a new machine the first late step of a demo's slave compiled the catch-up's kernels
+    (the observer's prediction, the held torque) in the loop: that step was 1.3 s late and the
+    catch-up over 1.3 s of held torque diverged. After ``compile_kernels`` no step, stalled or
+    not, master or slave, compiles a kernel (a fresh process: no signature known before)."""
+    code = """
+import common.jit as j
+from common.scenario import load_scenario
+from common.parts import side_parts
+from common.runtime.loop import FakeClock
+from common.runtime.side_loop import SideLoop
+from common.control.side import compile_kernels
+sc = load_scenario('paper')
+compile_kernels(sc)
+before = [len(d.signatures) for d in j.DISPATCHERS]
+for side in ('master', 'slave'):
+    clock = FakeClock()
+    node = SideLoop(sc, side_parts(side), clock=clock)
+    for k in range(300):
+        if k == 100:
+            clock.inject_stall(5 * sc.h_ns)   # 5 periods late: a catch-up
+        node.step()
+    assert node.caught_up_steps > 0, node.caught_up_steps
+after = [len(d.signatures) for d in j.DISPATCHERS]
+print([d.__name__ for d, a, b in zip(j.DISPATCHERS, before, after) if a != b], sum(before))
+"""
+    # a kernel loaded from numba's disk cache counts as a signature as a compiled one does
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, capture_output=True,
+                         text=True, timeout=300).stdout.strip()
+    assert out.startswith("[] "), out        # no kernel compiled in the loop
+    assert int(out.split()[-1]) > 0, out       # and compile_kernels compiled some

@@ -257,7 +257,9 @@ def compile_kernels(scenario: Scenario) -> float:
     """Compile the step kernels (or load them from numba's disk cache) by stepping a
     throwaway side once; returns the seconds it took, 0 once done in this process (every
     scenario gives the kernels the same argument types). The shells call it before their
-    loops, so that no real step pays for a compile (seconds, the first time on a machine)."""
+    loops, so that no real step pays for a compile (seconds, the first time on a machine).
+    A catch-up too: its kernels compiled on the first late step of a new machine, which made
+    that step 1.3 s late, and a catch-up over 1.3 s of held torque diverged (a demo's slave)."""
     global _kernels_ready
     if _kernels_ready:
         return 0.0
@@ -267,6 +269,7 @@ def compile_kernels(scenario: Scenario) -> float:
     core = SideCore(scenario, "master", np.random.default_rng(0))
     x0 = core.own_state_estimate_tuple()
     core.step(x0, x0, np.zeros(3), False)
+    core.catch_up(1)
     _kernels_ready = True
     return time.perf_counter() - t0
 
