@@ -118,7 +118,8 @@ class Relay:
         self.on_release = on_release
         self.spin_ns = int(spin_us * 1e3)
         from common.runtime.loop import AdaptiveSpin
-        self.spin = AdaptiveSpin(self.spin_ns, None if spin_allowance_us is None else int(spin_allowance_us * 1e3))
+        self.spin = AdaptiveSpin(self.spin_ns, None if spin_allowance_us is None else int(spin_allowance_us * 1e3),
+                                 out_of_reach="max")   # its release error is the emulator's accuracy
         self.spin_total_ns = 0
         self.wakes = 0
         self.clock_ns = clock_ns

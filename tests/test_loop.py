@@ -261,17 +261,25 @@ def test_adaptive_spin_is_the_p99_lateness_minus_the_allowance_at_least_the_medi
     # p99 150 us -> spin 100 us: a 150 us late wake-up lands 50 us (the allowance) late
     assert fed([40_000] * 98 + [150_000] * 2)[1] == 100_000
     assert fed([30_000] * 100)[1] == 30_000        # quiet host: the median, not 0
-    assert fed([400_000] * 100)[1] == 200_000      # loaded host: never beyond max_ns
+    assert fed([400_000] * 100)[1] == 200_000      # every wake late: never beyond max_ns
+    # a loaded host: p99 900 us is out of reach of a 200 us spin; most wakes are 40 us late,
+    # and a 200 us spin would burn 160 us on each: the median
+    assert fed([40_000] * 95 + [900_000] * 5)[1] == 40_000
+    assert fed([40_000] * 95 + [250_000] * 5)[1] == 200_000     # p99 250: 200 us reaches it
+    relay = AdaptiveSpin(200_000, 150_000, window=100, every=10, out_of_reach="max")
+    for v in [40_000] * 95 + [900_000] * 5:
+        relay.add(v)
+    assert relay.update() == 200_000       # the relay: as close to the p99 as the cap allows
     assert fed([-5] * 100)[1] == 0                 # a wake-up before its target counts as on time
     assert fed([400_000] * 100, allowance=None)[1] == 200_000   # fixed spin
     assert fed([30_000] * 100, allowance=None)[1] == 200_000
     sp, spin = fed([30_000] * 100)
     assert (sp.late_p50_ns, sp.late_p99_ns) == (30_000, 30_000)
     for _ in range(9):   # recomputed every 10 wakes, not before
-        sp.add(300_000)
+        sp.add(240_000)
     assert sp.update() == 30_000
-    sp.add(300_000)
-    assert sp.update() == 200_000 and sp.late_p99_ns == 300_000
+    sp.add(240_000)
+    assert sp.update() == 190_000 and sp.late_p99_ns == 240_000
     with pytest.raises(ValueError):
         AdaptiveSpin(100, -1)
 

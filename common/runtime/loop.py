@@ -150,21 +150,30 @@ class AdaptiveSpin:
 
     within ``[0, max_ns]``. Until then, and always with ``allowance_ns=None``, ``spin_ns``
     is ``max_ns`` (a fixed spin). With the lateness of a quiet host here (40 us p50, 140-190 us
-    p99) a side spins 90-140 us instead of 200; on a loaded one (p99 beyond ``max_ns`` plus
-    the allowance) it spins ``max_ns``.
+    p99) a side spins 90-140 us instead of 200. On a loaded one the p99 is out of reach (beyond
+    ``max_ns`` plus the allowance): spinning ``max_ns`` would not meet it, and would cost
+    ``max_ns`` minus the lateness on every wake that was nearly on time (most of them, and a
+    core's fifth per loop), so it spins the median (``out_of_reach="median"``, the sides: no
+    target rides on their wake-up, their plant keeps the grid's time). The relay, whose release
+    error is what a user measures a delay with, spins ``max_ns`` there (``"max"``): as close to
+    the p99 as the cap lets it. Spinning costs nothing on a wake that is later than the spin:
+    a median beyond ``max_ns`` gives ``max_ns``.
     """
 
-    __slots__ = ("max_ns", "allowance_ns", "quantile", "spin_ns", "late_p50_ns", "late_p99_ns", "_ring", "_n",
+    __slots__ = ("max_ns", "allowance_ns", "quantile", "out_of_reach", "spin_ns", "late_p50_ns", "late_p99_ns", "_ring", "_n",
                  "_w", "_every", "_due")
 
     def __init__(self, max_ns: int, allowance_ns: int | None, *, window: int = 1000, every: int = 250,
-                 quantile: float = 0.99):
+                 quantile: float = 0.99, out_of_reach: str = "median"):
         if max_ns < 0:
             raise ValueError(f"max_ns must be >= 0, got {max_ns}")
         if allowance_ns is not None and allowance_ns < 0:
             raise ValueError(f"allowance_ns must be >= 0 or None, got {allowance_ns}")
         if window < 1 or every < 1 or not 0.0 <= quantile <= 1.0:
             raise ValueError("window and every must be >= 1, quantile in [0, 1]")
+        if out_of_reach not in ("median", "max"):
+            raise ValueError(f"out_of_reach must be 'median' or 'max', got {out_of_reach!r}")
+        self.out_of_reach = out_of_reach
         self.max_ns = int(max_ns)
         self.allowance_ns = None if allowance_ns is None else int(allowance_ns)
         self.quantile = quantile
@@ -191,7 +200,12 @@ class AdaptiveSpin:
             p50, p99, q = ring_quantiles(self._ring, self._w, (0.5, 0.99, self.quantile))
             self.late_p50_ns, self.late_p99_ns = int(p50), int(p99)
             if self.allowance_ns is not None:
-                self.spin_ns = min(self.max_ns, max(self.late_p50_ns, int(q) - self.allowance_ns))
+                need = int(q) - self.allowance_ns
+                # out of reach (need > max_ns): the full spin would not meet the allowance at the
+                # quantile, and it costs max_ns - late on every wake that was on time; the median
+                if need > self.max_ns and self.out_of_reach == "median":
+                    need = 0
+                self.spin_ns = min(self.max_ns, max(self.late_p50_ns, need))
         return self.spin_ns
 
     def samples(self) -> int:
