@@ -22,6 +22,7 @@ time (``wall_time_s``) to within one step, however late it ran; ``late_steps`` a
 from __future__ import annotations
 
 import json
+import math
 import secrets
 from array import array
 from collections import deque
@@ -300,9 +301,13 @@ class SideLoop:
         msg.update(self.force_source.telemetry())
         ch = self.channel
         arch = self.scenario.architecture
+        energy = float(ch.record[1])
+        # plain finite floats (NaN energy without a passivity layer: null), so that
+        # telemetry.encode takes its fast path: cleaning the whole message cost 5x building it
         msg["force_channel"] = {"architecture": arch.kind, "passivity": arch.passivity,
-                                "force_sent": list(ch.sent_force), "force_rendered": list(ch.record[0]),
-                                "energy_j": ch.record[1]}
+                                "force_sent": [float(v) for v in ch.sent_force],
+                                "force_rendered": [float(v) for v in ch.record[0]],
+                                "energy_j": energy if math.isfinite(energy) else None}
         return msg
 
     def _telemetry(self, j, now, rec, q, safe, t_ns=None) -> None:
