@@ -779,3 +779,41 @@ def test_a_fresh_link_with_short_receiver_stalls_still_takes_its_delay():
     # follows the stream instead of staying at 300 ms
     assert lk.stats()["delay_samples"] >= 1, lk.stats()
     assert lk.playout_delay_ns == pytest.approx(delay + 5 * MS, abs=1 * MS)
+
+
+def test_a_link_reset_after_a_long_stall_keeps_the_stall_backlog_out_of_d():
+    """A side whose 3 s stall made it diverge resets its link while the stall's backlog is
+    still arriving, and on a noisy host its receiver then misses a deadline every other step
+    (every later sample in a stall window, as in any link). The fresh link took a backlog
+    packet delayed 297 ms for its first measurement and D stayed at 301 ms (CI). With the old
+    link's stall window (``inherit_stall``) the backlog is backlog and D follows the 100 ms."""
+    cfg = dict(playout_auto=True, playout_delay_ms=300.0, playout_margin_ms=5.0, stall_guard_ms=5.0)
+    delay = 100 * MS
+    old = link("playout", **cfg)
+    for j in range(1000):
+        old.receive(raw(j), j * H_NS + delay)
+        old.reference(j * H_NS + delay)
+    stall_from = 999 * H_NS + delay
+    stall_to = stall_from + 3000 * MS
+    old.receiver_stalled(stall_from, stall_to)
+
+    def after_reset(inherit: bool) -> float:
+        lk = link("playout", **cfg)
+        if inherit:
+            lk.inherit_stall(old)
+        # the backlog's newest packets, stamped at the stall's end: delayed 297 down to 100 ms
+        # (those sent in the stall's last 100 ms are still in flight)
+        j0 = (stall_to - 297 * MS) // H_NS
+        for k, j in enumerate(range(j0, (stall_to - delay) // H_NS)):
+            lk.receive(raw(j), stall_to + k * 1000)
+        for j in range(stall_to // H_NS, stall_to // H_NS + 2000):   # fresh packets, 100 ms late
+            now = j * H_NS + delay
+            if j % 2 == 0:
+                lk.receiver_stalled(now - 2 * H_NS, now)
+            lk.receive(raw(j), now)
+            lk.reference(now)
+        return lk.playout_delay_ns / MS
+
+    assert after_reset(False) > 290.0                     # the failure: D stays at the backlog's delay
+    # D follows the stream: its first measurement within the stall guard (5 ms) of the delay
+    assert 104.0 < after_reset(True) < 100.0 + 5.0 + 5.0 + 1.0

@@ -281,7 +281,9 @@ class SideLoop:
         log(self.side_name, f"diverged at t = {self.core.j * self.h_s:.3f} s (|u| = {u:.3g} N, bound "
                             f"{self._u_bound:g} N): resetting this side", err=True)
         # one-sided: the peer's stream is still the stream (no pre-reset drops), same nonce
-        self.link = Link(self.scenario.link, self.scenario.h_s, self.peer, self.key)
+        fresh = Link(self.scenario.link, self.scenario.h_s, self.peer, self.key)
+        fresh.inherit_stall(self.link)   # the stall that made it diverge: its backlog is still arriving
+        self.link = fresh
         self._restart()
 
     def telemetry_message(self, j: int, now_ns: int, rec, q, safe: bool, t_ns: int | None = None) -> dict:

@@ -745,6 +745,17 @@ class Link:
             self._stall_delay_ns = max(0, last) + self._stall_guard_ns
         self._stall_sent_before_ns = to_ns
 
+    def inherit_stall(self, old: "Link") -> None:
+        """Take ``old``'s receiver-stall window (a side that resets its link after a
+        divergence, typically right after the long stall that made it diverge): the stall's
+        backlog still arriving is then backlog here too. Without it a fresh link took a
+        backlog packet delayed 297 ms for its first measurement, and a receiver that kept
+        missing deadlines (every later sample in a stall window) kept D at 301 ms (CI)."""
+        self._stall_from_ns = old._stall_from_ns
+        self._stall_to_ns = old._stall_to_ns
+        self._stall_sent_before_ns = old._stall_sent_before_ns
+        self._stall_delay_ns = old._stall_delay_ns
+
     def reference(self, now_ns: int) -> Reference:
         """X_d(j), X_d(j+1) and link health at ``now_ns``."""
         stale, cur = self._advance(now_ns)
