@@ -359,7 +359,9 @@ def test_demo_writes_summary_and_recording(tmp_path):
     procs = Procs(tmp_path / "logs")
     out = tmp_path / "out"
     try:
-        procs.start("demo", ["-m", "common.cli", "demo", "--duration-s", "6", "--delay-ms", "50", "--no-dashboard",
+        # 8 s: the sides' start-up (imports, kernels from the cache, zenoh) took 3.2 s of a 6 s
+        # demo once in CI, leaving 2.8 s of steps
+        procs.start("demo", ["-m", "common.cli", "demo", "--duration-s", "8", "--delay-ms", "50", "--no-dashboard",
                              "--base-port", str(_free_block()),
                              "--out", str(out), "--record", str(tmp_path / "rec")])
         assert procs.wait("demo", 40) == 0, procs.log("demo")
