@@ -159,8 +159,9 @@ def _delayed_error(tr, delay_s):
 def test_forger_against_the_default_demo_changes_nothing(tmp_path):
     sc, parts, tr, sent, log = _demo(tmp_path, insecure=False)
     assert "fresh key for this run" in log
-    # ~1,000 per variant on a quiet host; the forger's 1 ms sleeps stretch under the demo's FIFO sides
-    assert all(n > 200 for n in sent.values()), sent
+    # ~1,000 per variant on a quiet host; the forger's 1 ms sleeps stretch under the demo's FIFO
+    # sides (196 of one variant once in CI): 100 each is still every forgery kind, many times
+    assert all(n > 100 for n in sent.values()), sent
     slave, master = parts["slave"], parts["master"]
     bad = slave["link"]["dropped"]
     # untagged forgeries: missing_tag; a made-up tag: bad_tag; replays: duplicate/stale/too_old
