@@ -332,3 +332,20 @@ def test_state_sender_encode_is_the_packets_bytes():
             x = np.array([0.1, -0.2, 0.3, 1e-3, 0.0, -4.5]) * (j + 1)
             assert fast.encode(j, 10**9 + j, x, safe) == slow.codec.encode(slow.packet(j, 10**9 + j, x, safe))
         assert fast.seq == slow.seq == 3
+
+
+def test_telemetry_takes_the_fast_json_path():
+    """Every value of a side's telemetry is a finite plain number or null, so
+    ``telemetry.encode`` sends it as it is: a NaN energy without a passivity layer sent each
+    message through the whole-message cleaning (443 us against 202 per message)."""
+    from common.runtime import telemetry
+
+    for side in ("master", "slave"):
+        sc = load_scenario("paper")
+        node = SideLoop(sc, side_parts(side), clock=FakeClock())
+        for _ in range(60):
+            node.step()
+        msg = node.telemetry_message(node.core.j, 0, node.last_record, node.core.arm.skel.getPositions(), False)
+        text = telemetry._dumps(msg)     # raises TypeError on a value json cannot take
+        assert "NaN" not in text and "Infinity" not in text, side
+        assert msg["force_channel"]["energy_j"] is None or np.isfinite(msg["force_channel"]["energy_j"])
