@@ -188,7 +188,8 @@ def fake_system():
 def _open(chromium, url: str):
     page = chromium.new_page(viewport={"width": 1280, "height": 860})
     page.goto(url)
-    page.get_by_text("Connected").wait_for(timeout=30_000)
+    # 60 s: beside a real relay and master under CI load the page once took longer than 30 s
+    page.get_by_text("Connected").wait_for(timeout=60_000)
     return page
 
 
