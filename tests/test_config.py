@@ -23,6 +23,7 @@ from common.scenario import Scenario, load_scenario
     ("network.s2m='delay 5ms loss 120%'", "network.s2m", "100"),
     ("link.watchdog_timeout_ms=0", "link.watchdog_timeout_ms", "> 0"),
     ("arm.link_masses_kg=[1, 0, 1]", "arm.link_masses_kg[1]", "> 0"),
+    ("arm.drive_timeout_ms=0", "arm.drive_timeout_ms", "> 0"),
     ("zenoh.mode=satellite", "zenoh.mode", "must be one of 'peer', 'client', 'router', got 'satellite'"),
     ("realtime.fair_slice_us=50", "realtime.fair_slice_us", "[100, 100000]"),
     ("realtime.telemetry_slack_us=-1", "realtime.telemetry_slack_us", ">= 0"),

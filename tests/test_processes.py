@@ -224,11 +224,14 @@ def test_long_own_stall_does_not_raise_playout_delay(tmp_path):
     before = [v for t, v in d if stop_ns - 1e9 <= t < stop_ns]  # D tracks the delay by then
     after = [v for t, v in d if t >= cont_ns + 1e9]
     assert len(before) > 20 and len(after) > 50, (len(before), len(after))
+    # past the drive timeout the brakes held the slave: it resumes without diverging (3 s of
+    # held torque diverged it, and its reset's fresh link took this host's hiccups into its
+    # first second's p99: D 115.7 ms against 104.2 before, in CI)
+    slave = parts["slave"]
+    assert slave["divergences"] == 0 and slave["braked_steps"] > 0.9 * LONG_STALL_MS - 250, slave
     # D is p99 + margin: a scheduling hiccup of this loaded host before the stall may have
-    # raised it already (112 ms in one run); the stall must not raise it further
-    # (+8: the 3 s of held torque can make the slave diverge on resuming; its reset starts a
-    # fresh link whose first second's p99 includes this host's hiccups: D 109 ms against 103.8
-    # before, once in CI; the bug this pins raised D to ~2,000 ms)
+    # raised it already (112 ms in one run); the stall must not raise it further (the bug this
+    # pins raised D to ~2,000 ms)
     high_ms = max(want_ms, before[-1]) + 8.0
     assert all(want_ms - 5.0 < v < high_ms for v in after), (before[-1], max(after), after[:20])
     assert want_ms - 5.0 < parts["slave"]["link"]["playout_delay_ms"] < high_ms, parts["slave"]["link"]

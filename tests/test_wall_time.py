@@ -174,3 +174,60 @@ def test_operator_script_keeps_the_arms_time_across_a_late_loop():
         assert op.script_time_s == pytest.approx(core.arm.t_s, abs=1e-9)
         core.step(x0, x0, f)
     assert np.allclose(f, scripted_force(sc.operator, 699 * sc.h_s))
+
+
+def test_past_the_drive_timeout_the_brakes_hold_the_arm():
+    """ArmConfig.drive_timeout_ms: the held torque for the timeout's periods (consecutive
+    stalls count together), then the joints at rest where they stopped; a new command
+    releases the brakes and starts the count again."""
+    sc = load_scenario("paper", ["arm.drive_timeout_ms=50"])
+    arm = Arm(sc.arm, sc.h_s, "a")
+    assert arm.drive_timeout_periods == 50
+    arm.step_scalar(1.5, -0.4, 0.2)
+    q, dq, t1 = arm.skel.getPositions().copy(), arm.skel.getVelocities().copy(), arm.t_s
+    held_c = arm._applied + arm.joint_disturbance(arm._applied_t_s)
+    assert arm.advance_held(30) == 30 and not arm.braked
+    assert arm.advance_held(170) == 170 and arm.braked   # 20 more held, then 150 braked
+    q_ref, _ = held_torque_reference(sc.arm, sc.h_s, q, dq, t1, held_c, 50)
+    np.testing.assert_allclose(arm.skel.getPositions(), q_ref, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(arm.skel.getVelocities(), np.zeros(3))
+    assert arm.periods == 201 and arm.t_s == pytest.approx(t1 + 0.2, abs=1e-12)
+    # it did move under the held torque first, and would have gone on moving
+    q_on, _ = held_torque_reference(sc.arm, sc.h_s, q, dq, t1, held_c, 200)
+    assert np.abs(q_ref - q).max() > 1e-4 and np.abs(q_on - q_ref).max() > 1e-2
+    arm.step_scalar(1.5, -0.4, 0.2)   # a command: released, and 50 held periods again
+    assert not arm.braked
+    assert arm.advance_held(50) == 50 and not arm.braked and arm.skel.getVelocities().any()
+
+
+@pytest.mark.parametrize("timeout_ms", [250.0, 1e7])
+def test_a_side_stalled_3_s_comes_back_braked_not_diverged(timeout_ms):
+    """A 3 s stall of the slave: held torque for the drive timeout, brakes for the rest, and
+    the side goes on without diverging. With the watchdog off (1e7 ms) the 3 s of held
+    torque swing the elbow through radians and the side diverges on resuming."""
+    sc, node = _loop("slave", [f"arm.drive_timeout_ms={timeout_ms}"])
+    for _ in range(2000):
+        node.step()
+    arm = node.core.arm
+    q = arm.skel.getPositions().copy()
+    node.clock.inject_stall(3_000_000_000)
+    node.step()
+    missed = node.loop.timing.missed
+    assert missed >= 2999
+    if timeout_ms > 1e6:
+        assert node.braked_steps == 0
+        for _ in range(1000):
+            node.step()
+        assert node.divergences == 1
+        return
+    assert node.braked_steps == missed - 250
+    q_braked = arm.skel.getPositions().copy()
+    assert np.abs(q_braked - q).max() < 0.05    # 250 ms of held torque, then at rest
+    # the observer took the hand at rest where the brakes stopped it (the step's update since)
+    chi_hat = node.core.observer.z[0]
+    assert np.linalg.norm(chi_hat[:2] - node.last_record.chi[:2]) < 0.01
+    for _ in range(1000):
+        node.step()
+    assert node.divergences == 0 and not arm.braked
+    s = node.summary()
+    assert s["braked_steps"] == missed - 250 and abs(s["sim_time_s"] - s["wall_time_s"]) < sc.h_s

@@ -48,8 +48,11 @@ def offline(cfg, h_s, row, tr, n_held, held_torque: bool = True):
     held = tr["tau"][row] + J.T @ tr["force_ext"][row]   # tau = J^T u, plus J^T F_h
     if not held_torque:
         held = np.zeros(3)
-    for m in range(1 + n_held):
+    # past the drives' watchdog (a stall beyond 250 ms on a very loaded host) the brakes hold it
+    for m in range(1 + min(n_held, arm.drive_timeout_periods)):
         arm.advance(held - arm.joint_disturbance(t0 + m * h_s))
+    if n_held > arm.drive_timeout_periods:
+        arm.skel.setVelocities(np.zeros(3))
     chi, J1, _ = planar3_kinematics(cfg.link_lengths_m, arm.skel.getPositions(), arm.skel.getVelocities())
     return chi, J1 @ arm.skel.getVelocities()
 

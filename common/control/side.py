@@ -242,11 +242,19 @@ class SideCore:
         (``Arm.advance_held``) and the observer predicts over them with its input v held
         (``AESO.predict``), so the next step measures, estimates and controls at the true
         time. The controller's filters (reference, own velocity, Theta^) take one sample
-        per control step and resume from their last one. The lockstep never calls this.
+        per control step and resume from their last one. Past the drives' watchdog
+        (``ArmConfig.drive_timeout_ms``) the brakes held the arm: the observer predicts over
+        the held part only and then takes the hand at rest where it stopped (its lumped
+        disturbance estimate kept). The lockstep never calls this.
         Returns the substeps done (0 before the first step)."""
-        done = self.arm.advance_held(n)
+        arm = self.arm
+        periods = arm._held_periods
+        done = arm.advance_held(n)
         if done:
-            self.observer.predict(done, self.state[S_V:S_V + 3])
+            held = max(0, min(done, arm.drive_timeout_periods - periods))
+            self.observer.predict(held, self.state[S_V:S_V + 3])
+            if arm.braked:   # the drives report their brakes: the hand at rest where it stopped
+                self.observer.brake(arm.kinematics()[2])
         return done
 
 

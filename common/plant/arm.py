@@ -126,6 +126,8 @@ class Arm:
         self._kin: tuple | None = None
         self._applied: np.ndarray | None = None   # the joint torque advance() last held, and its time
         self._applied_t_s = 0.0
+        # ArmConfig.drive_timeout_ms in periods: held-torque periods before the brakes engage
+        self.drive_timeout_periods = max(1, round(cfg.drive_timeout_ms * 1e-3 / h_s))
         self.reset()
 
     def reset(self, q0=None) -> None:
@@ -140,6 +142,8 @@ class Arm:
         self._kin = None
         self._joint = None
         self._applied = None
+        self._held_periods = 0   # periods integrated with no new command since the last one
+        self.braked = False      # the drives' brakes hold the joints (until the next command)
 
     def joint_disturbance(self, t_s: float) -> np.ndarray:
         """B_q(t): the bounded external joint disturbance of section 4."""
@@ -223,6 +227,8 @@ class Arm:
         self._applied, self._applied_t_s = joint_torque, self.t_s  # a reference: callers own a buffer
         self.t_s = self.t_s + self.h_s
         self.periods += 1
+        self._held_periods = 0   # a new command (advance_held restores its count)
+        self.braked = False
         self._state = None
         self._kin = None
         self._joint = None
@@ -232,16 +238,40 @@ class Arm:
         """n more steps of h with no new command, as a real arm under a late controller:
         the actuators hold the joint torque of the last ``advance`` (operator or environment
         force included, as it was then), and the joint disturbance B_q(t) follows its own
-        time. Returns the steps done (0 before any ``advance``: nothing is held yet)."""
+        time. Once no command has come for ``drive_timeout_periods`` (consecutive calls
+        count together) the drives' watchdog engages the holding brakes: the joints stop
+        and stay where they are (an ideal brake) for the rest, and ``braked`` is True until
+        the next ``advance``. Returns the steps done (0 before any ``advance``: nothing is
+        held yet)."""
         if n <= 0 or self._applied is None:
             return 0
-        held = np.array(self._applied, dtype=float)
-        if self.has_disturbance:
-            held += self.joint_disturbance(self._applied_t_s)   # applied = tau - B_q(t) + J^T F
-        for _ in range(int(n)):
-            tau = held - self.joint_disturbance(self.t_s) if self.has_disturbance else held
-            self.advance(tau)   # keeps tau (= held - B_q(t)) as the torque applied last
-        return int(n)
+        n = int(n)
+        held_before = self._held_periods
+        k = min(n, max(0, self.drive_timeout_periods - held_before))
+        if k:
+            held = np.array(self._applied, dtype=float)
+            if self.has_disturbance:
+                held += self.joint_disturbance(self._applied_t_s)   # applied = tau - B_q(t) + J^T F
+            for _ in range(k):
+                tau = held - self.joint_disturbance(self.t_s) if self.has_disturbance else held
+                self.advance(tau)   # keeps tau (= held - B_q(t)) as the torque applied last
+        self._held_periods = held_before + k
+        if n > k:
+            self._brake(n - k)
+        return n
+
+    def _brake(self, n: int) -> None:
+        """n periods with the holding brakes engaged: the joints at rest where they are."""
+        self.skel.setVelocities(np.zeros(3))
+        self.ddq = np.zeros(3)
+        for _ in range(n):   # t_s as the same float sum as n steps
+            self.t_s = self.t_s + self.h_s
+        self.periods += n
+        self._held_periods += n
+        self.braked = True
+        self._state = None
+        self._kin = None
+        self._joint = None
 
 
 @kernel

@@ -35,6 +35,11 @@ class ArmConfig:
     # of l1 + l2 (and as far from |l1 - l2|): away from the elbow's singularities, where the
     # task-space model breaks down. The paper scenario reaches 0.977.
     workspace_fraction: float = 0.98
+    # the drives' command watchdog: a drive that gets no new command for this long (a stalled
+    # controller) stops holding its last torque and engages the joint's holding brake, as
+    # industrial servo drives do (safe stop). Up to it a late controller's arm moves under the
+    # held torque; 3 s of held torque swung joint 2 through 7.9 rad and the side diverged
+    drive_timeout_ms: float = 250.0
 
     def __post_init__(self):
         positive_all("link_lengths_m", self.link_lengths_m)
@@ -43,5 +48,6 @@ class ArmConfig:
         positive("nominal_mass_factor", self.nominal_mass_factor)
         positive_all("max_task_force_n", self.max_task_force_n)
         positive_all("max_joint_torque_nm", self.max_joint_torque_nm)
+        positive("drive_timeout_ms", self.drive_timeout_ms)
         if not 0.5 < self.workspace_fraction <= 1.0:
             raise ConfigError("workspace_fraction", f"must be in (0.5, 1], got {self.workspace_fraction}")

@@ -126,6 +126,7 @@ class SideLoop:
         # steps, steps that started a period or more late, the largest lateness
         self.caught_up_steps = 0
         self.stalled_steps = 0
+        self.braked_steps = 0   # of caught_up_steps: with the drives' brakes engaged (ArmConfig.drive_timeout_ms)
         self.max_late_ns = 0
         self._wall_end_ns = 0
         self._now_ns: int | None = None  # the current step's wake time (a reset command's time)
@@ -204,8 +205,15 @@ class SideLoop:
             if timing.missed:  # this side stalled since its last wake (Link.receiver_stalled)
                 self.link.receiver_stalled(now - timing.period_ns, now)
                 # the periods that went by without a step: the arm moved on meanwhile
+                held = self.core.arm._held_periods
                 self.caught_up_steps += self.core.catch_up(timing.missed)
                 self.stalled_steps += 1
+                if self.core.arm.braked:
+                    braked = self.core.arm._held_periods - max(held, self.core.arm.drive_timeout_periods)
+                    self.braked_steps += braked
+                    log(self.side_name, f"stalled {timing.missed * self.h_s * 1e3:.0f} ms: no command for "
+                                        f"{self.scenario.arm.drive_timeout_ms:g} ms, the drives braked the arm "
+                                        f"for {braked * self.h_s * 1e3:.0f} ms", err=True)
             late = timing.lateness_ns + timing.missed * self.h_ns  # after the step's own deadline
             if late > self.max_late_ns:
                 self.max_late_ns = late
@@ -334,10 +342,12 @@ class SideLoop:
         """At the end of the last step done: sim_time_s (integrated), wall_time_s (first
         step's start to the end of the last step's period), late_steps (steps that started after their deadline: late by less
         than a period, the loop's own count, or by more, each integrating the missed
-        periods), caught_up_steps (those periods) and max_late_ms."""
+        periods), caught_up_steps (those periods), braked_steps (of those, the ones past the
+        drives' watchdog, with the brakes holding the arm) and max_late_ms."""
         wall_ns = self._wall_end_ns - self.t0_ns if self.steps else 0
         return {"sim_time_s": self.sim_time_ns() / 1e9, "wall_time_s": wall_ns / 1e9,
                 "late_steps": self.loop.late_steps + self.stalled_steps, "caught_up_steps": self.caught_up_steps,
+                "braked_steps": self.braked_steps,
                 "max_late_ms": self.max_late_ns / 1e6}
 
     def loop_stats(self) -> dict:

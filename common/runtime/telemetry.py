@@ -31,6 +31,7 @@ Added by the real-time sides (common.runtime.side_loop.SideLoop), beyond ``build
                      (equal to within a step: late steps integrate the periods they missed)
   late_steps, caught_up_steps, max_late_ms   steps that started after their deadline, the
                      held-torque periods integrated for them, the largest lateness
+  braked_steps       of caught_up_steps, those past the drives' watchdog (brakes holding)
   operator           master: {mode, script_time_s, target, stiffness_npm, damping_nspm,
                      accepted, invalid, last_error}
   environment        slave: the environment kind; wall: slave, with a wall, its geometry
