@@ -36,7 +36,7 @@ from common.parts import SideParts
 from common.runtime.loop import MonotonicClock, RateLoop
 from common.runtime.trace import TraceBuffer
 from common.seeds import noise_seed
-from common.wire.link import Link, hold_reference
+from common.wire.link import Link
 from common.runtime.auth import resolve_key
 from common.wire.packet import Codec
 from common.wire.sender import StateSender
@@ -77,6 +77,7 @@ class SideLoop:
         self.sender = StateSender(self.side, Codec(self.key), nonce if nonce is not None
                                   else (secrets.randbits(32) or 1))
         self.x0 = self.core.own_state_estimate()
+        self._x0_t = tuple(self.x0.tolist())
         self.force_source = force_source if force_source is not None else parts.force_source(sc)
         self.channel = self._new_channel()
         self.clock = clock if clock is not None else MonotonicClock()
@@ -166,6 +167,7 @@ class SideLoop:
         self.core.reset()
         self.inbox.clear()
         self.x0 = self.core.own_state_estimate()
+        self._x0_t = tuple(self.x0.tolist())
         self.force_source.reset()
         self.channel = self._new_channel()
         self._first_step = True
@@ -221,7 +223,8 @@ class SideLoop:
         self._drain()
         core = self.core
         j = core.j
-        x_d, x_d_next, safe = hold_reference(self.link, self.x0, now)
+        # hold_reference on tuples (the lockstep's Link.hold): no Reference arrays to convert back
+        x_d, x_d_next, safe = self.link.hold(self._x0_t, now)
         f = self.force_source.force(core.arm)
         ch = self.channel
         if self.last_record is not None:
