@@ -75,7 +75,7 @@ def parse_config_message(data: bytes, current: dict[str, Impairment]) -> dict[st
 
 
 class ReleaseErrors:
-    """Release error samples (ns) in a ring; p50/p99 over the ring, max over the run. The
+    """Release error samples (ns) in a ring; p50/p90/p99 over the ring, max over the run. The
     default ring holds 65 s of both directions at 1 kHz: a bench run's whole 60 s, not its
     last 10 s, where one host stall could set the p99."""
 
@@ -100,9 +100,9 @@ class ReleaseErrors:
     def stats(self) -> dict:
         n = min(self._n, self._w)
         if not n:
-            return {"p50": None, "p99": None, "max": None, "n": 0}
-        p50, p99 = ring_quantiles(self._a, n=n)
-        return {"p50": p50 / 1e3, "p99": p99 / 1e3, "max": self.max_ns / 1e3, "n": self._n}
+            return {"p50": None, "p90": None, "p99": None, "max": None, "n": 0}
+        p50, p90, p99 = ring_quantiles(self._a, n=n, qs=(0.5, 0.9, 0.99))
+        return {"p50": p50 / 1e3, "p90": p90 / 1e3, "p99": p99 / 1e3, "max": self.max_ns / 1e3, "n": self._n}
 
 
 class Relay:
@@ -376,7 +376,7 @@ def run(args: argparse.Namespace) -> int:
         fmt = lambda v: "n/a" if v is None else f"{v:.1f}"  # noqa: E731
         log("netem", f"stopped: m2s {st['m2s']['delivered']}/{st['m2s']['received']} delivered, s2m "
                      f"{st['s2m']['delivered']}/{st['s2m']['received']}; release error p50 {fmt(re['p50'])} us, "
-                     f"p99 {fmt(re['p99'])} us, max {fmt(re['max'])} us; config errors {st['config_errors']}")
+                     f"p90 {fmt(re['p90'])} us, p99 {fmt(re['p99'])} us, max {fmt(re['max'])} us; config errors {st['config_errors']}")
         return 0
     finally:
         stop.restore()

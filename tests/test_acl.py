@@ -72,15 +72,18 @@ def test_hmac_rogue_publisher_dropped_counted_arm_not_moved(tmp_path):
         link = hit[1]["link"]
         assert link["dropped"]["missing_tag"] > 0 and link["dropped"]["bad_tag"] > 0, link
         msgs = watch.since("master", t0)
-        t_first, first = msgs[0]
-        chi0 = first["chi"]
-        for t, m in msgs:
+        first = msgs[0][1]
+        chi0, t_first = first["chi"], first["t_s"]
+        for _, m in msgs:
             assert not m["safe"], "the rogue must not starve the link"
             assert abs(m["x_d"][1] - ROGUE_X[1]) > 5, m["x_d"]            # never the rogue's reference
             # no further than the operator script moves the master (it peaks at 0.2 m/s; since the
-            # plant keeps wall time a 5 s window moved it 0.32 m once), never towards the rogue
+            # plant keeps wall time a 5 s window moved it 0.32 m once), never towards the rogue.
+            # Over the master's simulated time, not the watcher's arrival times: a clean-clone CI
+            # run delivered two messages 38 ms apart whose arm had moved 59 mm between them
             moved = max(abs(a - b) for a, b in zip(m["chi"][:2], chi0[:2]))
-            assert moved < 0.05 + 0.2 * (t - t_first), (m["chi"], chi0, t - t_first)
+            assert moved < 0.05 + 0.2 * (m["t_s"] - t_first), (m["chi"], chi0, m["t_s"] - t_first,
+                                                                procs.log("master")[-2000:])
     finally:
         if watch is not None:
             watch.close()

@@ -668,7 +668,7 @@ def test_release_errors_cover_a_minute_and_match_numpy():
         r.add(x)
     s = r.snapshot().stats()
     assert s["n"] == 120_000 and s["max"] == v.max() / 1e3
-    np.testing.assert_allclose((s["p50"], s["p99"]), np.percentile(v, [50, 99]) / 1e3, rtol=1e-12)
+    np.testing.assert_allclose((s["p50"], s["p90"], s["p99"]), np.percentile(v, [50, 90, 99]) / 1e3, rtol=1e-12)
     small = ReleaseErrors(window=4)
     for x in (10, 20, 30, 40, 1000):         # the ring keeps the last 4; max is over the run
         small.add(x)
