@@ -137,3 +137,10 @@ def test_receiver_delay_beyond_configured_per_side():
     assert m["receiver_delay_excess_p99_ms"] == pytest.approx(2.0)
     assert s["receiver_delay_excess_p50_ms"] == pytest.approx(0.25)    # the slave receives m2s
     assert s["receiver_delay_excess_p99_ms"] is None and s["missed_fraction"] == pytest.approx(1 / 11)
+
+
+def test_packet_path_children_report_cpu_per_message():
+    from common.tools.bench.packet_path import _cpu_line
+
+    assert _cpu_line("ready\ncpu_s 0.25 2000\n") == (0.25, 2000)
+    assert _cpu_line("accepted 4000 of 4000\n") is None and _cpu_line(None) is None

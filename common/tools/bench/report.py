@@ -152,6 +152,13 @@ def render_markdown(r: dict) -> str:
                   f"{_fmt(p['p99_us'])} | {_fmt(p['max_us'])} | {p['n']} |",
                   f"| **ratio (p50)** | **{_fmt(pp['packet_path_latency_over_bare_zenoh'], 2)}** | "
                   f"{_fmt(pp['packet_path_latency_p99_over_bare_zenoh'], 2)} | | |", ""]
+        if pp.get("bare_sub_cpu_us_per_message") is not None:
+            lines += ["| CPU per message at 1 kHz, each end's whole process (us) | publisher (its pacing spin "
+                      "excluded) | subscriber |", "|---|---:|---:|",
+                      f"| bare zenoh-python | {_fmt(pp.get('bare_pub_cpu_us_per_message'))} | "
+                      f"{_fmt(pp.get('bare_sub_cpu_us_per_message'))} |",
+                      f"| our packet path | {_fmt(pp.get('path_pub_cpu_us_per_message'))} | "
+                      f"{_fmt(pp.get('path_sub_cpu_us_per_message'))} |", ""]
     ex = r.get("executor")
     if ex:
         lines += [f"| sweep throughput, {ex['runs']} lockstep runs of {ex['duration_s']:g} s, best of {ex['rounds']} "
