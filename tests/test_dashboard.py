@@ -236,7 +236,9 @@ def test_link_health_and_status_text():
             "dropped": {"bad_crc": 4, "stale": 0}, "safe_state_entries": 1, "playout_delay_ms": 132.0,
             "delay_unmeasured": 310, "received": 1000, "delay_samples": 4096}
     loop = {"period_error_p50_us": -0.04, "period_error_p99_us": 55.5, "missed_deadlines": 9}
-    mdl.ingest("slave", telemetry.encode(_tel("slave", [0, 0, 0], link=link, safe=True, loop=loop)), 1.0)
+    mdl.ingest("slave", telemetry.encode(_tel("slave", [0, 0, 0], link=link, safe=True, loop=loop, sim_time_s=12.345,
+                                              wall_time_s=12.3456, late_steps=31, max_late_ms=3000.25,
+                                              braked_steps=2750)), 1.0)
     # the other direction with another sample count (the rows are the same: a bug once)
     mdl.ingest("master", telemetry.encode(_tel("master", [0, 0, 0], link={"delay_samples": 30})), 1.0)
     net = {"m2s": {"netem": "delay 100ms", "sent": 1000, "dropped_loss": 12, "loss_rate": 0.012},
@@ -247,7 +249,9 @@ def test_link_health_and_status_text():
     for piece in ("`delay 100ms`", "100.2 / 130.0 ms (4096 packets)", "(30 packets)", "bad_crc 4", "**SAFE STATE**", "55.5 us",
                   "| missed deadlines | – | 9 |", "last: bad field", "| period error p50 | – | 0.0 us |",
                   "| playout delay D (the delay its controller sees) | 132.0 ms | – |",
-                  "310 (arrived late because the receiver itself had stalled)"):
+                  "310 (arrived late because the receiver itself had stalled)",
+                  "| simulated / wall time | – | 12.345 / 12.346 s |", "| 31 (max 3000.2 ms) |",
+                  "| braked by the drives' watchdog | – | **2750 periods** (the loop stalled past the drive timeout) |"):
         assert piece in text, piece
     assert "stale 0" not in text and "-0.0" not in text                # zero counts are not listed
     assert "own stalls" not in text and "(relay " not in text          # issue 20: no jargon

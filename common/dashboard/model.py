@@ -872,10 +872,31 @@ def link_health_markdown(model: DashboardModel, t_now: float | None = None) -> s
                              ("period_error_p99_us", "period error p99", " us"),
                              ("missed_deadlines", "missed deadlines", ""), ("steps", "steps", "")):
         lines.append(f"| {label} | {_fmt(loops['master'].get(key), unit)} | {_fmt(loops['slave'].get(key), unit)} |")
+    # the plant keeps wall time (common.runtime.side_loop): how late the loop ran, and how long
+    # the drives' watchdog held an arm whose loop stalled past arm.drive_timeout_ms
+    tk = {s: model.latest[s] or {} for s in SIDES}
+
+    def _time_kept(m: dict) -> str:
+        if m.get("sim_time_s") is None:
+            return "–"
+        return f"{_fmt(m.get('sim_time_s'), '', 3)} / {_fmt(m.get('wall_time_s'), ' s', 3)}"
+
+    def _late(m: dict) -> str:
+        if m.get("late_steps") is None:
+            return "–"
+        return f"{m['late_steps']} (max {_fmt(m.get('max_late_ms'), ' ms')})"
+
+    def _braked(m: dict) -> str:
+        n = m.get("braked_steps")
+        return "–" if n is None else ("0" if not n else f"**{n} periods** (the loop stalled past the drive timeout)")
+
+    for label, fn in (("simulated / wall time", _time_kept), ("late steps (the arm integrated the periods missed)", _late),
+                      ("braked by the drives' watchdog", _braked)):
+        lines.append(f"| {label} | {fn(tk['master'])} | {fn(tk['slave'])} |")
     rel = net.get("release_error_us") or {}
     if rel or net:
-        lines += ["", f"relay: release error (late release) p50/p99/max {_fmt(rel.get('p50'))} / "
-                  f"{_fmt(rel.get('p99'))} / {_fmt(rel.get('max'), ' us')}; rejected settings: "
+        lines += ["", f"relay: release error (late release) p50/p90/p99/max {_fmt(rel.get('p50'))} / "
+                  f"{_fmt(rel.get('p90'))} / {_fmt(rel.get('p99'))} / {_fmt(rel.get('max'), ' us')}; rejected settings: "
                   f"{net.get('config_errors', 0)}"
                   + (f" (last: {net['last_config_error']})" if net.get("last_config_error") else "")]
     return "\n".join(lines)
