@@ -349,7 +349,9 @@ def run(args: argparse.Namespace) -> int:
                           f"{lk['received']}, lost {lk['lost']}, delay p50 {lk['delay_p50_ms']} ms, p99 "
                           f"{lk['delay_p99_ms']} ms; simulated {s.get('sim_time_s', 0):.3f} s in "
                           f"{s.get('wall_time_s', 0):.3f} s, {s.get('late_steps')} steps late (max "
-                          f"{s.get('max_late_ms', 0):.1f} ms)", flush=True)
+                          f"{s.get('max_late_ms', 0):.1f} ms)"
+                          + (f", braked {s['braked_steps']} periods (stalled past the drive timeout)"
+                             if s.get("braked_steps") else ""), flush=True)
         if tmp is not None:
             tmp.cleanup()
     bad = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT, 130)}
