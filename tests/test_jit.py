@@ -83,8 +83,10 @@ def test_compile_kernels_compiles_once_per_process():
 def test_no_kernel_compiles_after_compile_kernels_not_even_in_a_catch_up():
     """On a new machine the first late step of a demo's slave compiled the catch-up's kernels
     (the observer's prediction, the held torque) in the loop: that step was 1.3 s late and the
-    catch-up over 1.3 s of held torque diverged. After ``compile_kernels`` no step, stalled or
-    not, master or slave, compiles a kernel (a fresh process: no signature known before)."""
+    catch-up over 1.3 s of held torque diverged. The link's reference limiter compiled on the
+    first packet received: a fresh clone's first CI test had its master stalled 1.5 s. After
+    ``compile_kernels`` no step, stalled or not, master or slave, with packets flowing, compiles
+    a kernel (a fresh process: no signature known before)."""
     code = """
 import common.jit as j
 from common.scenario import load_scenario
@@ -95,14 +97,19 @@ from common.control.side import compile_kernels
 sc = load_scenario('paper')
 compile_kernels(sc)
 before = [len(d.signatures) for d in j.DISPATCHERS]
-for side in ('master', 'slave'):
-    clock = FakeClock()
-    node = SideLoop(sc, side_parts(side), clock=clock)
-    for k in range(300):
-        if k == 100:
-            clock.inject_stall(5 * sc.h_ns)   # 5 periods late: a catch-up
+# a master and a slave exchanging packets (the link's limiter runs on what arrives)
+clock = FakeClock()
+nodes = {}
+for side, peer in (('master', 'slave'), ('slave', 'master')):
+    nodes[side] = SideLoop(sc, side_parts(side), clock=clock,
+                           publish_state=lambda b, peer=peer: nodes[peer].inbox.append((clock.now_ns(), b)))
+for k in range(300):
+    if k == 100:
+        clock.inject_stall(5 * sc.h_ns)   # 5 periods late: a catch-up
+    for node in nodes.values():
         node.step()
-    assert node.caught_up_steps > 0, node.caught_up_steps
+for node in nodes.values():
+    assert node.caught_up_steps > 0 and node.link.accepted > 100, (node.caught_up_steps, node.link.accepted)
 after = [len(d.signatures) for d in j.DISPATCHERS]
 print([d.__name__ for d, a, b in zip(j.DISPATCHERS, before, after) if a != b], sum(before))
 """
