@@ -96,13 +96,14 @@ from common.runtime.side_loop import SideLoop
 from common.control.side import compile_kernels
 sc = load_scenario('paper')
 compile_kernels(sc)
-before = [len(d.signatures) for d in j.DISPATCHERS]
-# a master and a slave exchanging packets (the link's limiter runs on what arrives)
+# a master and a slave exchanging packets (the link's limiter runs on what arrives); a
+# SideLoop compiles what its loop needs when it is built (compile_limiter), before any step
 clock = FakeClock()
 nodes = {}
 for side, peer in (('master', 'slave'), ('slave', 'master')):
     nodes[side] = SideLoop(sc, side_parts(side), clock=clock,
                            publish_state=lambda b, peer=peer: nodes[peer].inbox.append((clock.now_ns(), b)))
+before = [len(d.signatures) for d in j.DISPATCHERS]
 for k in range(300):
     if k == 100:
         clock.inject_stall(5 * sc.h_ns)   # 5 periods late: a catch-up

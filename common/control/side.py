@@ -268,7 +268,7 @@ def compile_kernels(scenario: Scenario) -> float:
     loops, so that no real step pays for a compile (seconds, the first time on a machine).
     A catch-up too: its kernels compiled on the first late step of a new machine, which made
     that step 1.3 s late, and a catch-up over 1.3 s of held torque diverged (a demo's slave).
-    And the link's reference limiter, which first runs when a packet arrives."""
+    The link's reference limiter: ``common.wire.limiter.compile_limiter``."""
     global _kernels_ready
     if _kernels_ready:
         return 0.0
@@ -279,15 +279,6 @@ def compile_kernels(scenario: Scenario) -> float:
     x0 = core.own_state_estimate_tuple()
     core.step(x0, x0, np.zeros(3), False)
     core.catch_up(1)
-    # the reference limiter runs on the first packet received: in a fresh clone's first demo
-    # that compile stalled the master 1.5 s (CI), its drives braked, and it jumped on resuming
-    from common.wire.limiter import ReferenceLimiter
-
-    lk = scenario.link
-    lim = ReferenceLimiter((lk.max_speed_mps, lk.max_speed_mps, lk.max_rate_radps),
-                           (lk.max_accel_mps2, lk.max_accel_mps2, lk.max_angular_accel_radps2), scenario.h_s)
-    for t_ns in (0, scenario.h_ns):
-        lim.step(x0, x0, t_ns)
     _kernels_ready = True
     return time.perf_counter() - t0
 

@@ -70,7 +70,10 @@ class SideLoop:
         self.h_s = sc.h_s
         self.h_ns = sc.h_ns
         self.core = SideCore(sc, side, np.random.default_rng(noise_seed(sc.sim.seed, side)))
-        self.kernel_load_s = compile_kernels(sc)  # before the loop, not in its first step
+        from common.wire.limiter import compile_limiter
+
+        # before the loop, not in its first step (or at its first packet)
+        self.kernel_load_s = compile_kernels(sc) + compile_limiter(sc.h_s)
         self.key = resolve_key(sc.realtime)
         self.link = Link(sc.link, sc.h_s, self.peer, self.key)
         # a random nonce per process start: the peer's Link tells our restart from a replay

@@ -103,6 +103,28 @@ class ReferenceLimiter:
 
 F_CHANGED, F_NEXT_CHANGED, F_IMPLAUSIBLE, F_INPUT_MOVED = 1, 2, 4, 8
 
+_compiled = False
+
+
+def compile_limiter(h_s: float) -> float:
+    """Compile ``limit_step`` (or load it from numba's disk cache) by stepping a throwaway
+    limiter; returns the seconds it took, 0 once done in this process. The real-time sides
+    call it before their loops with ``common.control.side.compile_kernels``: otherwise it
+    compiled on the first packet received, in the loop (a fresh clone's first CI test: the
+    master stalled 1.5 s, its drives braked, and it jumped on resuming)."""
+    global _compiled
+    if _compiled:
+        return 0.0
+    import time
+
+    t0 = time.perf_counter()
+    lim = ReferenceLimiter((3.0, 3.0, 3.0), (300.0, 300.0, 300.0), h_s)
+    x = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    for t_ns in (0, 1_000_000):
+        lim.step(x, x, t_ns)
+    _compiled = True
+    return time.perf_counter() - t0
+
 
 @kernel
 def _axes(L, p0, p1, p2, vf0, vf1, vf2, x, dt_s, out, o):
