@@ -186,8 +186,9 @@ def test_past_the_drive_timeout_the_brakes_hold_the_arm():
     arm.step_scalar(1.5, -0.4, 0.2)
     q, dq, t1 = arm.skel.getPositions().copy(), arm.skel.getVelocities().copy(), arm.t_s
     held_c = arm._applied + arm.joint_disturbance(arm._applied_t_s)
-    assert arm.advance_held(30) == 30 and not arm.braked
+    assert arm.advance_held(30) == 30 and not arm.braked and arm.braked_periods == 0
     assert arm.advance_held(170) == 170 and arm.braked   # 20 more held, then 150 braked
+    assert arm.braked_periods == 150
     q_ref, _ = held_torque_reference(sc.arm, sc.h_s, q, dq, t1, held_c, 50)
     np.testing.assert_allclose(arm.skel.getPositions(), q_ref, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(arm.skel.getVelocities(), np.zeros(3))

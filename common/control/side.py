@@ -248,11 +248,9 @@ class SideCore:
         disturbance estimate kept). The lockstep never calls this.
         Returns the substeps done (0 before the first step)."""
         arm = self.arm
-        periods = arm._held_periods
         done = arm.advance_held(n)
         if done:
-            held = max(0, min(done, arm.drive_timeout_periods - periods))
-            self.observer.predict(held, self.state[S_V:S_V + 3])
+            self.observer.predict(done - arm.braked_periods, self.state[S_V:S_V + 3])
             if arm.braked:   # the drives report their brakes: the hand at rest where it stopped
                 self.observer.brake(arm.kinematics()[2])
         return done

@@ -144,6 +144,7 @@ class Arm:
         self._applied = None
         self._held_periods = 0   # periods integrated with no new command since the last one
         self.braked = False      # the drives' brakes hold the joints (until the next command)
+        self.braked_periods = 0  # of the last advance_held call's steps, those braked
 
     def joint_disturbance(self, t_s: float) -> np.ndarray:
         """B_q(t): the bounded external joint disturbance of section 4."""
@@ -241,8 +242,9 @@ class Arm:
         time. Once no command has come for ``drive_timeout_periods`` (consecutive calls
         count together) the drives' watchdog engages the holding brakes: the joints stop
         and stay where they are (an ideal brake) for the rest, and ``braked`` is True until
-        the next ``advance``. Returns the steps done (0 before any ``advance``: nothing is
-        held yet)."""
+        the next ``advance``; ``braked_periods`` says how many of this call's steps were
+        braked. Returns the steps done (0 before any ``advance``: nothing is held yet)."""
+        self.braked_periods = 0
         if n <= 0 or self._applied is None:
             return 0
         n = int(n)
@@ -258,6 +260,7 @@ class Arm:
         self._held_periods = held_before + k
         if n > k:
             self._brake(n - k)
+        self.braked_periods = n - k
         return n
 
     def _brake(self, n: int) -> None:

@@ -210,11 +210,10 @@ class SideLoop:
             if timing.missed:  # this side stalled since its last wake (Link.receiver_stalled)
                 self.link.receiver_stalled(now - timing.period_ns, now)
                 # the periods that went by without a step: the arm moved on meanwhile
-                held = self.core.arm._held_periods
                 self.caught_up_steps += self.core.catch_up(timing.missed)
                 self.stalled_steps += 1
-                if self.core.arm.braked:
-                    braked = self.core.arm._held_periods - max(held, self.core.arm.drive_timeout_periods)
+                braked = self.core.arm.braked_periods
+                if braked:
                     self.braked_steps += braked
                     log(self.side_name, f"stalled {timing.missed * self.h_s * 1e3:.0f} ms: no command for "
                                         f"{self.scenario.arm.drive_timeout_ms:g} ms, the drives braked the arm "
