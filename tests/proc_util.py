@@ -34,15 +34,21 @@ class Procs:
     def wait(self, name: str, timeout_s: float) -> int:
         return self.procs[name].wait(timeout_s)
 
-    def kill(self, name: str, sig=signal.SIGKILL) -> None:
+    def kill(self, name: str, sig=signal.SIGKILL, timeout_s: float = 5.0) -> float:
+        """Send ``sig`` and wait up to ``timeout_s`` for the exit, then SIGKILL; returns the
+        seconds the process took to exit (or to be killed)."""
         p = self.procs[name]
+        t0 = time.monotonic()
         if p.poll() is None:
             p.send_signal(sig)
             try:
-                p.wait(5)
+                p.wait(timeout_s)
             except subprocess.TimeoutExpired:
+                p.send_signal(signal.SIGUSR1)  # its threads' stacks into its log (StopFlag)
+                time.sleep(0.5)
                 p.kill()
                 p.wait(5)
+        return time.monotonic() - t0
 
     def stop_all(self) -> None:
         for p in self.procs.values():

@@ -34,8 +34,8 @@ def _ports():
 def _run_trio(out, stall: tuple[str, float, float] | None = None, run_s: float = RUN_S,
               telemetry_of: str | None = None):
     """Slave, relay and master for ``run_s`` at DELAY_MS; ``stall``: (process, at_s, for_ms)
-    SIGSTOPs that process for ``for_ms`` at ``at_s`` after the master started, as a host
-    that does not schedule it would. Returns (scenario, side summaries, combined trace, relay
+    SIGSTOPs that process for ``for_ms`` at ``at_s`` after the master's first telemetry
+    message (its loop running), as a host that does not schedule it would. Returns (scenario, side summaries, combined trace, relay
     summary, the stall's start on the trace's time axis or None); with ``telemetry_of`` (a
     side) also that side's telemetry messages and the stall's end (SIGCONT, monotonic ns)."""
     ports = _ports()
@@ -55,6 +55,13 @@ def _run_trio(out, stall: tuple[str, float, float] | None = None, run_s: float =
             tel = Telemetry(ports[telemetry_of], telemetry_of)
         if stall is not None:
             who, at_s, for_ms = stall
+            # timed from the master's loop, not its process: under load its imports and kernel
+            # loading took 3 s once (CI), and the stall landed before the window the test reads
+            started = Telemetry(ports["master"], "master")
+            try:
+                assert started.wait_for(lambda m: True, 60.0) is not None, procs.log("master")
+            finally:
+                started.close()
             time.sleep(at_s)
             pid = procs.procs[who].pid
             stop_ns = time.monotonic_ns()  # the clock the sides stamp their samples with
@@ -64,8 +71,9 @@ def _run_trio(out, stall: tuple[str, float, float] | None = None, run_s: float =
             cont_ns = time.monotonic_ns()
         for name in ("master", "slave"):
             assert procs.wait(name, run_s + 30) == 0, procs.log(name)
-        procs.kill("netem", signal.SIGINT)
-        assert procs.procs["netem"].returncode == 0, procs.log("netem")
+        # the relay's exit (summary, session close) took over 5 s once on a loaded CI host
+        exit_s = procs.kill("netem", signal.SIGINT, timeout_s=30.0)
+        assert procs.procs["netem"].returncode == 0, (exit_s, procs.log("netem"))
     finally:
         if tel is not None:
             tel.close()
@@ -174,7 +182,7 @@ def test_lockstep_and_realtime_agree(trio):
                                                      abs=_stall_allowance_m(tr, parts, netem))
 
 
-STALL_AT_S, STALL_MS = 4.5, 300.0  # at_s: after starting the master, which then imports for ~1 s
+STALL_AT_S, STALL_MS = 3.5, 300.0  # at_s: after the master's loop started
 
 
 def test_own_stall_does_not_raise_playout_delay(tmp_path):
@@ -202,7 +210,7 @@ def test_own_stall_does_not_raise_playout_delay(tmp_path):
     assert not link["lost"] and not any(link["dropped"].values())
 
 
-LONG_STALL_AT_S, LONG_STALL_MS, LONG_RUN_S = 4.0, 3000.0, 12.0
+LONG_STALL_AT_S, LONG_STALL_MS, LONG_RUN_S = 3.0, 3000.0, 12.0
 
 
 def test_long_own_stall_does_not_raise_playout_delay(tmp_path):
@@ -343,6 +351,27 @@ def test_master_without_peer_says_it_holds_the_start_pose(tmp_path):
     assert "safe state" not in log, log
     s = json.loads((tmp_path / "master.json").read_text())
     assert s["link"]["safe_state_entries"] == 0 and s["link"]["received"] == 0 and not s["safe_at_exit"]
+
+
+def test_sigusr1_prints_every_threads_stack_and_the_process_goes_on(tmp_path):
+    """What a process that does not stop is waiting for: the tests send SIGUSR1 before they
+    SIGKILL one (Procs.kill), so its log shows the stacks."""
+    procs = Procs(tmp_path)
+    try:
+        procs.start("netem", ["-m", "netem", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"])
+        t_end = time.monotonic() + 30
+        while "stats on" not in procs.log("netem") and time.monotonic() < t_end:
+            time.sleep(0.1)
+        os.kill(procs.procs["netem"].pid, signal.SIGUSR1)
+        t_end = time.monotonic() + 10
+        while "run_release" not in procs.log("netem") and time.monotonic() < t_end:
+            time.sleep(0.1)
+        assert procs.procs["netem"].poll() is None, procs.log("netem")
+        assert procs.kill("netem", signal.SIGINT) < 5.0 and procs.procs["netem"].returncode == 0, procs.log("netem")
+    finally:
+        procs.stop_all()
+    log = procs.log("netem")
+    assert "Current thread" in log and "in run_release" in log and "stopped:" in log, log
 
 
 def test_bad_cli_value_is_a_user_error(tmp_path):

@@ -11,6 +11,7 @@ import dataclasses
 import gc
 import math
 import os
+import faulthandler
 import signal
 import sys
 import threading
@@ -77,6 +78,9 @@ class StopFlag:
     def install(self) -> "StopFlag":
         for sig in (signal.SIGINT, signal.SIGTERM):
             self._previous[sig] = signal.signal(sig, lambda *_: self.event.set())
+        # `kill -USR1 PID` prints every Python thread's stack to stderr: what a process that
+        # does not stop is waiting for (the tests send it before they SIGKILL one)
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
         return self
 
     def restore(self) -> None:
