@@ -144,3 +144,24 @@ def test_packet_path_children_report_cpu_per_message():
 
     assert _cpu_line("ready\ncpu_s 0.25 2000\n") == (0.25, 2000)
     assert _cpu_line("accepted 4000 of 4000\n") is None and _cpu_line(None) is None
+
+
+def test_traffic_floor_carries_the_demos_messages_and_compares_its_cpu():
+    """Three bare processes as the demo is wired: each side receives the other's 1 kHz
+    stream through the relay (every message of its window but the delay's worth still in
+    flight), and the bench reports the demo's three processes over their total."""
+    from common.tools.bench.traffic_floor import bench_traffic_floor
+
+    res = bench_traffic_floor(1.0, fifo=False, delay_ms=20.0, warmup_s=1.0)
+    assert set(res["cpu_cores"]) == {"relay", "master", "slave"}
+    # ~1,000 per side per second; the relay releases both directions: ~2,000
+    for side in ("master", "slave"):
+        assert 850 <= res["messages"][side] <= 1100, res["messages"]
+    assert 1700 <= res["messages"]["relay"] <= 2200, res["messages"]
+    assert all(0 < c < 2.0 for c in res["cpu_cores"].values()), res["cpu_cores"]
+    assert res["cpu_total_cores"] == pytest.approx(sum(res["cpu_cores"].values()))
+    fifo = {"cpu_cores": {"slave": 0.4, "netem": 0.5, "master": 0.3, "dashboard": 0.1}}
+    flat = flat_results({"realtime": {"fifo": fifo, "traffic_floor_fifo": {"cpu_total_cores": 0.8}}})
+    assert flat["realtime_fifo_cpu_over_traffic_floor"] == pytest.approx(1.2 / 0.8)   # the dashboard left out
+    assert flat["traffic_floor_fifo_cpu_total_cores"] == 0.8
+    assert flat_results({"realtime": {"fifo": fifo}})["realtime_fifo_cpu_over_traffic_floor"] is None

@@ -17,7 +17,11 @@ Sections (each can be skipped; skipped sections are ``null`` in bench.json):
 - ``lockstep``: simulated seconds per wall second of the paper scenario in lockstep
   (``common.tools.sim.simulate``), default controller and PD;
 - ``realtime``: ``bilateral demo`` (master, slave, relay, dashboard) at 1 kHz, with and
-  without SCHED_FIFO: period error p50/p99/max, missed deadlines, relay release error;
+  without SCHED_FIFO: period error p50/p99/max, missed deadlines, relay release error,
+  each process's CPU; and the CPU floor of the same traffic with no work (``traffic_floor``:
+  a bare relay and two bare 1 kHz sides, 4,000 messages a second), right after the demo,
+  so that the demo's CPU is also reported as a ratio to what the host charges for the
+  messages alone;
 - ``packet_path``: one-way latency, two processes on loopback at 1 kHz, of our packet
   path (encode -> put -> subscriber -> decode -> ``Link.receive``) against a bare
   zenoh-python pair with 200-byte payloads (no emulator); clocks: ``time.monotonic_ns``;

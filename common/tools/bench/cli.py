@@ -24,6 +24,7 @@ from common.tools.bench.report import (
     summary_screen,
     targets_table,
 )
+from common.tools.bench.traffic_floor import bench_traffic_floor
 from common.tools.bench.step_cost import (
     bench_lockstep,
     bench_lockstep_profile,
@@ -142,6 +143,12 @@ def run(args: argparse.Namespace) -> int:
             except Exception as exc:  # keep the rest of the bench
                 log(f"  real-time run failed: {exc}")
                 r["realtime"][name] = None
+        # the CPU of the demo's traffic with no work, right after the demo it is compared with
+        try:
+            r["realtime"]["traffic_floor_fifo"] = bench_traffic_floor(min(rt_s, 30.0), fifo=True)
+        except Exception as exc:
+            log(f"  traffic floor failed: {type(exc).__name__}: {exc}")
+            r["realtime"]["traffic_floor_fifo"] = None
 
     if args.skip_latency:
         r["packet_path"] = None

@@ -43,6 +43,12 @@ def flat_results(r: dict) -> dict:
         out[f"realtime_{name}_missed_over_floor"] = None if missed is None or fl is None else missed / max(fl, 1)
         out[f"realtime_{name}_sim_over_wall_min"] = run.get("sim_over_wall_min")
         out[f"realtime_{name}_cpu_total_cores"] = run.get("cpu_total_cores")
+    # the demo's three real-time processes against the same traffic with no work (traffic_floor)
+    tf = rt.get("traffic_floor_fifo") or {}
+    out["traffic_floor_fifo_cpu_total_cores"] = tf.get("cpu_total_cores")
+    three = [((fifo or {}).get("cpu_cores") or {}).get(n) for n in ("master", "slave", "netem")]
+    out["realtime_fifo_cpu_over_traffic_floor"] = (ratio(sum(three), tf.get("cpu_total_cores"))
+                                                   if None not in three else None)
     src = fifo or normal or {}
     out["relay_release_error_p50_us"] = src.get("relay_release_error_p50_us")
     out["relay_release_error_p99_us"] = src.get("relay_release_error_p99_us")
@@ -140,6 +146,15 @@ def render_markdown(r: dict) -> str:
                 lines.append(f"| {label}, {s['duration_s']:g} s (CPU over the last {_fmt(s.get('cpu_window_s'), 0)} s) | "
                              + " | ".join(_fmt(s["cpu_cores"].get(n), 2) for n in names)
                              + f" | {_fmt(s['cpu_total_cores'], 2)} | {_fmt(sw[0], 5)} | {_fmt(sw[1], 5)} |")
+            tf = rt.get("traffic_floor_fifo")
+            if tf:
+                by = {"master": "master", "slave": "slave", "netem": "relay"}
+                lines.append(f"| SCHED_FIFO, {tf['duration_s']:g} s, *floor: the same traffic, no work (bare relay "
+                             f"and sides, {tf['payload_bytes']} B each way each ms)* | "
+                             + " | ".join(_fmt(tf["cpu_cores"].get(by.get(n, n)), 2) for n in names)
+                             + f" | {_fmt(tf['cpu_total_cores'], 2)} | | |")
+                lines.append("| **master + slave + relay over the floor, SCHED_FIFO** |" + " |" * len(names)
+                             + f" **{_fmt(flat.get('realtime_fifo_cpu_over_traffic_floor'), 2)}** | | |")
             lines.append("")
     pp = r.get("packet_path")
     if pp:
