@@ -38,6 +38,7 @@ from netem.network import NetworkFlags, add_network_arguments
 
 DIRECTIONS = ("m2s", "s2m")
 STATS_RATE_HZ = 10.0
+PERCENTILE_RATE_HZ = 1.0   # the stats' delay and release-error percentiles (Relay.stats)
 # the release error a wake-up may keep at its p99 (AdaptiveSpin), of the 250 us target
 SPIN_ALLOWANCE_US = 150.0
 
@@ -91,6 +92,10 @@ class ReleaseErrors:
         if err_ns > self.max_ns:
             self.max_ns = err_ns
 
+    @property
+    def count(self) -> int:
+        return self._n
+
     def snapshot(self) -> "ReleaseErrors":
         """A copy, for ``stats`` away from the release thread's lock."""
         c = ReleaseErrors.__new__(ReleaseErrors)
@@ -121,6 +126,7 @@ class Relay:
         self.spin = AdaptiveSpin(self.spin_ns, None if spin_allowance_us is None else int(spin_allowance_us * 1e3),
                                  out_of_reach="max")   # its release error is the emulator's accuracy
         self.spin_total_ns = 0
+        self._percentiles: dict = {}   # the last computed (stats)
         self.wakes = 0
         self.clock_ns = clock_ns
         self.cond = threading.Condition()
@@ -239,9 +245,13 @@ class Relay:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
 
-    def stats(self) -> dict:
+    def stats(self, percentiles: bool = True) -> dict:
+        """Counters, delays and release errors. The percentiles (p50/p99 of each direction's
+        last 65536 delays, p50/p90/p99 of 2^17 release errors) cost 4-6 ms of a core to
+        compute; ``percentiles=False`` repeats the last computed ones (None before the
+        first), for a caller that publishes more often than they can change."""
         # Under the lock only what is cheap: the counters and a copy of each delay ring.
-        # The percentiles of 65536 delays (0.35-1 ms) would hold up arrivals and releases.
+        # The percentiles would hold up arrivals and releases.
         with self.cond:
             out = {}
             rings = {}
@@ -249,15 +259,24 @@ class Relay:
                 imp = em.impairment
                 out[d] = {**em.stats(percentiles=False), "netem": imp.to_netem(), "impairment": to_dict(imp),
                           "received": self.received[d], "published": self.published[d]}
-                rings[d] = em.delay_samples()
+                if percentiles:
+                    rings[d] = em.delay_samples()
             out["config_errors"] = self.config_errors
             out["config_applied"] = self.config_applied
             out["last_config_error"] = self.last_config_error
             out["publish_errors"] = self.publish_errors
-            errors = self.errors.snapshot()
-        for d, ring in rings.items():
-            out[d]["delay_ms_p50"], out[d]["delay_ms_p99"] = delay_percentiles_ms(ring)
-        out["release_error_us"] = errors.stats()
+            errors = self.errors.snapshot() if percentiles else None
+            max_ns, n_errors = self.errors.max_ns, self.errors.count
+        if percentiles:
+            pct = {d: delay_percentiles_ms(ring) for d, ring in rings.items()}
+            pct["release_error_us"] = errors.stats()
+            self._percentiles = pct
+        pct = self._percentiles
+        for d in self.emulators:
+            out[d]["delay_ms_p50"], out[d]["delay_ms_p99"] = pct.get(d, (None, None))
+        re = dict(pct.get("release_error_us") or {"p50": None, "p90": None, "p99": None})
+        re["max"], re["n"] = (max_ns / 1e3 if n_errors else None), n_errors   # always current
+        out["release_error_us"] = re
         sp = self.spin
         out["spin"] = {"spin_us": sp.spin_ns / 1e3, "wakes": self.wakes, "spin_s": self.spin_total_ns / 1e9,
                        "sleep_late_p50_us": None if sp.late_p50_ns is None else sp.late_p50_ns / 1e3,
@@ -352,18 +371,23 @@ def run(args: argparse.Namespace) -> int:
                      f"{keys.net_slave_state}")
         from common.runtime.loop import scheduling_line
         log("netem", f"scheduling: {scheduling_line(requested, fifo, (False, ''), memory)}")
-        log("netem", f"stats on {keys.netem_stats} at {STATS_RATE_HZ:g} Hz; live config on {keys.netem_config}")
+        log("netem", f"stats on {keys.netem_stats} at {STATS_RATE_HZ:g} Hz (percentiles at {PERCENTILE_RATE_HZ:g} Hz); live config on {keys.netem_config}")
         duration = sc.realtime.duration_s
         t_end = time.monotonic() + duration if duration else None
         period = 1.0 / STATS_RATE_HZ
         next_t = time.monotonic()
+        published = 0
         while not stop.is_set():
             now = time.monotonic()
             if t_end is not None and now >= t_end:
                 break
             if now >= next_t:
                 next_t += period
-                data = json.dumps(json_safe(relay.stats()), separators=(",", ":")).encode()
+                # the percentiles once a second (PERCENTILE_RATE_HZ): at 10 Hz they took 0.06 of a core
+                every = max(1, round(STATS_RATE_HZ / PERCENTILE_RATE_HZ))
+                st = relay.stats(percentiles=published % every == 0)
+                published += 1
+                data = json.dumps(json_safe(st), separators=(",", ":")).encode()
                 try:
                     pub_stats.put(data)
                 except Exception:

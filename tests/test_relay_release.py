@@ -71,3 +71,32 @@ def test_the_release_spin_follows_the_measured_wake_up_lateness():
     for _ in range(1000):
         fixed.spin.add(60_000)
     assert fixed.spin.update() == 200_000
+
+
+def test_stats_without_percentiles_repeat_the_last_ones_and_keep_the_counters_current():
+    """The relay publishes its stats at 10 Hz and computes the percentiles once a second
+    (4-6 ms of a core each time): in between, the counters and the release error's max
+    and count move on, the percentiles are those of the last full call."""
+    relay, clock, out = relay_with_clock(spin_us=0.0)
+    assert relay.stats(percentiles=False)["release_error_us"]["p99"] is None   # none computed yet
+    assert relay.stats(percentiles=False)["m2s"]["delay_ms_p50"] is None
+    for k in range(3):
+        clock.now = k * 100_000
+        relay.arrive("m2s", b"x")
+    clock.now = DELAY_NS + 200_000
+    relay.release_burst()
+    full = relay.stats()
+    assert full["release_error_us"]["n"] == 3 and full["m2s"]["delivered"] == 3
+    assert abs(full["m2s"]["delay_ms_p50"] - DELAY_NS / 1e6) < 0.5
+    clock.now = 10 * DELAY_NS
+    relay.arrive("m2s", b"y")
+    clock.now = 11 * DELAY_NS + 3_000_000   # released 3 ms late: a new max
+    relay.release_burst()
+    cheap = relay.stats(percentiles=False)
+    assert cheap["m2s"]["delivered"] == 4 and cheap["release_error_us"]["n"] == 4
+    assert cheap["release_error_us"]["max"] > 2_900 > full["release_error_us"]["max"]
+    for q in ("p50", "p90", "p99"):
+        assert cheap["release_error_us"][q] == full["release_error_us"][q]
+    assert cheap["m2s"]["delay_ms_p99"] == full["m2s"]["delay_ms_p99"]
+    again = relay.stats()
+    assert again["release_error_us"]["p99"] > full["release_error_us"]["p99"]   # recomputed
