@@ -14,22 +14,17 @@ from __future__ import annotations
 import collections
 import json
 import os
-import resource
 import subprocess
 import sys
 import threading
 import time
 
 from common.tools.bench.machine import ROOT, _child_env, free_port_block, log
+from common.tools.bench.packet_path import _cpu_s
 from common.tools.bench.report import _fmt
 
 PAYLOAD_B = 148
 _ROLES = ("relay", "master", "slave")
-
-
-def _cpu_s() -> float:
-    ru = resource.getrusage(resource.RUSAGE_SELF)
-    return ru.ru_utime + ru.ru_stime
 
 
 def _session(listen: str, connect: list[str]):
