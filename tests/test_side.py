@@ -73,3 +73,36 @@ def test_reset_starts_the_side_over():
     first = run()
     core.reset()
     np.testing.assert_array_equal(run(), first)
+
+
+def test_trace_buffer_returns_each_steps_fields_across_chunks():
+    """The trace stores a step's record as one row and splits it into fields on read: each
+    field is the record's, over a chunk boundary, and the force channel's next to it."""
+    from common.runtime.trace import TRACE_FIELDS, TraceBuffer
+
+    class Channel:
+        def __init__(self, k):
+            self.sent_force = (k, -k, 0.5 * k)
+            self.record = ((2.0 * k, 0.0, 1.0), 3.0 * k)
+
+    rng = np.random.default_rng(7)
+    buf = TraceBuffer()
+    n = TraceBuffer.CHUNK + 10
+    recs = [StepRecord(rng.normal(size=RECORD_SIZE)) for _ in range(n)]
+    for k, rec in enumerate(recs):
+        buf.append(rec, k, 1000 * k, k % 3 == 0, Channel(float(k)), 7 * k)
+    tr = buf.arrays()
+    assert set(TRACE_FIELDS) | {"safe", "sample_ns", "j", "sim_ns"} == set(tr)
+    for k in (0, 1, TraceBuffer.CHUNK - 1, TraceBuffer.CHUNK, n - 1):
+        r = recs[k]
+        np.testing.assert_array_equal(tr["chi"][k], r.chi)
+        np.testing.assert_array_equal(tr["chi_dot"][k], r.chi_dot)
+        np.testing.assert_array_equal(tr["chi_hat"][k], r.x_hat[:3])
+        np.testing.assert_array_equal(tr["chi_dot_hat"][k], r.x_hat[3:])
+        for f in ("theta_hat", "theta_true", "s", "u", "tau", "force_ext", "x_d"):
+            np.testing.assert_array_equal(tr[f][k], getattr(r, f))
+        np.testing.assert_array_equal(tr["force_sent"][k], (k, -k, 0.5 * k))
+        np.testing.assert_array_equal(tr["force_rendered"][k], (2.0 * k, 0.0, 1.0))
+        assert tr["energy_j"][k, 0] == 3.0 * k and tr["sim_ns"][k] == 7 * k and tr["j"][k] == k
+        assert tr["sample_ns"][k] == 1000 * k and tr["safe"][k] == (k % 3 == 0)
+    assert all(len(v) == n for v in tr.values())

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.control.side import ROW_LAYOUT, ROW_WIDTH
+
 TRACE_FIELDS = {"chi": 3, "chi_dot": 3, "chi_hat": 3, "chi_dot_hat": 3, "theta_hat": 3, "theta_true": 3,
                 "s": 3, "u": 3, "tau": 3, "force_ext": 3, "x_d": 6,
                 # the force channel (common.control.architecture.ForceChannel): the packet's
@@ -14,10 +16,17 @@ TRACE_FIELDS = {"chi": 3, "chi_dot": 3, "chi_hat": 3, "chi_dot_hat": 3, "theta_h
                 "force_sent": 3, "force_rendered": 3, "energy_j": 1}
 
 
+# the trace fields a StepRecord's row holds (one copy per step), and the force channel's
+_ROW_FIELDS = tuple((name, a, w) for name, a, w in ROW_LAYOUT)
+_CHANNEL_FIELDS = {k: n for k, n in TRACE_FIELDS.items() if k not in {name for name, _, _ in ROW_LAYOUT}}
+
+
 class TraceBuffer:
     """Per-step record of one side (the lockstep's trace, one side), in chunks of
     preallocated arrays so appending costs no allocation per step; bounded by
-    ``max_steps`` (the oldest chunks are dropped beyond it)."""
+    ``max_steps`` (the oldest chunks are dropped beyond it). A step's record goes in as
+    its one 36-float row (``StepRecord.row``), split into fields by ``arrays()``: one copy
+    a step instead of eleven (4-5 us against 10-15 us a step)."""
 
     CHUNK = 4096
 
@@ -27,7 +36,8 @@ class TraceBuffer:
         self._i = self.CHUNK
 
     def _new_chunk(self) -> dict:
-        c = {k: np.full((self.CHUNK, n), np.nan) for k, n in TRACE_FIELDS.items()}
+        c = {"row": np.full((self.CHUNK, ROW_WIDTH), np.nan)}
+        c.update({k: np.full((self.CHUNK, n), np.nan) for k, n in _CHANNEL_FIELDS.items()})
         c["safe"] = np.zeros(self.CHUNK, dtype=bool)
         c["sample_ns"] = np.zeros(self.CHUNK, dtype=np.int64)
         c["j"] = np.zeros(self.CHUNK, dtype=np.int64)
@@ -41,17 +51,7 @@ class TraceBuffer:
     def append(self, rec, j: int, sample_ns: int, safe: bool, channel=None, sim_ns: int | None = None) -> None:
         c = self.chunks[-1] if self._i < self.CHUNK else self._new_chunk()
         i = self._i
-        c["chi"][i] = rec.chi
-        c["chi_dot"][i] = rec.chi_dot
-        c["chi_hat"][i] = rec.x_hat[:3]
-        c["chi_dot_hat"][i] = rec.x_hat[3:]
-        c["theta_hat"][i] = rec.theta_hat
-        c["theta_true"][i] = rec.theta_true
-        c["s"][i] = rec.s
-        c["u"][i] = rec.u
-        c["tau"][i] = rec.tau
-        c["force_ext"][i] = rec.force_ext
-        c["x_d"][i] = rec.x_d
+        c["row"][i] = rec.row()
         if channel is not None:
             c["force_sent"][i] = channel.sent_force
             c["force_rendered"][i] = channel.record[0]
@@ -70,7 +70,11 @@ class TraceBuffer:
             return out
         parts = list(self.chunks)
         last = self._i
-        return {k: np.concatenate([p[k] for p in parts[:-1]] + [parts[-1][k][:last]]) for k in parts[0]}
+        out = {k: np.concatenate([p[k] for p in parts[:-1]] + [parts[-1][k][:last]]) for k in parts[0]}
+        row = out.pop("row")
+        for name, a, w in _ROW_FIELDS:
+            out[name] = row[:, a:a + w].copy()
+        return out
 
 
 def combined_trace(master: dict, slave: dict, h_s: float) -> dict:
