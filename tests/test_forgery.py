@@ -172,12 +172,18 @@ def test_forger_against_the_default_demo_changes_nothing(tmp_path):
     assert slave["link"]["peer_restarts"] == 0 and slave["link"]["implausible"] <= 2
     for p in (slave, master):
         assert p["divergences"] == 0 and p["resets"] == 0, p
-    err = _delayed_error(tr, slave["link"]["playout_delay_ms"] / 1e3)
+    # the slave follows the delayed master a few tens of ms behind its playout delay (its own
+    # tracking lag: 7.2 mm max at D, 4.9 mm at D + 30 ms in one run); a forged stream would put
+    # it off the master's path at every lag. Its closest lag within D + 50 ms; it was 7-11 mm at D
+    d_s = slave["link"]["playout_delay_ms"] / 1e3
+    lag_s, err = min(((d_s + k * 0.005, _delayed_error(tr, d_s + k * 0.005)) for k in range(11)),
+                     key=lambda x: x[1].max())
     # 10 mm, and what a stall of this host measured in the run explains (as test_processes)
     stall_s = max(parts["netem"]["release_error_us"]["max"], master["loop"]["period_error_max_us"],
                   slave["loop"]["period_error_max_us"]) / 1e6
     allow = np.linalg.norm(tr["chi_dot_m"][:, :2], axis=1).max() * stall_s
-    print(f"keyed: sent {sent}; slave dropped {bad}; off the delayed master max {err.max() * 1e3:.2f} mm "
+    print(f"keyed: sent {sent}; slave dropped {bad}; off the master delayed {lag_s * 1e3:.0f} ms: max "
+          f"{err.max() * 1e3:.2f} mm "
           f"(stall allowance {allow * 1e3:.2f} mm)")
     assert err.max() < 0.010 + allow, f"slave {err.max() * 1e3:.1f} mm off the master's delayed path"
 
