@@ -250,7 +250,15 @@ def _same_text(shown: str, want: str) -> bool:
 
 
 def _open_tab(page, name: str) -> None:
-    page.get_by_role("tab", name=name, exact=True).first.click()
+    """Select a dock tab and check that it is selected. A tab opens no page: the click does
+    not wait for navigations (in a clean-clone CI run, beside a real master compiling its
+    kernels, Playwright's wait for "scheduled navigations" after a click that had landed
+    timed out at 30 s)."""
+    from playwright.sync_api import expect
+
+    tab = page.get_by_role("tab", name=name, exact=True).first
+    tab.click(no_wait_after=True, timeout=60_000)
+    expect(tab).to_have_attribute("aria-selected", "true", timeout=30_000)
     page.wait_for_timeout(300)
 
 
