@@ -247,7 +247,7 @@ class Relay:
 
     def stats(self, percentiles: bool = True) -> dict:
         """Counters, delays and release errors. The percentiles (p50/p99 of each direction's
-        last 65536 delays, p50/p90/p99 of 2^17 release errors) cost 4-6 ms of a core to
+        last 65536 delays, p50/p90/p99 of 2^17 release errors) cost 2.5-6 ms of a core to
         compute; ``percentiles=False`` repeats the last computed ones (None before the
         first), for a caller that publishes more often than they can change."""
         # Under the lock only what is cheap: the counters and a copy of each delay ring.
@@ -377,14 +377,14 @@ def run(args: argparse.Namespace) -> int:
         period = 1.0 / STATS_RATE_HZ
         next_t = time.monotonic()
         published = 0
+        # the percentiles once a second: at 10 Hz they took the main thread 0.048 -> 0.015 cores
+        every = max(1, round(STATS_RATE_HZ / PERCENTILE_RATE_HZ))
         while not stop.is_set():
             now = time.monotonic()
             if t_end is not None and now >= t_end:
                 break
             if now >= next_t:
                 next_t += period
-                # the percentiles once a second (PERCENTILE_RATE_HZ): at 10 Hz they took 0.06 of a core
-                every = max(1, round(STATS_RATE_HZ / PERCENTILE_RATE_HZ))
                 st = relay.stats(percentiles=published % every == 0)
                 published += 1
                 data = json.dumps(json_safe(st), separators=(",", ":")).encode()

@@ -35,9 +35,10 @@ def _run_trio(out, stall: tuple[str, float, float] | None = None, run_s: float =
               telemetry_of: str | None = None):
     """Slave, relay and master for ``run_s`` at DELAY_MS; ``stall``: (process, at_s, for_ms)
     SIGSTOPs that process for ``for_ms`` at ``at_s`` after the master's first telemetry
-    message (its loop running), as a host that does not schedule it would. Returns (scenario, side summaries, combined trace, relay
-    summary, the stall's start on the trace's time axis or None); with ``telemetry_of`` (a
-    side) also that side's telemetry messages and the stall's end (SIGCONT, monotonic ns)."""
+    message (its loop running), as a host that does not schedule it would. Returns
+    (scenario, side summaries, combined trace, relay summary, the stall's start on the
+    trace's time axis or None); with ``telemetry_of`` (a side) also that side's telemetry
+    messages and the stall's end (SIGCONT, monotonic ns)."""
     ports = _ports()
     stop_ns = cont_ns = None
     procs = Procs(out / "logs")
@@ -358,7 +359,9 @@ def test_sigusr1_prints_every_threads_stack_and_the_process_goes_on(tmp_path):
     SIGKILL one (Procs.kill), so its log shows the stacks."""
     procs = Procs(tmp_path)
     try:
-        procs.start("netem", ["-m", "netem", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"])
+        # a session of its own: its default --connect endpoints are the demo's on loopback
+        procs.start("netem", ["-m", "netem", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}",
+                              "--session", f"usr1{os.getpid()}"])
         t_end = time.monotonic() + 30
         while "stats on" not in procs.log("netem") and time.monotonic() < t_end:
             time.sleep(0.1)

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import faulthandler
 import gc
 import math
 import os
-import faulthandler
 import signal
 import sys
 import threading

@@ -16,8 +16,7 @@ TRACE_FIELDS = {"chi": 3, "chi_dot": 3, "chi_hat": 3, "chi_dot_hat": 3, "theta_h
                 "force_sent": 3, "force_rendered": 3, "energy_j": 1}
 
 
-# the trace fields a StepRecord's row holds (one copy per step), and the force channel's
-_ROW_FIELDS = tuple((name, a, w) for name, a, w in ROW_LAYOUT)
+# the trace fields not in a StepRecord's row (ROW_LAYOUT): the force channel's
 _CHANNEL_FIELDS = {k: n for k, n in TRACE_FIELDS.items() if k not in {name for name, _, _ in ROW_LAYOUT}}
 
 
@@ -26,7 +25,7 @@ class TraceBuffer:
     preallocated arrays so appending costs no allocation per step; bounded by
     ``max_steps`` (the oldest chunks are dropped beyond it). A step's record goes in as
     its one 36-float row (``StepRecord.row``), split into fields by ``arrays()``: one copy
-    a step instead of eleven (4-5 us against 10-15 us a step)."""
+    a step instead of eleven (about 3 us against 10-15 us a step)."""
 
     CHUNK = 4096
 
@@ -72,7 +71,7 @@ class TraceBuffer:
         last = self._i
         out = {k: np.concatenate([p[k] for p in parts[:-1]] + [parts[-1][k][:last]]) for k in parts[0]}
         row = out.pop("row")
-        for name, a, w in _ROW_FIELDS:
+        for name, a, w in ROW_LAYOUT:
             out[name] = row[:, a:a + w].copy()
         return out
 

@@ -148,7 +148,7 @@ def render_markdown(r: dict) -> str:
                              + f" | {_fmt(s['cpu_total_cores'], 2)} | {_fmt(sw[0], 5)} | {_fmt(sw[1], 5)} |")
             tf = rt.get("traffic_floor_fifo")
             if tf:
-                by = {"master": "master", "slave": "slave", "netem": "relay"}
+                by = {"netem": "relay"}   # the floor's name for it
                 lines.append(f"| SCHED_FIFO, {tf['duration_s']:g} s, *floor: the same traffic, no work (bare relay "
                              f"and sides, {tf['payload_bytes']} B each way each ms)* | "
                              + " | ".join(_fmt(tf["cpu_cores"].get(by.get(n, n)), 2) for n in names)

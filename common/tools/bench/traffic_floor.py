@@ -27,18 +27,13 @@ PAYLOAD_B = 148
 _ROLES = ("relay", "master", "slave")
 
 
-def _session(listen: str, connect: list[str]):
-    from common.runtime.transport import ZenohConfig, open_session
-
-    return open_session(ZenohConfig(mode="peer", listen=(listen,), connect=tuple(connect)))
-
-
 def _child_traffic(role: str, ports: list[int], prefix: str, fifo: bool, delay_ms: float,
                    warmup_s: float, duration_s: float) -> int:
     """One process of the floor; prints {"cpu_s", "window_s", "messages"} as one JSON line:
     its CPU over ``duration_s`` from ``warmup_s`` after its first message (a side: received;
-    the relay: released)."""
+    the relay: released in each direction)."""
     from common.runtime.loop import MonotonicClock, RateLoop, RealtimeConfig, lock_memory, set_realtime_priority
+    from common.runtime.transport import ZenohConfig, open_session
 
     linger_s = warmup_s + 2.0   # the processes' windows start up to a start-up's time apart
 
@@ -47,7 +42,8 @@ def _child_traffic(role: str, ports: list[int], prefix: str, fifo: bool, delay_m
         lock_memory()
         sys.setswitchinterval(2e-4)
     eps = {r: f"tcp/127.0.0.1:{p}" for r, p in zip(_ROLES, ports)}
-    session = _session(eps[role], [e for r, e in eps.items() if r != role])
+    session = open_session(ZenohConfig(mode="peer", listen=(eps[role],),
+                                       connect=tuple(e for r, e in eps.items() if r != role)))
     counted = [0]
     if role == "relay":
         pubs = {d: session.declare_publisher(f"{prefix}/net/{d}") for d in ("master", "slave")}
@@ -80,9 +76,11 @@ def _child_traffic(role: str, ports: list[int], prefix: str, fifo: bool, delay_m
                 for d, data in out:
                     pubs[d].put(data)
                     counted[0] += 1
+                    released[d] = True
+        released = {d: False for d in pubs}
         t = threading.Thread(target=release, daemon=True)
         t.start()
-        while counted[0] == 0:   # the window starts warmup_s after the first release
+        while not all(released.values()):   # the window starts warmup_s after both streams flow
             time.sleep(0.01)
         time.sleep(warmup_s)
         c0, t0 = _cpu_s(), time.monotonic()
