@@ -152,14 +152,14 @@ def test_traffic_floor_carries_the_demos_messages_and_compares_its_cpu():
     flight), and the bench reports the demo's three processes over their total."""
     from common.tools.bench.traffic_floor import bench_traffic_floor
 
-    # SCHED_FIFO as the bench runs it (normal scheduling where not permitted): three 1 kHz
-    # processes on this 2-core host under normal scheduling received 57-84 % of the stream
     res = bench_traffic_floor(1.0, fifo=True, delay_ms=20.0, warmup_s=1.0)
     assert set(res["cpu_cores"]) == {"relay", "master", "slave"}
-    # ~1,000 per side per second (a host stall costs some); the relay releases both: ~2,000
-    for side in ("master", "slave"):
-        assert 700 <= res["messages"][side] <= 1100, res["messages"]
-    assert 1400 <= res["messages"]["relay"] <= 2200, res["messages"]
+    # at most 1,000 per side per second. How many of them a loaded host lets three 1 kHz
+    # processes send is its business (52-97 % here and in CI); the relay releases what both
+    # sides receive (within 5-14 % over windows a start-up apart)
+    m = res["messages"]
+    assert 300 <= m["master"] <= 1100 and 300 <= m["slave"] <= 1100, m
+    assert abs(m["relay"] - m["master"] - m["slave"]) <= 0.25 * (m["master"] + m["slave"]), m
     assert all(0 < c < 2.0 for c in res["cpu_cores"].values()), res["cpu_cores"]
     assert res["cpu_total_cores"] == pytest.approx(sum(res["cpu_cores"].values()))
     fifo = {"cpu_cores": {"slave": 0.4, "netem": 0.5, "master": 0.3, "dashboard": 0.1}}
