@@ -411,11 +411,9 @@ def test_end_to_end_with_real_relay_and_master(chromium, tmp_path):
 
     from common.dashboard.app import Dashboard
     from common.runtime.endpoints import zenoh_config_for
-    from common.runtime.transport import Keys, free_tcp_port, open_session
+    from common.runtime.transport import Keys, free_port_block, free_tcp_port, open_session
 
-    base = free_tcp_port()
-    while base > 65000:
-        base = free_tcp_port()
+    base = free_port_block(4)  # the four processes' default ports, base .. base + 3
     session = f"e2e{os.getpid()}"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     # long enough for a slow browser: the processes are stopped at the end of the test anyway

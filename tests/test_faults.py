@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import threading
 import time
 from pathlib import Path
@@ -18,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.runtime.transport import Keys, ZenohConfig, free_tcp_port, open_session
+from common.runtime.transport import Keys, ZenohConfig, free_port_block, free_tcp_port, open_session
 from tests.proc_util import Procs, endpoints
 
 WATCHDOG_S = 0.5
@@ -26,21 +25,6 @@ WATCHDOG_S = 0.5
 SAFE_WITHIN_S = WATCHDOG_S + 0.4
 
 
-def _free_block(n: int = 4) -> int:
-    for base in range(21000 + (os.getpid() % 97) * 17, 60000, 17):
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")
 
 
 class Watch:
@@ -143,7 +127,7 @@ SOAK_S = float(os.environ.get("BILATERAL_SOAK_S", "600"))
 def test_soak_demo(tmp_path):
     """A long ``bilateral demo`` (10 min by default; BILATERAL_SOAK_S): memory flat, no growth
     of the loops' period error, counters consistent. Writes soak.json next to the run."""
-    base = _free_block()
+    base = free_port_block(4)
     out = tmp_path / "out"
     procs = Procs(tmp_path / "logs")
     watch = None

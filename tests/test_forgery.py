@@ -15,7 +15,6 @@ import random
 import struct
 import subprocess
 import sys
-import threading
 import time
 import zlib
 
@@ -23,7 +22,7 @@ import numpy as np
 import pytest
 
 from common.runtime.trace import combined_trace, load_side_trace
-from common.runtime.transport import free_tcp_port
+from common.runtime.transport import free_port_block
 from common.scenario import load_scenario
 from tests.proc_util import ROOT
 
@@ -109,9 +108,7 @@ class Forger:
 
 
 def _demo(tmp_path, insecure: bool):
-    base = free_tcp_port()
-    while any(p > 65000 for p in (base,)):
-        base = free_tcp_port()
+    base = free_port_block(4)
     session = f"forge{os.getpid()}{int(insecure)}"
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "common.cli", "demo", "--no-dashboard", "--duration-s", str(RUN_S), "--out",

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from common.runtime.trace import combined_trace, load_side_trace
-from common.runtime.transport import Keys, ZenohConfig, free_tcp_port, open_session
+from common.runtime.transport import Keys, ZenohConfig, free_port_block, free_tcp_port, open_session
 from common.scenario import load_scenario
 from tests.proc_util import Procs, endpoints
 
@@ -397,7 +397,7 @@ def test_demo_writes_summary_and_recording(tmp_path):
         # 8 s: the sides' start-up (imports, kernels from the cache, zenoh) took 3.2 s of a 6 s
         # demo once in CI, leaving 2.8 s of steps
         procs.start("demo", ["-m", "common.cli", "demo", "--duration-s", "8", "--delay-ms", "50", "--no-dashboard",
-                             "--base-port", str(_free_block()),
+                             "--base-port", str(free_port_block(4)),
                              "--out", str(out), "--record", str(tmp_path / "rec")])
         assert procs.wait("demo", 40) == 0, procs.log("demo")
     finally:
@@ -412,19 +412,3 @@ def test_demo_writes_summary_and_recording(tmp_path):
     assert topics == {"bilateral/default/master/state", "bilateral/default/master/telemetry"}
 
 
-def _free_block() -> int:
-    import socket
-    for base in range(20000, 60000, 17):
-        try:
-            socks = []
-            for i in range(4):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            for s in socks:
-                s.close()
-            return base
-        except OSError:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")

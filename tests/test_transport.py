@@ -21,6 +21,7 @@ from common.runtime.transport import (
     add_zenoh_arguments,
     declare_alive,
     ensure_peer,
+    free_port_block,
     loopback_endpoint,
     open_session,
     wait_for_peer,
@@ -394,3 +395,26 @@ def test_timestamping_sets_sample_timestamp(opened):
         b.put("bilateral/t/ts", b"x")
         got.wait(0.05)
     assert stamps and stamps[0] is not None
+
+
+def test_free_port_blocks_stay_out_of_the_ephemeral_range_and_bind(monkeypatch):
+    """A listener's port must not come from the range connections take their source ports from
+    (a CI run lost a dashboard's listen on base + 3 that way); every port of a block binds."""
+    import socket
+
+    from common.runtime import transport
+
+    eph_lo, eph_hi = transport._ephemeral_port_range()
+    for _ in range(50):
+        base = free_port_block(4)
+        assert not any(eph_lo <= p <= eph_hi for p in range(base, base + 4)), (base, eph_lo, eph_hi)
+        socks = [socket.socket() for _ in range(4)]
+        try:
+            for i, s in enumerate(socks):
+                s.bind(("127.0.0.1", base + i))
+        finally:
+            for s in socks:
+                s.close()
+    # a kernel whose ephemeral range starts low: blocks come from above it
+    monkeypatch.setattr(transport, "_ephemeral_port_range", lambda: (1024, 40000))
+    assert all(free_port_block(4) > 40000 for _ in range(20))

@@ -20,6 +20,7 @@ import argparse
 import dataclasses
 import json
 import os
+import random
 import re
 import socket
 import tempfile
@@ -404,11 +405,49 @@ def ensure_peer(
 # ---------------------------------------------------------------------------- tests
 
 
-def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that was free a moment ago (bind port 0); for tests."""
+def _ephemeral_port_range() -> tuple[int, int]:
+    """The kernel's range for outgoing connections' source ports (Linux's default otherwise)."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as fh:
+            lo, hi = (int(v) for v in fh.read().split())
+        return lo, hi
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
+def _port_free(port: int, host: str) -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port_block(n: int = 1, host: str = "127.0.0.1", tries: int = 500) -> int:
+    """A base port P with P .. P+n-1 free a moment ago, for tests and the bench.
+
+    Drawn at random (other runs share this machine) from 20000 up to the kernel's ephemeral
+    range, never inside it: any connection's source port comes from that range, so a port
+    from it (bind port 0) can be taken between this check and the listener's bind. A CI run
+    lost a dashboard's listener that way on base + 3 of a bind-0 base."""
+    eph_lo, eph_hi = _ephemeral_port_range()
+    below = range(20000, max(20000, min(eph_lo, 65536) - n + 1))
+    above = range(max(20000, eph_hi + 1), 65536 - n + 1)
+    bases = below if len(below) >= len(above) else above
+    if len(bases) < 100:  # the ephemeral range covers it all: take what there is
+        bases = range(20000, 65536 - n + 1)
+    rng = random.Random()
+    for _ in range(tries):
+        p = rng.choice(bases)
+        if all(_port_free(p + i, host) for i in range(n)):
+            return p
+    raise RuntimeError(f"no block of {n} free TCP ports found from {bases.start}")
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free a moment ago, outside the ephemeral range; for tests."""
+    return free_port_block(1, host)
 
 
 def loopback_endpoint(port: int | None = None) -> str:

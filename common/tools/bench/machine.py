@@ -3,8 +3,6 @@ from __future__ import annotations
 
 import os
 import platform
-import random
-import socket
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -59,25 +57,6 @@ def machine_info() -> dict:
 
 def log(text: str) -> None:
     print(f"bilateral bench: {text}", flush=True)
-
-
-def _port_free(port: int, host: str = "127.0.0.1") -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind((host, port))
-        except OSError:
-            return False
-    return True
-
-
-def free_port_block(n: int, lo: int = 20000, hi: int = 40000, tries: int = 200) -> int:
-    """A base port P with P .. P+n-1 free a moment ago (other runs share this machine)."""
-    rng = random.Random()
-    for _ in range(tries):
-        p = rng.randrange(lo, hi - n)
-        if all(_port_free(p + i) for i in range(n)):
-            return p
-    raise RuntimeError("no free block of TCP ports found")
 
 
 def _child_env() -> dict:

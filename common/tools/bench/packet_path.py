@@ -10,7 +10,8 @@ import time
 from array import array
 from pathlib import Path
 
-from common.tools.bench.machine import ROOT, _child_env, free_port_block, log
+from common.tools.bench.machine import ROOT, _child_env, log
+from common.runtime.transport import free_port_block
 from common.tools.bench.report import _fmt
 from common.tools.bench.stats import latency_stats, ratio
 
@@ -141,7 +142,7 @@ def _cpu_line(text: str | None) -> tuple[float, int] | None:
 def _latency_pair(mode: str, duration_s: float, tmp: Path, idx: int, cpu: dict | None = None) -> array:
     """One pair's latencies (ns); with ``cpu``, each end's (CPU seconds, messages) appended
     to ``cpu["pub"]`` and ``cpu["sub"]``."""
-    port = free_port_block(1, 40000, 50000)
+    port = free_port_block(1)
     ep = f"tcp/127.0.0.1:{port}"
     key = f"bench/{os.getpid()}/{idx}"
     out_file = tmp / f"lat_{mode}_{idx}.bin"

@@ -8,7 +8,8 @@ import sys
 import time
 from pathlib import Path
 
-from common.tools.bench.machine import ROOT, _child_env, free_port_block, log
+from common.tools.bench.machine import ROOT, _child_env, log
+from common.runtime.transport import free_port_block
 from common.tools.bench.report import _fmt
 from common.tools.bench.stats import missed_fraction
 
@@ -49,7 +50,7 @@ def _side_loop(summary: dict, side: str) -> dict | None:
 
 def bench_realtime(duration_s: float, fifo: bool, out_dir: Path, scenario_name: str) -> dict:
     base = free_port_block(4)
-    dash_port = free_port_block(1, 40000, 50000)
+    dash_port = free_port_block(1)
     cmd = [sys.executable, "-m", "common.cli", "demo", "--scenario", scenario_name, "--duration-s",
            f"{duration_s:g}", "--out", str(out_dir), "--base-port", str(base), "--dashboard-port", str(dash_port),
            "--session", f"bench{os.getpid()}", "--realtime-priority" if fifo else "--no-realtime-priority"]
