@@ -587,16 +587,16 @@ def test_long_receiver_stall_backlog_drained_slowly_does_not_raise_playout_delay
 
 
 def test_stall_guard_keeps_measuring_an_unchanged_delay_in_flight():
-    """After a short miss, samples in flight over the network's unchanged delay (sent before
-    the stall ended, stamped after the guard) still measure it; one delayed beyond the delay
+    """After a stall, samples in flight over the network's unchanged delay (sent before the
+    stall ended, stamped after the window) still measure it; one delayed beyond the delay
     before the stall plus the guard does not."""
     lk = link("playout", stall_guard_ms=5.0)
     lk.receive(raw(0), 80 * MS)                  # measured: 80 ms
-    lk.receiver_stalled(100 * MS, 102 * MS)      # a 2 ms miss, window to 104 ms
-    lk.receive(raw(30), 110 * MS)                # sent at 30 ms, before the stall ended: 80 ms
-    lk.receive(raw(31), 31 * MS + 80 * MS + 5 * MS)  # 85 ms: within the guard
-    lk.receive(raw(32), 32 * MS + 80 * MS + 5 * MS + 1)  # just beyond: backlog
-    lk.receive(raw(103), 103 * MS + 200 * MS)    # sent after the stall: measured, 200 ms
+    lk.receiver_stalled(100 * MS, 108 * MS)      # an 8 ms stall, window to 113 ms
+    lk.receive(raw(40), 120 * MS)                # sent at 40 ms, before the stall ended: 80 ms
+    lk.receive(raw(41), 41 * MS + 80 * MS + 5 * MS)  # 85 ms: within the guard
+    lk.receive(raw(42), 42 * MS + 80 * MS + 5 * MS + 1)  # just beyond: backlog
+    lk.receive(raw(109), 109 * MS + 200 * MS)    # sent after the stall: measured, 200 ms
     assert lk.delay_unmeasured == 1 and lk.stats()["delay_samples"] == 4
     check_counts(lk)
 
@@ -612,8 +612,10 @@ def test_receiver_stall_window_ends_after_the_guard():
     assert lk.stats()["delay_samples"] == 2
     lk.receiver_stalled(32 * MS, 40 * MS)  # overlapping stalls merge
     assert (lk._stall_from_ns, lk._stall_to_ns) == (10 * MS, 45 * MS)
-    lk.receiver_stalled(100 * MS, 102 * MS)  # a short stall: the guard is no longer than it
-    assert (lk._stall_from_ns, lk._stall_to_ns) == (100 * MS, 104 * MS)
+    lk.receiver_stalled(100 * MS, 105 * MS)  # no longer than the guard: no window (measured)
+    assert (lk._stall_from_ns, lk._stall_to_ns) == (10 * MS, 45 * MS)
+    lk.receiver_stalled(100 * MS, 106 * MS)
+    assert (lk._stall_from_ns, lk._stall_to_ns) == (100 * MS, 111 * MS)
 
 
 @pytest.mark.parametrize("keyed", [False, True])
@@ -775,16 +777,35 @@ def test_a_fresh_link_with_short_receiver_stalls_still_takes_its_delay():
             lk.receiver_stalled(now - 2 * H_NS, now)
         lk.receive(raw(j), now)
         lk.reference(now)
-    # the first sample measures (later ones fall in the stall windows, as in any link) and D
+    # 2 ms misses open no window (no longer than the guard): every sample measures, and D
     # follows the stream instead of staying at 300 ms
-    assert lk.stats()["delay_samples"] >= 1, lk.stats()
+    assert lk.stats()["delay_samples"] == 400 and lk.delay_unmeasured == 0, lk.stats()
     assert lk.playout_delay_ns == pytest.approx(delay + 5 * MS, abs=1 * MS)
+
+
+def test_playout_delay_follows_a_rising_delay_while_the_receiver_misses_every_other_deadline():
+    """A receiver on a loaded host that misses a deadline every other step, while the network's
+    delay rises from 100 to 200 ms. Each 1 ms miss opened a stall window (to + 1 ms) that the next
+    one merged into: every arrival was in a window, nothing measured, and D stayed at 102 ms with
+    the stream 200 ms late. Misses no longer than the stall guard delay a few packets by at most
+    their own length, too few for the p99 the window keeps: D follows the stream to 202 ms."""
+    lk = Link(LinkConfig(mode="playout", playout_margin_ms=2.0), H_S, Side.MASTER)
+    for j in range(12_000):
+        delay = 100 * MS if j < 4000 else 200 * MS
+        now = j * H_NS + delay
+        if j % 2 == 0:
+            lk.receiver_stalled(now - 2 * H_NS, now)
+        lk.receive(raw(j), now)
+        lk.reference(now)
+    assert lk.playout_delay_ns == 202 * MS
+    assert lk.delay_unmeasured == 0 and lk.stats()["delay_samples"] == 4096
+    check_counts(lk)
 
 
 def test_a_link_reset_after_a_long_stall_keeps_the_stall_backlog_out_of_d():
     """A side whose 3 s stall made it diverge resets its link while the stall's backlog is
     still arriving, and on a noisy host its receiver then misses a deadline every other step
-    (every later sample in a stall window, as in any link). The fresh link took a backlog
+    (misses that open no window of their own). The fresh link took a backlog
     packet delayed 297 ms for its first measurement and D stayed at 301 ms (CI). With the old
     link's stall window (``inherit_stall``) the backlog is backlog and D follows the 100 ms."""
     cfg = dict(playout_auto=True, playout_delay_ms=300.0, playout_margin_ms=5.0, stall_guard_ms=5.0)

@@ -103,9 +103,10 @@ before the bound: sent before the reset, see Resets), ``late`` (playout: a newer
 already released), ``buffer_full`` (playout), ``internal_error`` (a bug; 0).
 
 Receiver stalls: ``receiver_stalled(from_ns, to_ns)`` (the side calls it when its loop
-missed deadlines) keeps the backlog stamped at the end of the stall (and a long stall's
-backlog, however long it takes to drain) out of the delay estimate: it is the receiver's
-stall, not the network's delay (``delay_unmeasured``).
+missed deadlines) keeps the backlog stamped at the end of a stall longer than
+``stall_guard_ms`` (and a long stall's backlog, however long it takes to drain) out of the
+delay estimate: it is the receiver's stall, not the network's delay (``delay_unmeasured``).
+Shorter misses are measured: their few late stamps cannot move D's p99.
 
 Limits: the reference returned is limited in speed and acceleration
 (``common.wire.limiter``, ``max_speed_mps`` ...): the identity inside the limits;
@@ -127,6 +128,7 @@ from typing import Literal
 import numpy as np
 
 from common.errors import ConfigError
+from common.quantiles import ring_quantiles
 from common.wire.limiter import ReferenceLimiter
 from common.wire.packet import FLAG_SAFE_STATE, REASONS, Codec, PacketError, Side
 
@@ -158,8 +160,9 @@ class LinkConfig:
     playout_auto: bool = True
     playout_margin_ms: float = 2.0
     playout_slew_ms_per_s: float = 20.0
-    # after the receiver's own stall, arrivals up to this long after it ends are its backlog:
-    # used, but their delay does not feed D or the delay statistics (Link.receiver_stalled)
+    # after the receiver's own stall (if longer than this), arrivals up to this long after it
+    # ends are its backlog: used, but their delay does not feed D or the delay statistics
+    # (Link.receiver_stalled)
     stall_guard_ms: float = 20.0
     # no accepted packet for this long -> stale (the side enters its safe state)
     watchdog_timeout_ms: float = 500.0
@@ -718,12 +721,17 @@ class Link:
 
     def receiver_stalled(self, from_ns: int, to_ns: int) -> None:
         """The receiver itself did not run from ``from_ns`` to ``to_ns`` (its loop missed
-        deadlines). Packets that reached it meanwhile are stamped when it runs again, the
+        deadlines). Packets that reached it meanwhile may be stamped when it runs again, the
         backlog within a few ms of ``to_ns`` (a 300 ms SIGSTOP on loopback: all of it within
         5 ms), so their measured delay is the stall, not the network's: packets stamped up to
-        ``stall_guard_ms`` after ``to_ns`` (no longer than the stall itself: a 2 ms miss has a
-        backlog of two) are used but do not move playout D (one stall would otherwise raise D
-        for the whole delay window and the slew after it).
+        ``stall_guard_ms`` after ``to_ns`` are used but do not move playout D (one stall would
+        otherwise raise D for the whole delay window and the slew after it).
+
+        A stall no longer than ``stall_guard_ms`` opens no window: it delays at most as many
+        packets as it lasted periods (20 at 1 kHz), by at most its own length, fewer than the
+        1 % tail of the delay window (4,096) that D's p99 reads. With a window for each short
+        miss, a receiver that missed every other deadline merged them into one that never
+        closed: nothing was measured and D stayed where it was while the network's delay rose.
 
         A long stall's backlog takes longer than the guard to reach the link (a 3 s SIGSTOP:
         3,000 packets, stamped over 21 ms on a quiet host, more on a loaded one), so a sample
@@ -731,14 +739,16 @@ class Link:
         more than ``stall_guard_ms`` is backlog too, whenever it is stamped, and extends the
         window to a guard past its stamp (samples sent after the stall that queued behind the
         backlog; before this, a 3 s stall raised D to ~2 s). Samples in flight over a network
-        delay that did not change keep measuring it: a 2 ms miss costs no measurement.
+        delay that did not change keep measuring it.
         Before any delay is measured (a link just started or reset) the reference is D's start
         value (``playout_delay_ms``) and the window alone makes no sample backlog: with 0 there
-        and the window, a receiver that missed a deadline every few steps took every packet for
-        backlog, and D never left its start value (a side reset after a divergence, in CI)."""
+        and the window, every packet in flight after a stall was backlog (a side reset after a
+        divergence, in CI)."""
+        if to_ns - from_ns <= self._stall_guard_ns:
+            return
         merged = self._stall_to_ns >= from_ns
         self._stall_from_ns = min(from_ns, self._stall_from_ns) if merged else from_ns
-        end = to_ns + min(self._stall_guard_ns, max(0, to_ns - from_ns))
+        end = to_ns + self._stall_guard_ns
         self._stall_to_ns = max(self._stall_to_ns, end) if merged else end  # keep an extension
         if not merged:  # the delay before the stall (before any: D's start value)
             last = self._delays[self._delay_i - 1] if self._delay_n else self._d_ns
@@ -820,13 +830,13 @@ class Link:
         n = self._delay_n
         if n == 0:
             return None
-        return int(np.quantile(np.frombuffer(self._delays, dtype=np.int64, count=n), q))
+        return int(ring_quantiles(self._delays, n, (q,))[0])
 
     def _delay_p50_p99_ns(self) -> tuple[int | None, int | None]:
         n = self._delay_n
         if n == 0:
             return None, None
-        p50, p99 = np.quantile(np.frombuffer(self._delays, dtype=np.int64, count=n), (0.5, 0.99)).tolist()
+        p50, p99 = ring_quantiles(self._delays, n)
         return int(p50), int(p99)
 
     def stats(self) -> dict:
