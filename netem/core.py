@@ -146,6 +146,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from common.quantiles import ring_quantiles  # noqa: F401  (re-exported)
 from netem.distributions import NETEM_DIST_SCALE, TABLE_SIZE, quantile, table  # noqa: F401  (re-exported)
 from netem.impairment import (  # noqa: F401  (re-exported: import these from netem.core)
     UDP_IPV4_ETHERNET_BYTES,
@@ -191,24 +192,6 @@ class Event(NamedTuple):
 
 _U_BLOCK = 4096
 _DELAY_RING = 65536
-
-
-def ring_quantiles(ring, qs=(0.50, 0.99), n: int | None = None) -> list[float]:
-    """Quantiles of the first ``n`` (default: all) entries of an int64 buffer (array('q'))
-    with numpy's linear interpolation; NaN each if none. One sort, which numpy runs
-    without the GIL."""
-    n = len(ring) if n is None else n
-    if n == 0:
-        return [float("nan")] * len(qs)
-    a = np.sort(np.frombuffer(ring, dtype=np.int64, count=n))
-    out = []
-    for q in qs:
-        pos = q * (n - 1)
-        lo = int(pos)
-        hi = min(lo + 1, n - 1)
-        v_lo = float(a[lo])
-        out.append(v_lo + (float(a[hi]) - v_lo) * (pos - lo))
-    return out
 
 
 def delay_percentiles_ms(ring_ns) -> tuple[float, float]:

@@ -30,10 +30,11 @@ from array import array
 
 from common.dataclass_io import from_dict, json_safe, merge, to_dict
 from common.errors import ConfigError, UserError
+from common.quantiles import ring_quantiles
 from common.runtime.endpoints import zenoh_config_for
 from common.runtime.shell import add_common_arguments, close_quietly, load_from_args
 from common.seeds import derive_seeds
-from netem.core import Emulator, Impairment, delay_percentiles_ms, ring_quantiles
+from netem.core import Emulator, Impairment, delay_percentiles_ms
 from netem.network import NetworkFlags, add_network_arguments
 
 DIRECTIONS = ("m2s", "s2m")

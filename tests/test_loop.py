@@ -1,6 +1,7 @@
 """RateLoop pacing on a fake clock (exact) and, briefly, on the real one (loose)."""
 from __future__ import annotations
 
+import math
 import os
 
 import pytest
@@ -320,10 +321,13 @@ def test_ring_quantiles_match_numpy():
 
     import numpy as np
 
-    from common.runtime.loop import ring_quantiles
+    from common.quantiles import ring_quantiles
 
     rng = np.random.default_rng(3)
     for n in (1, 2, 7, 2000):
         a = array("q", rng.integers(-10**6, 10**6, size=n + 5).tolist())
         want = np.percentile(np.array(a[:n]), [50, 99])
         assert ring_quantiles(a, n) == pytest.approx(want.tolist(), abs=1e-6)
+        qs = (0.0, 0.1, 0.5, 0.9, 0.99, 1.0)  # the relay's and the link's, and the ends
+        assert ring_quantiles(a, None, qs) == pytest.approx(np.quantile(np.array(a), qs).tolist(), abs=1e-6)
+    assert all(math.isnan(v) for v in ring_quantiles(array("q"), None, (0.5, 0.99, 0.9)))

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from common.errors import ConfigError, positive
+from common.quantiles import ring_quantiles
 
 
 @dataclass
@@ -383,22 +384,6 @@ class RateLoop:
 # The lateness a side's wake-up may keep at its p99 (AdaptiveSpin): half the 100 us p99
 # period-error target. See the README (Benchmarks, "Where the CPU goes").
 SPIN_ALLOWANCE_NS = 50_000
-
-
-def ring_quantiles(ring, n: int, qs=(0.50, 0.99)) -> list[float]:
-    """Quantiles of the first ``n`` > 0 entries of an int64 buffer (array('q')), numpy's
-    linear interpolation, by one ``np.partition`` (10x faster than sorted() at 2000)."""
-    import numpy as np
-
-    pos = [q * (n - 1) for q in qs]
-    ks = sorted({k for p in pos for k in (int(p), min(int(p) + 1, n - 1))})
-    a = np.partition(np.frombuffer(ring, dtype=np.int64, count=n), ks)
-    out = []
-    for p in pos:
-        lo = int(p)
-        v_lo = float(a[lo])
-        out.append(v_lo + (float(a[min(lo + 1, n - 1)]) - v_lo) * (p - lo))
-    return out
 
 
 def set_realtime_priority(priority: int = 50) -> tuple[bool, str]:
