@@ -189,16 +189,73 @@ def test_past_the_drive_timeout_the_brakes_hold_the_arm():
     assert arm.advance_held(30) == 30 and not arm.braked and arm.braked_periods == 0
     assert arm.advance_held(170) == 170 and arm.braked   # 20 more held, then 150 braked
     assert arm.braked_periods == 150
-    q_ref, _ = held_torque_reference(sc.arm, sc.h_s, q, dq, t1, held_c, 50)
-    np.testing.assert_allclose(arm.skel.getPositions(), q_ref, rtol=0, atol=1e-12)
-    np.testing.assert_array_equal(arm.skel.getVelocities(), np.zeros(3))
+    q_ref, dq_ref = held_torque_reference(sc.arm, sc.h_s, q, dq, t1, held_c, 50)
+    # the brakes took it from (q_ref, dq_ref) to rest: within a few steps' motion of q_ref
+    assert np.abs(arm.skel.getPositions() - q_ref).max() <= 5 * sc.h_s * np.abs(dq_ref).max()
+    np.testing.assert_allclose(arm.skel.getVelocities(), np.zeros(3), rtol=0, atol=1e-9)
     assert arm.periods == 201 and arm.t_s == pytest.approx(t1 + 0.2, abs=1e-12)
     # it did move under the held torque first, and would have gone on moving
     q_on, _ = held_torque_reference(sc.arm, sc.h_s, q, dq, t1, held_c, 200)
     assert np.abs(q_ref - q).max() > 1e-4 and np.abs(q_on - q_ref).max() > 1e-2
     arm.step_scalar(1.5, -0.4, 0.2)   # a command: released, and 50 held periods again
-    assert not arm.braked
+    assert not arm.braked and all(arm.skel.getDof(i).getCoulombFriction() == 0.0 for i in range(3))
     assert arm.advance_held(50) == 50 and not arm.braked and arm.skel.getVelocities().any()
+
+
+def _braking_arm(overrides, dq0):
+    """An arm at q0 moving at dq0 whose drives' watchdog (1 ms) has just engaged the brakes."""
+    sc = load_scenario("paper", ["arm.drive_timeout_ms=1", *overrides])
+    arm = Arm(sc.arm, sc.h_s, "a")
+    arm.step_scalar(*arm.skel.getGravityForces().tolist())   # a command that holds it
+    arm.skel.setVelocities(np.asarray(dq0, float))
+    arm.advance_held(1)   # the one held period
+    return sc, arm
+
+
+def test_the_brakes_stop_a_moving_joint_as_coulomb_friction_does():
+    """The wrist turning at w with the shoulder and elbow braked, no gravity or damping: the
+    brake's torque T decelerates its inertia I (M33, constant: the joints before it are
+    held) at T/I, so it stops after I w / T and I w^2 / (2 T) rad, to within a step."""
+    T = 0.5
+    sc, arm = _braking_arm(["arm.gravity_mps2=0", "arm.disturbance_amplitude_nm=[0,0,0]",
+                            "arm.joint_damping_nms_per_rad=0", f"arm.brake_torque_nm=[300,150,{T}]"],
+                           (0.0, 0.0, 2.0))
+    I = sc.arm.link_masses_kg[2] * sc.arm.link_lengths_m[2] ** 2 / 3   # a uniform rod about its end
+    assert arm.skel.getMassMatrix()[2, 2] == pytest.approx(I)
+    q_a, w = arm.skel.getPositions().copy(), float(arm.skel.getVelocities()[2])
+    speeds = []
+    for _ in range(300):
+        arm.advance_held(1)
+        speeds.append(float(arm.skel.getVelocities()[2]))
+    assert arm.braked and arm.braked_periods == 1
+    stop_steps = next(k for k, v in enumerate(speeds) if abs(v) < 1e-9) + 1
+    assert abs(stop_steps - I * w / T / sc.h_s) <= 1.5
+    moved = arm.skel.getPositions() - q_a
+    assert abs(moved[2] - I * w ** 2 / (2 * T)) <= sc.h_s * w    # 0.1 rad, to within a step's motion
+    assert np.abs(moved[:2]).max() < 1e-9                         # the shoulder and elbow held
+    # the deceleration is the brake's T / I while it slides
+    decel = -np.diff(speeds[:stop_steps - 1]) / sc.h_s
+    np.testing.assert_allclose(decel, T / I, rtol=1e-6)
+
+
+def test_the_brakes_hold_the_arm_against_gravity_and_a_brake_weaker_than_the_load_slips():
+    """At rest under gravity the rated brakes (arm.brake_torque_nm) hold the arm for a second;
+    a shoulder brake below the shoulder's gravity load lets the arm fall."""
+    sc, arm = _braking_arm([], (0.0, 0.0, 0.0))
+    load = np.abs(arm.skel.getGravityForces())
+    assert (load < np.asarray(sc.arm.brake_torque_nm)).all()
+    q_b, world_t = arm.skel.getPositions().copy(), arm.world.getTime()
+    arm.advance_held(1000)
+    assert arm.braked_periods == 1000 and arm.t_s == pytest.approx(1.002, abs=1e-9)
+    assert np.abs(arm.skel.getPositions() - q_b).max() < 1e-6
+    # once it holds, the rest is not integrated (the step resuming from a stall stays short)
+    assert arm.world.getTime() - world_t < 10 * sc.h_s
+    weak = [f"arm.brake_torque_nm=[{0.5 * load[0]:.3f},150,25]"]
+    _, arm = _braking_arm(weak, (0.0, 0.0, 0.0))
+    q_b, world_t = arm.skel.getPositions().copy(), arm.world.getTime()
+    arm.advance_held(1000)
+    assert np.abs(arm.skel.getPositions()[0] - q_b[0]) > 0.1
+    assert arm.world.getTime() - world_t == pytest.approx(1.0)   # slipping: every step integrated
 
 
 @pytest.mark.parametrize("timeout_ms", [250.0, 1e7])

@@ -158,12 +158,14 @@ class AESO:
         aeso_update(self._z, self._gain_rows, self.j, self._consts, y0, y1, y2, v0, v1, v2)
         self.j += 1
 
-    def brake(self, y) -> None:
-        """The arm stopped by its drives' brakes at position y (a real-time stall past the
-        drive watchdog): Z^_1 = y, Z^_2 = 0, the lumped disturbance estimate Z^_3 kept."""
+    def brake(self, y, y_dot) -> None:
+        """The arm held by its drives' brakes at position y, velocity y_dot (a real-time stall
+        past the drive watchdog; the drives report both as they release the brakes: at rest
+        once the brakes have stopped it): Z^_1 = y, Z^_2 = y_dot, the lumped disturbance
+        estimate Z^_3 kept."""
         if self._started:
             self._z[0:3] = [float(x) for x in y]
-            self._z[3:6] = 0.0
+            self._z[3:6] = [float(x) for x in y_dot]
 
     def predict(self, n: int, v) -> None:
         """Predict Z^ over n steps that had no update (a late real-time loop), with the input

@@ -244,15 +244,16 @@ class SideCore:
         time. The controller's filters (reference, own velocity, Theta^) take one sample
         per control step and resume from their last one. Past the drives' watchdog
         (``ArmConfig.drive_timeout_ms``) the brakes held the arm: the observer predicts over
-        the held part only and then takes the hand at rest where it stopped (its lumped
-        disturbance estimate kept). The lockstep never calls this.
+        the held part only and then takes the hand where the brakes left it, at rest once
+        they stopped it (its lumped disturbance estimate kept). The lockstep never calls this.
         Returns the substeps done (0 before the first step)."""
         arm = self.arm
         done = arm.advance_held(n)
         if done:
             self.observer.predict(done - arm.braked_periods, self.state[S_V:S_V + 3])
-            if arm.braked:   # the drives report their brakes: the hand at rest where it stopped
-                self.observer.brake(arm.kinematics()[2])
+            if arm.braked:   # the drives report their brakes: where the hand is, at rest once stopped
+                kin = arm.kinematics()
+                self.observer.brake(kin[2], kin[3])
         return done
 
 

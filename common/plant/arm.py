@@ -143,7 +143,9 @@ class Arm:
         self._joint = None
         self._applied = None
         self._held_periods = 0   # periods integrated with no new command since the last one
+        self._set_brakes(0.0, 0.0, 0.0)
         self.braked = False      # the drives' brakes hold the joints (until the next command)
+        self._brakes_hold = False  # braked, at rest, and no load can make them slip
         self.braked_periods = 0  # of the last advance_held call's steps, those braked
 
     def joint_disturbance(self, t_s: float) -> np.ndarray:
@@ -229,7 +231,9 @@ class Arm:
         self.t_s = self.t_s + self.h_s
         self.periods += 1
         self._held_periods = 0   # a new command (advance_held restores its count)
-        self.braked = False
+        if self.braked:   # a command releases the brakes
+            self._set_brakes(0.0, 0.0, 0.0)
+            self.braked = False
         self._state = None
         self._kin = None
         self._joint = None
@@ -240,10 +244,10 @@ class Arm:
         the actuators hold the joint torque of the last ``advance`` (operator or environment
         force included, as it was then), and the joint disturbance B_q(t) follows its own
         time. Once no command has come for ``drive_timeout_periods`` (consecutive calls
-        count together) the drives' watchdog engages the holding brakes: the joints stop
-        and stay where they are (an ideal brake) for the rest, and ``braked`` is True until
-        the next ``advance``; ``braked_periods`` says how many of this call's steps were
-        braked. Returns the steps done (0 before any ``advance``: nothing is held yet)."""
+        count together) the drives' watchdog engages the holding brakes for the rest
+        (``_brake``), and ``braked`` is True until the next ``advance`` releases them;
+        ``braked_periods`` says how many of this call's steps were braked. Returns the
+        steps done (0 before any ``advance``: nothing is held yet)."""
         self.braked_periods = 0
         if n <= 0 or self._applied is None:
             return 0
@@ -263,15 +267,47 @@ class Arm:
         self.braked_periods = n - k
         return n
 
+    def _brakes_hold_statically(self) -> bool:
+        load = np.abs(self.skel.getGravityForces()) + np.abs(self._dist_a)
+        return bool((load < np.asarray(self.cfg.brake_torque_nm)).all())
+
+    def _set_brakes(self, t0: float, t1: float, t2: float) -> None:
+        skel = self.skel
+        for i, t in enumerate((t0, t1, t2)):
+            skel.getDof(i).setCoulombFriction(t)
+
     def _brake(self, n: int) -> None:
-        """n periods with the holding brakes engaged: the joints at rest where they are."""
-        self.skel.setVelocities(np.zeros(3))
-        self.ddq = np.zeros(3)
-        for _ in range(n):   # t_s as the same float sum as n steps
+        """n periods with the holding brakes engaged: the drives' torque is off and each
+        joint takes up to ``brake_torque_nm`` of Coulomb friction (DART's joint friction
+        constraint, solved with the dynamics), so the arm slides to rest and then holds
+        against gravity, or slips where a load exceeds the brake. The joint disturbance
+        B_q(t) goes on; the task force of the last command is not held (it belonged to a
+        state the arm has left).
+
+        Once at rest with every joint's largest load (gravity there plus the disturbance's
+        amplitude) below its brake, nothing moves until the brakes are released, so the
+        remaining periods are not integrated: 2,750 braked steps cost 127 ms of DART, which
+        the side would spend in the step that resumes from a 3 s stall, a stall of its own."""
+        if not self.braked:
+            self._set_brakes(*self.cfg.brake_torque_nm)
+            self.braked = True
+            self._brakes_hold = False
+        skel, world = self.skel, self.world
+        zero = np.zeros(3)
+        m = 0
+        while m < n and not self._brakes_hold:
+            skel.setForces(-self.joint_disturbance(self.t_s) if self.has_disturbance else zero)
+            world.step()
             self.t_s = self.t_s + self.h_s
+            m += 1
+            if np.abs(skel.getVelocities()).max() < 1e-9 and self._brakes_hold_statically():
+                skel.setVelocities(zero)
+                self._brakes_hold = True
+        for _ in range(n - m):   # held at rest: t_s as the same float sum as the steps
+            self.t_s = self.t_s + self.h_s
+        self.ddq = zero if self._brakes_hold else skel.getAccelerations()
         self.periods += n
         self._held_periods += n
-        self.braked = True
         self._state = None
         self._kin = None
         self._joint = None

@@ -40,6 +40,11 @@ class ArmConfig:
     # industrial servo drives do (safe stop). Up to it a late controller's arm moves under the
     # held torque; 3 s of held torque swung joint 2 through 7.9 rad and the side diverged
     drive_timeout_ms: float = 250.0
+    # the holding brakes' rated torque per joint (N m): engaged, a joint takes up to this much
+    # friction, so a moving arm slides to rest (at 1 rad/s: the elbow in 9 mrad and 19 ms, the
+    # shoulder in 22 mrad and 46 ms) and a load above it slips. Rated as the drives' limits
+    # (max_joint_torque_nm): 5.7x the shoulder's gravity load at full reach (53 N m)
+    brake_torque_nm: Vec3 = (300.0, 150.0, 25.0)
 
     def __post_init__(self):
         positive_all("link_lengths_m", self.link_lengths_m)
@@ -49,5 +54,6 @@ class ArmConfig:
         positive_all("max_task_force_n", self.max_task_force_n)
         positive_all("max_joint_torque_nm", self.max_joint_torque_nm)
         positive("drive_timeout_ms", self.drive_timeout_ms)
+        positive_all("brake_torque_nm", self.brake_torque_nm)
         if not 0.5 < self.workspace_fraction <= 1.0:
             raise ConfigError("workspace_fraction", f"must be in (0.5, 1], got {self.workspace_fraction}")
