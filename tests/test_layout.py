@@ -5,7 +5,8 @@ imports under ``if TYPE_CHECKING:`` do not).
 - ``master`` and ``slave`` never import each other; ``common`` and ``netem`` import neither
   (a side's pieces reach the shared code through ``common.parts``);
 - the lower rooms of ``common`` stay below: ``plant``, ``control`` and ``wire`` import only
-  the base modules and what is below them; nothing but the tools imports ``common.tools``.
+  the base modules (errors, jit, dataclass_io, seeds, quantiles) and what is below them;
+  nothing but the tools imports ``common.tools``.
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("common", "master", "slave", "netem")
-BASE = {"common.errors", "common.jit", "common.dataclass_io", "common.seeds"}
+BASE = {"common.errors", "common.jit", "common.dataclass_io", "common.seeds", "common.quantiles"}
 # beyond common.tools itself, what may use the tools: the stress suite runs lockstep grids
 TOOL_USERS = {"netem.stress"}
 # room -> the modules (prefixes) it may import from the project besides BASE and itself
