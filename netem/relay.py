@@ -252,7 +252,9 @@ class Relay:
         compute; ``percentiles=False`` repeats the last computed ones (None before the
         first), for a caller that publishes more often than they can change."""
         # Under the lock only what is cheap: the counters and a copy of each delay ring.
-        # The percentiles would hold up arrivals and releases.
+        # The percentiles would hold up arrivals and releases. Outside it numpy still holds
+        # the GIL while it partitions (2.1 ms for the 2^17 errors, as long as a sort), so the
+        # release thread waits that long: the reason they are computed once a second.
         with self.cond:
             out = {}
             rings = {}
