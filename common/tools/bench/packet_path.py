@@ -10,8 +10,8 @@ import time
 from array import array
 from pathlib import Path
 
-from common.tools.bench.machine import ROOT, _child_env, log
 from common.runtime.transport import free_port_block
+from common.tools.bench.machine import ROOT, _child_env, log
 from common.tools.bench.report import _fmt
 from common.tools.bench.stats import latency_stats, ratio
 

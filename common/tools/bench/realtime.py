@@ -8,8 +8,8 @@ import sys
 import time
 from pathlib import Path
 
-from common.tools.bench.machine import ROOT, _child_env, log
 from common.runtime.transport import free_port_block
+from common.tools.bench.machine import ROOT, _child_env, log
 from common.tools.bench.report import _fmt
 from common.tools.bench.stats import missed_fraction
 

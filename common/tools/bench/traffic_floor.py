@@ -19,8 +19,8 @@ import sys
 import threading
 import time
 
-from common.tools.bench.machine import ROOT, _child_env, log
 from common.runtime.transport import free_port_block
+from common.tools.bench.machine import ROOT, _child_env, log
 from common.tools.bench.packet_path import _cpu_s
 from common.tools.bench.report import _fmt
 
