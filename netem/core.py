@@ -146,7 +146,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from common.quantiles import ring_quantiles  # noqa: F401  (re-exported)
+from common.quantiles import ring_quantiles
 from netem.distributions import NETEM_DIST_SCALE, TABLE_SIZE, quantile, table  # noqa: F401  (re-exported)
 from netem.impairment import (  # noqa: F401  (re-exported: import these from netem.core)
     UDP_IPV4_ETHERNET_BYTES,
