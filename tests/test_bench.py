@@ -109,7 +109,20 @@ def test_quick_bench_writes_json_and_markdown(tmp_path):
     md = (out / "bench.md").read_text()
     assert "side step / DART step" in md and "| CPU |" in md and "target" in md
     assert "where a lockstep step goes" in md
+    # the host's price of a wake-up, and the zenoh threads the children ran with
+    wc = r["machine"]["wake_cost"]
+    assert 0 < wc["timed_sleep_us"] < 1000 and 0 < wc["pipe_wakeup_us"] < 1000
+    assert "CPU per wake-up" in md and r["machine"]["zenoh_runtime"] in md
     assert "lockstep_realtime_factor" in proc.stdout  # the one-screen summary
+
+
+def test_wake_cost_counts_the_cpu_of_a_sleep_not_the_time_slept():
+    """A thread that sleeps 1 ms between wake-ups uses a small part of each period; one that
+    spun through it would show the whole millisecond."""
+    from common.tools.bench.wake_cost import bench_wake_cost
+
+    wc = bench_wake_cost(n=200)
+    assert 0 < wc["timed_sleep_us"] < 500 and 0 < wc["pipe_wakeup_us"] < 500, wc
 
 
 def test_realtime_floor_runs_bare_loops_in_child_processes():

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -418,3 +420,37 @@ def test_free_port_blocks_stay_out_of_the_ephemeral_range_and_bind(monkeypatch):
     # a kernel whose ephemeral range starts low: blocks come from above it
     monkeypatch.setattr(transport, "_ephemeral_port_range", lambda: (1024, 40000))
     assert all(free_port_block(4) > 40000 for _ in range(20))
+
+
+_THREADS_CHILD = """
+import glob, json, os, sys, time
+from common.runtime.transport import ZenohConfig, free_port_block, open_session
+s = open_session(ZenohConfig(mode="peer", listen=(f"tcp/127.0.0.1:{free_port_block(1)}",)))
+s.declare_subscriber("bilateral/t/threads", lambda sample: None)
+s.declare_publisher("bilateral/t/threads").put(b"x")
+time.sleep(0.3)
+print(json.dumps(sorted(open(t + "/comm").read().strip() for t in glob.glob("/proc/self/task/*"))), flush=True)
+s.close()
+os._exit(0)   # zenoh's teardown at interpreter exit can hang with a subscriber left declared
+"""
+
+
+def _zenoh_threads(env_runtime: str | None) -> list[str]:
+    """The zenoh worker threads of a process that opened one session (``rx-0``, ``tx-0`` ...)."""
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if env_runtime is not None:
+        env["ZENOH_RUNTIME"] = env_runtime
+    env["PYTHONPATH"] = str(ROOT)
+    out = subprocess.run([sys.executable, "-c", _THREADS_CHILD], cwd=str(ROOT), env=env, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    names = json.loads(out.stdout.strip().splitlines()[-1])
+    return sorted(n for n in names if re.match(r"^(rx|tx|net|acc|app)-\d+$", n))
+
+
+def test_sessions_run_zenoh_on_one_worker_thread_unless_the_user_sets_zenoh_runtime():
+    """Five runtimes' threads woke each other for every paced message; the project's default
+    hands them all to one. A user's ZENOH_RUNTIME is left alone."""
+    assert _zenoh_threads(None) == ["rx-0"]
+    # zenoh's own layout (a listener with no link yet starts no rx or tx thread)
+    assert {"acc-0", "app-0", "net-0"} <= set(_zenoh_threads("(rx: (worker_threads: 2))"))

@@ -34,6 +34,25 @@ if TYPE_CHECKING:  # zenoh is imported lazily: `bilateral sim` never loads it
     import zenoh
 
 PASSWORD_ENV = "BILATERAL_ZENOH_PASSWORD"
+
+# Zenoh runs five tokio runtimes (rx with two worker threads, tx, net, acc, app), each with its
+# own threads. A paced message then wakes several of them in turn (a socket's readiness on one
+# runtime's driver, the reader on another), and on this VM a thread's wake-up costs 14 us of CPU
+# (C clock_nanosleep; README "Where the CPU goes"). One worker thread for all five, handed over
+# as zenoh-runtime documents: the demo's context switches fall from 24,800 to 15,700 a second
+# and its four processes use 0.14 of a core less (seven alternated 30 s pairs). A user's own
+# ZENOH_RUNTIME wins. Read by zenoh when its first session opens, so set before that.
+ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
+ZENOH_RUNTIME_DEFAULT = ("(rx: (worker_threads: 1), tx: (handover: rx), net: (handover: rx), "
+                         "acc: (handover: rx), app: (handover: rx))")
+
+
+def import_zenoh():
+    """``zenoh``, with the project's runtime threads unless the user set ZENOH_RUNTIME."""
+    os.environ.setdefault(ZENOH_RUNTIME_ENV, ZENOH_RUNTIME_DEFAULT)
+    import zenoh
+
+    return zenoh
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 
 # One key-expression chunk: no '/', no wildcards or reserved characters.
@@ -258,7 +277,7 @@ def open_session(cfg: ZenohConfig, *, extra_json5: Mapping[str, str] = {}) -> "z
     user (a one-line dictionary in a private temp file, read by zenoh at open and
     deleted right after), so two peers with the same credentials authenticate each other.
     """
-    import zenoh
+    zenoh = import_zenoh()
 
     tmp_path = None
     try:

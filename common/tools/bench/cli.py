@@ -19,17 +19,19 @@ from common.tools.bench.packet_path import bench_packet_path
 from common.tools.bench.realtime import bench_realtime, bench_realtime_floor
 from common.tools.bench.report import (
     _STEP_NAMES,
+    _fmt,
     flat_results,
     render_markdown,
     summary_screen,
     targets_table,
 )
-from common.tools.bench.traffic_floor import bench_traffic_floor
 from common.tools.bench.step_cost import (
     bench_lockstep,
     bench_lockstep_profile,
     bench_per_step,
 )
+from common.tools.bench.traffic_floor import bench_traffic_floor
+from common.tools.bench.wake_cost import bench_wake_cost
 
 
 def bench_stress(out_dir: Path) -> dict:
@@ -111,6 +113,10 @@ def run(args: argparse.Namespace) -> int:
                "machine": machine_info(), "scenario": args.scenario, "skipped": []}
     log(f"{r['mode']} run on {r['machine']['cpu']} ({r['machine']['cores']} cores), load average "
         f"{r['machine']['loadavg_start'][0]:.2f}; writing {out}/bench.json and bench.md")
+
+    r["machine"]["wake_cost"] = wc = bench_wake_cost()
+    log(f"a wake-up costs {wc['timed_sleep_us']:.1f} us of CPU from a timed sleep, "
+        f"{_fmt(wc['pipe_wakeup_us'])} us from a pipe (a Python thread, min of 3 x {wc['wakeups']})")
 
     log(f"per-step cost: {n_steps} back-to-back calls each ...")
     r["per_step_us"] = bench_per_step(args.scenario, n_steps)

@@ -37,6 +37,8 @@ def machine_info() -> dict:
         numba_version = f"{numba.__version__}" + ("" if not numba.config.DISABLE_JIT else " (JIT disabled)")
     except Exception:
         numba_version = "unknown"
+    from common.runtime.transport import ZENOH_RUNTIME_DEFAULT, ZENOH_RUNTIME_ENV
+
     try:
         load = list(os.getloadavg())
     except OSError:
@@ -48,6 +50,8 @@ def machine_info() -> dict:
         "numpy": np.__version__,
         "dartpy": dart_version,
         "zenoh": zenoh_version,
+        # the children's zenoh threads (common.runtime.transport.import_zenoh)
+        "zenoh_runtime": os.environ.get(ZENOH_RUNTIME_ENV, ZENOH_RUNTIME_DEFAULT),
         "numba": numba_version,
         "kernel": platform.release(),
         "loadavg_start": load,

@@ -80,7 +80,13 @@ def render_markdown(r: dict) -> str:
              f"| CPU | {m['cpu']} |", f"| cores | {m['cores']} |", f"| Python | {m['python']} |",
              f"| numpy | {m['numpy']} |", f"| dartpy | {m['dartpy']} |", f"| eclipse-zenoh | {m['zenoh']} |",
              f"| numba | {m.get('numba', 'unknown')} |",
-             f"| load average at start | {' / '.join(_fmt(x, 2) for x in m['loadavg_start'])} |", ""]
+             f"| zenoh threads (ZENOH_RUNTIME) | `{m.get('zenoh_runtime', 'unknown')}` |",
+             f"| load average at start | {' / '.join(_fmt(x, 2) for x in m['loadavg_start'])} |"]
+    wc = m.get("wake_cost")
+    if wc:
+        lines.append(f"| CPU per wake-up of a Python thread: timed sleep / woken by a pipe (us) | "
+                     f"{_fmt(wc['timed_sleep_us'], 1)} / {_fmt(wc['pipe_wakeup_us'], 1)} |")
+    lines.append("")
     ps = r.get("per_step_us")
     if ps:
         lines += ["| per-step cost, back to back | median (us) | p99 (us) |", "|---|---:|---:|"]
