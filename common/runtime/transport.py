@@ -40,7 +40,7 @@ PASSWORD_ENV = "BILATERAL_ZENOH_PASSWORD"
 # runtime's driver, the reader on another), and on this VM a thread's wake-up costs 14 us of CPU
 # (C clock_nanosleep; README "Where the CPU goes"). One worker thread for all five, handed over
 # as zenoh-runtime documents: the demo's context switches fall from 24,800 to 15,700 a second
-# and its four processes use 0.14 of a core less (seven alternated 30 s pairs). A user's own
+# and its four processes use 0.13 of a core less (ten alternated 30 s pairs). A user's own
 # ZENOH_RUNTIME wins. Read by zenoh when its first session opens, so set before that.
 ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
 ZENOH_RUNTIME_DEFAULT = ("(rx: (worker_threads: 1), tx: (handover: rx), net: (handover: rx), "
