@@ -36,12 +36,12 @@ if TYPE_CHECKING:  # zenoh is imported lazily: `bilateral sim` never loads it
 PASSWORD_ENV = "BILATERAL_ZENOH_PASSWORD"
 
 # Zenoh runs five tokio runtimes (rx with two worker threads, tx, net, acc, app), each with its
-# own threads. A paced message then wakes several of them in turn (a socket's readiness on one
-# runtime's driver, the reader on another), and on this VM a thread's wake-up costs 14 us of CPU
-# (C clock_nanosleep; README "Where the CPU goes"). One worker thread for all five, handed over
-# as zenoh-runtime documents: the demo's context switches fall from 24,800 to 15,700 a second
-# and its four processes use 0.13 of a core less (ten alternated 30 s pairs). A user's own
-# ZENOH_RUNTIME wins. Read by zenoh when its first session opens, so set before that.
+# own threads, and a paced message wakes several of them in turn: a side's net thread alone woke
+# 970 times a second for its 1,000 messages. On this VM a wake-up costs 14 us of CPU (C
+# clock_nanosleep; README "What is missed"). So all five are handed over to one worker thread, as
+# zenoh-runtime documents: the demo's context switches fall from 24,800 to 15,700 a second and
+# its four processes use 0.09 of a core less (13 alternated 30 s pairs, lower in 10). A user's
+# own ZENOH_RUNTIME wins. Zenoh reads it when its first session opens, so set it before that.
 ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
 ZENOH_RUNTIME_DEFAULT = ("(rx: (worker_threads: 1), tx: (handover: rx), net: (handover: rx), "
                          "acc: (handover: rx), app: (handover: rx))")
