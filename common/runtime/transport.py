@@ -34,6 +34,7 @@ if TYPE_CHECKING:  # zenoh is imported lazily: `bilateral sim` never loads it
     import zenoh
 
 PASSWORD_ENV = "BILATERAL_ZENOH_PASSWORD"
+DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 
 # Zenoh runs five tokio runtimes (rx with two worker threads, tx, net, acc, app), each with its
 # own threads, and a paced message wakes several of them in turn: a side's net thread alone woke
@@ -53,7 +54,7 @@ def import_zenoh():
     import zenoh
 
     return zenoh
-DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+
 
 # One key-expression chunk: no '/', no wildcards or reserved characters.
 _CHUNK_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
