@@ -454,3 +454,16 @@ def test_sessions_run_zenoh_on_one_worker_thread_unless_the_user_sets_zenoh_runt
     assert _zenoh_threads(None) == ["rx-0"]
     # zenoh's own layout (a listener with no link yet starts no rx or tx thread)
     assert {"acc-0", "app-0", "net-0"} <= set(_zenoh_threads("(rx: (worker_threads: 2))"))
+
+
+def test_a_bad_zenoh_runtime_is_a_clear_error_naming_the_variable():
+    """zenoh panics on a ZENOH_RUNTIME it cannot parse; the user gets the variable and the
+    reason, exit 2, no traceback."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "common.cli", "router", "--listen", loopback_endpoint(), "--duration-s", "0"],
+        cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT), "ZENOH_RUNTIME": "(rx: (worker_threadz: 1))"},
+        capture_output=True, text=True, timeout=30,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "ZENOH_RUNTIME='(rx: (worker_threadz: 1))' is not a zenoh runtime setting" in proc.stderr
+    assert "worker_threadz" in proc.stderr and "Traceback" not in proc.stderr

@@ -291,6 +291,14 @@ def open_session(cfg: ZenohConfig, *, extra_json5: Mapping[str, str] = {}) -> "z
             return zenoh.open(conf)
         except Exception as exc:  # zenoh.ZError
             raise UserError(_explain_open_failure(cfg, exc)) from None
+        except BaseException as exc:  # a Rust panic: pyo3's PanicException is a BaseException
+            if type(exc).__name__ != "PanicException":
+                raise
+            text = _short(exc).split("value: ", 1)[-1]
+            if "RuntimeParam" in text:   # zenoh-runtime could not parse the variable
+                raise UserError(f"{ZENOH_RUNTIME_ENV}={os.environ.get(ZENOH_RUNTIME_ENV, '')!r} is not a zenoh "
+                                f"runtime setting (e.g. {ZENOH_RUNTIME_DEFAULT!r}): {text}") from None
+            raise UserError(f"zenoh failed while opening a {cfg.mode} session: {text}") from None
     finally:
         if tmp_path:
             os.unlink(tmp_path)
