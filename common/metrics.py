@@ -10,6 +10,8 @@ import math
 
 import numpy as np
 
+from common.kinds import ENVIRONMENTS
+
 RELEASE_WINDOW_S = 5.0     # sync error "after release": the last 5 s after F_h stops
 ESTIMATION_SKIP_S = 1.0    # estimation errors are scored after the first second
 
@@ -191,3 +193,29 @@ def contact_metrics(trace: dict, h_s: float, normal, point, release_s: float) ->
         ok = np.isfinite(e)
         out[f"{key}_min"] = float(np.min(e[ok])) if ok.any() else math.nan
     return out
+
+
+def surface_metrics(trace: dict, h_s: float, environment, release_s: float) -> dict:
+    """The contact metrics against the environment's surface; none in free space.
+
+    Parameters
+    ----------
+    trace : dict
+        As for ``contact_metrics``.
+    h_s : float
+        Sampling period (s).
+    environment : EnvironmentConfig
+        The ``[environment]`` section; its kind (``common.kinds``) gives the surface.
+    release_s : float
+        When the operator lets go (s).
+
+    Returns
+    -------
+    dict
+        ``contact_metrics`` of the run, or an empty dict when the kind has no surface.
+    """
+    surface = ENVIRONMENTS.get(environment.kind).surface(environment)
+    if surface is None:
+        return {}
+    nx, ny, px, py = surface
+    return contact_metrics(trace, h_s, (nx, ny), (px, py), release_s)

@@ -6,7 +6,7 @@ and a bad one raises ``ConfigError`` naming the field. Each section lives beside
 code it configures (``ArmConfig`` in ``common.plant.config``, ``LinkConfig`` in
 ``common.wire.link``, ...); the operator's task and the environment are sections of
 the scenario itself (what the experiment is), turned into forces by ``master.operator``
-and ``slave.environment``.
+and the environment kinds (``slave.wall``, ``slave.free_space``).
 """
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ from typing import Literal
 from common.control.architecture import ArchitectureConfig
 from common.control.config import ControllerConfig, ObserverConfig
 from common.errors import ConfigError, positive, positive_all
+from common.kinds import ENVIRONMENTS
 from common.plant.config import ArmConfig, Vec3
 from common.runtime.loop import RealtimeConfig
 from common.runtime.transport import ZenohConfig
@@ -72,17 +73,21 @@ class OperatorConfig:
 
 @dataclass
 class EnvironmentConfig:
-    """Environment force F_e on the slave: free space, or a wall (``slave.environment``):
-    the half-plane n . (p - p0) > 0 with n = ``normal`` (into the wall, normalised) and
-    p0 = (wall_x_m, wall_y_m); the defaults make it the wall x >= wall_x_m."""
-    kind: Literal["free", "wall"] = "free"
+    """Environment force F_e on the slave: ``kind`` is a registered environment kind
+    (``common.kinds``): free space, or a wall (``slave.wall``): the half-plane
+    n . (p - p0) > 0 with n = ``normal`` (into the wall, normalised) and p0 = (wall_x_m,
+    wall_y_m); the defaults make it the wall x >= wall_x_m. ``params``: the settings of a
+    kind that brings its own (``[environment.params]``)."""
+    kind: str = "free"
     wall_x_m: float = 3.0
     wall_y_m: float = 0.0
     normal: tuple[float, float] = (1.0, 0.0)
     stiffness_npm: float = 2000.0
     damping_nspm: float = 20.0
+    params: dict = field(default_factory=dict)
 
     def __post_init__(self):
+        ENVIRONMENTS.get(self.kind)  # an unknown kind names the field and the known ones
         if not all(math.isfinite(v) for v in self.normal) or math.hypot(*self.normal) < 1e-9:
             raise ConfigError("normal", f"must be a finite non-zero 2D vector, got {self.normal}")
         for name in ("wall_x_m", "wall_y_m"):

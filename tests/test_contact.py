@@ -20,7 +20,7 @@ from common.wire.link import Link, LinkConfig
 from common.wire.packet import Codec, Side
 from common.wire.sender import StateSender
 from master.operator import HandArm, eased, scripted_force
-from slave.environment import wall_force
+from slave.wall import wall_force
 
 
 # -- the wall ---------------------------------------------------------------------------

@@ -523,7 +523,7 @@ def test_contact_telemetry_rows_and_the_wall_segment():
     is a segment through its point along its surface."""
     from common.dashboard import model as dm
 
-    slave = {"v": 1, "side": "slave", "chi": [2.8, 3.3, 1.5], "wall": {"normal": [1.0, 0.0], "point_m": [2.8, 0.0]},
+    slave = {"v": 1, "side": "slave", "chi": [2.8, 3.3, 1.5], "surface": {"normal": [1.0, 0.0], "point_m": [2.8, 0.0]},
              "force_channel": {"force_sent": [-19.0, 0.0, 0.0], "force_rendered": [0, 0, 0], "energy_j": 0.4}}
     master = {"v": 1, "side": "master", "chi": [2.81, 3.3, 1.5],
               "force_channel": {"force_sent": [20.0, 0.0, 0.0], "force_rendered": [-18.5, 0.0, 0.0],
@@ -532,10 +532,10 @@ def test_contact_telemetry_rows_and_the_wall_segment():
     assert row[dm.COL["f_sent_s_x"]] == -19.0 and row[dm.COL["f_sent_m_x"]] == 20.0
     assert row[dm.COL["f_render_m_x"]] == -18.5 and row[dm.COL["energy_s"]] == 0.4
     assert np.isnan(row[dm.COL["energy_m"]])
-    seg = dm.wall_segment(slave, 1.0)
+    seg = dm.surface_segment(slave, 1.0)
     np.testing.assert_allclose(seg, [[2.8, -1.0], [2.8, 1.0]])
-    assert dm.wall_segment({"side": "slave"}) is None
-    assert dm.wall_segment({"wall": {"normal": [0, 0], "point_m": [1, 2]}}) is None
+    assert dm.surface_segment({"side": "slave"}) is None
+    assert dm.surface_segment({"surface": {"normal": [0, 0], "point_m": [1, 2]}}) is None
 
 
 def test_a_tick_sends_only_what_changed_in_a_few_batched_messages(peers):

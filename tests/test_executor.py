@@ -141,9 +141,11 @@ def test_compare_on_the_cluster_equals_local(cluster, monkeypatch, capsys):
 
     from common.tools import sim_cli
 
-    monkeypatch.setattr(sim_cli, "COMPARE_VARIANTS", [
-        ("default (sound)", None, []), ("PD baseline", None, ["controller.kind=pd"]),
-        ("broken", None, ["observer.form=nope"])])
+    from common.kinds import Variant
+
+    rows = [Variant("default", "default (sound)"), Variant("pd", "PD baseline", ("controller.kind=pd",)),
+            Variant("broken", "broken", ("observer.form=nope",))]
+    monkeypatch.setattr(sim_cli, "compare_variants", lambda contact, keys=None: rows)
     p = argparse.ArgumentParser()
     sim_cli.add_arguments(p)
     tables = []

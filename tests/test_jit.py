@@ -40,7 +40,7 @@ def _dump(path: str) -> None:
 
 def test_compiled_kernels_match_plain_python(tmp_path):
     from common import jit
-    from common.control.side import side_control
+    from common.control.side import side_actuate, side_model
 
     assert jit.JIT_ENABLED
     plain = tmp_path / "plain.npz"
@@ -48,7 +48,7 @@ def test_compiled_kernels_match_plain_python(tmp_path):
     subprocess.run([sys.executable, "-c", "import sys; from tests.test_jit import _dump; _dump(sys.argv[1])",
                     str(plain)], cwd=ROOT, env=env, check=True, timeout=300)
     compiled = _traces()
-    assert side_control.signatures, "the side kernel did not compile"
+    assert side_model.signatures and side_actuate.signatures, "the side kernels did not compile"
     ref = np.load(plain)
     assert sorted(ref.files) == sorted(compiled)
     # the cases reach what they are there for
@@ -61,7 +61,7 @@ def test_compiled_kernels_match_plain_python(tmp_path):
 def test_plain_python_mode_is_really_plain(tmp_path):
     """BILATERAL_NO_JIT=1 leaves the kernels as Python functions (for a debugger or profiler)."""
     code = ("import common.jit as j, common.control.side as s, inspect; "
-            "print(j.JIT_ENABLED, inspect.isfunction(s.side_control))")
+            "print(j.JIT_ENABLED, inspect.isfunction(s.side_model))")
     env = dict(os.environ, BILATERAL_NO_JIT="1")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, check=True, capture_output=True,
                          text=True, timeout=60).stdout.split()
@@ -71,10 +71,10 @@ def test_plain_python_mode_is_really_plain(tmp_path):
 def test_compile_kernels_compiles_once_per_process():
     """The shells call it before their loops: afterwards the step kernel is compiled for the
     types a step gives it, and a second call (another scenario) costs nothing."""
-    code = ("from common.scenario import load_scenario; from common.control.side import compile_kernels, side_control; "
-            "first = compile_kernels(load_scenario('paper')); n = len(side_control.signatures); "
+    code = ("from common.scenario import load_scenario; from common.control.side import compile_kernels, side_model; "
+            "first = compile_kernels(load_scenario('paper')); n = len(side_model.signatures); "
             "again = compile_kernels(load_scenario('paper', ['controller.kind=pd'])); "
-            "print(first > 0, n, again, len(side_control.signatures))")
+            "print(first > 0, n, again, len(side_model.signatures))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, capture_output=True, text=True,
                          timeout=120).stdout.split()
     assert out == ["True", "1", "0.0", "1"]

@@ -6,7 +6,9 @@ imports under ``if TYPE_CHECKING:`` do not).
   (a side's pieces reach the shared code through ``common.parts``);
 - the lower rooms of ``common`` stay below: ``plant``, ``control`` and ``wire`` import only
   the base modules (errors, jit, dataclass_io, seeds, quantiles) and what is below them;
-  nothing but the tools imports ``common.tools``.
+  nothing but the tools imports ``common.tools``;
+- no module branches on a kind's name (``kind == "wave"``) but the kind's own module: the rest
+  asks the kind (``common.kinds``).
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("common", "master", "slave", "netem")
-BASE = {"common.errors", "common.jit", "common.dataclass_io", "common.seeds", "common.quantiles"}
+BASE = {"common.errors", "common.jit", "common.dataclass_io", "common.seeds", "common.quantiles", "common.kinds"}
 # beyond common.tools itself, what may use the tools: the stress suite runs lockstep grids
 TOOL_USERS = {"netem.stress"}
 # room -> the modules (prefixes) it may import from the project besides BASE and itself
@@ -164,3 +166,44 @@ def test_violations_name_each_broken_rule():
         "common.runtime.z -> master.x: common imports no side (inject through common.parts)",
         "master.x -> slave.y: the sides never import each other",
     ]
+
+
+def kind_modules() -> dict[str, str]:
+    """Each registered kind's name -> the module that defines it (its entry point's)."""
+    from importlib.metadata import entry_points
+
+    from common.kinds import ARCHITECTURES, CONTROLLERS, ENVIRONMENTS
+
+    return {ep.name: ep.value.partition(":")[0] for reg in (CONTROLLERS, ARCHITECTURES, ENVIRONMENTS)
+            for ep in entry_points(group=reg.group)}
+
+
+def kind_branches(tree: ast.AST, names: set[str]) -> list[tuple[int, str]]:
+    """(line, name) of every comparison of something with a string that is a kind's name
+    (``x == "pd"``, ``kind in ("wave", "free")``)."""
+    found = []
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Compare):
+            continue
+        for side in (node.left, *node.comparators):
+            items = side.elts if isinstance(side, (ast.Tuple, ast.List, ast.Set)) else [side]
+            for item in items:
+                if isinstance(item, ast.Constant) and isinstance(item.value, str) and item.value in names:
+                    found.append((node.lineno, item.value))
+    return found
+
+
+def test_no_module_branches_on_a_kind_name_but_its_own():
+    owners = kind_modules()
+    assert {"dsmc", "pd", "position-position", "position-force", "wave", "free", "wall"} <= set(owners)
+    bad = []
+    for name, path in project_modules().items():
+        for line, kind in kind_branches(ast.parse(path.read_text()), set(owners)):
+            if owners[kind] != name:
+                bad.append(f"{name}:{line} compares with {kind!r} (ask common.kinds; {owners[kind]} is its module)")
+    assert bad == []
+
+
+def test_kind_branches_are_found():
+    tree = ast.parse("if a.kind == 'wave': pass\nb = x in ('pd', 'q')\nc = y == 'other'\n")
+    assert kind_branches(tree, {"wave", "pd"}) == [(1, "wave"), (2, "pd")]

@@ -33,22 +33,17 @@ from typing import Literal
 
 import numpy as np
 
-from common.control.passivity import (
-    PortEnergy,
-    limit_output_force,
-    limit_output_velocity,
-    wave_decode_slave,
-    wave_encode_master,
-)
+from common.control.passivity import PortEnergy, limit_output_force, limit_output_velocity
 from common.errors import ConfigError, positive
-
-Kind = Literal["position-position", "position-force", "wave"]
+from common.kinds import ARCHITECTURES, CONTROLLERS
 
 
 @dataclass
 class ArchitectureConfig:
-    """The ``[architecture]`` section: what crosses the channel and what each side does with it."""
-    kind: Kind = "position-position"
+    """The ``[architecture]`` section: what crosses the channel and what each side does with it.
+    ``kind`` is a registered architecture kind (``common.kinds``): position-position,
+    position-force, wave."""
+    kind: str = "position-position"
     passivity: Literal["off", "tdpa"] = "off"
     # the slave's F_e: measured (a force sensor feeds it to its observer as a known input,
     # so the controller does not fight it: the paper's slave, a soft servo at the wall, about
@@ -100,8 +95,11 @@ class ArchitectureConfig:
         if self.force_source == "observer" and self.slave_force_input != "lumped":
             raise ConfigError("force_source", "observer needs slave_force_input = 'lumped' (F_e must be in "
                               "the slave's Theta to be estimated from it)")
-        if self.passivity == "tdpa" and self.kind != "position-force":
-            raise ConfigError("passivity", f"tdpa is for kind = 'position-force', got kind = {self.kind!r}")
+        kind = ARCHITECTURES.get(self.kind)
+        if self.passivity == "tdpa" and not kind.supports_tdpa:
+            tdpa = [k.name for k in ARCHITECTURES.all() if k.supports_tdpa]
+            raise ConfigError("passivity", f"tdpa is for kind = {' or '.join(map(repr, tdpa))}, "
+                              f"got kind = {self.kind!r}")
 
 
 def reaction_force(M, g, dq, J, theta_hat, tau_prev, k: float, joint_damping: float) -> tuple:
@@ -125,7 +123,8 @@ def _clip(x: float, m: float) -> float:
 
 
 class MasterCoupling:
-    """The master's port: what it tracks and what it renders (see the module docstring)."""
+    """The master's port: what it tracks and what it renders (see the module docstring). An
+    architecture kind's master subclasses it with ``render``, the force before its limits."""
 
     def __init__(self, cfg: ArchitectureConfig, h_s: float, damping_nspm=(0.0, 0.0)):
         self.cfg = cfg
@@ -139,7 +138,6 @@ class MasterCoupling:
         self._v_a = 1.0 - math.exp(-2.0 * math.pi * fc * h_s) if fc > 0 else 1.0
         self._v = [0.0, 0.0]
         self.tdpa = cfg.passivity == "tdpa"
-        self.wave = cfg.kind == "wave"
         self.u = (0.0, 0.0)
         self.f_r = (0.0, 0.0)
         self.energy_j = cfg.energy_reserve_j  # W of the left flow (at the master)
@@ -156,13 +154,8 @@ class MasterCoupling:
         if safe:  # no fresh packet: render nothing
             f = (0.0, 0.0)
             self.u = (0.0, 0.0)
-        elif self.wave:
-            fm, self.u = wave_encode_master(v, peer_wave, cfg.wave_impedance_nspm)
-            b = cfg.wave_impedance_nspm
-            # the b v_m part of -F_m is the master's own damping injection (in its controller)
-            f = (-fm[0] - b * v[0], -fm[1] - b * v[1])
         else:
-            f = (cfg.force_scale * peer_force[0], cfg.force_scale * peer_force[1])
+            f = self.render(v, peer_force, peer_wave)
         m = cfg.render_limit_n
         f = (_clip(f[0], m), _clip(f[1], m))
         # left flow: W = reserve + E_in(slave) + refill - E_out(master); output this step h F_r . v
@@ -176,27 +169,28 @@ class MasterCoupling:
         # no position reference in (x, y): the controller compensates and damps; phi tracks the slave's
         return (x_hat[0], x_hat[1], x_peer[2], x_hat[3], x_hat[4], x_peer[5]), (f[0], f[1], 0.0)
 
+    def render(self, v, peer_force, peer_wave) -> tuple:
+        """The force (x, y; N) to render on the master before its limits; may set ``self.u``, the
+        wave the master sends. v: its port velocity (m/s); the rest as received from the slave."""
+        raise NotImplementedError
+
     @property
     def send_energy_j(self) -> float:
         return self.port.e_in_j
 
 
 class SlaveCoupling:
-    """The slave's port: the reference it tracks from the master's (see the module docstring)."""
+    """The slave's port: the reference it tracks from the master's (see the module docstring).
+    An architecture kind's slave subclasses it with ``commanded_velocity``."""
 
     def __init__(self, cfg: ArchitectureConfig, h_s: float, x0):
         self.cfg = cfg
         self.h_s = h_s
         self.port = PortEnergy(h_s)
         self.tdpa = cfg.passivity == "tdpa"
-        self.wave = cfg.kind == "wave"
         self.x_sd = [float(x0[0]), float(x0[1])]
-        fc = cfg.wave_force_cutoff_hz
-        self._fs_a = 1.0 - math.exp(-2.0 * math.pi * fc * h_s) if fc > 0 else 1.0
-        self._fs = [0.0, 0.0]
         fc = cfg.port_velocity_cutoff_hz
         self._v_a = 1.0 - math.exp(-2.0 * math.pi * fc * h_s) if fc > 0 else 1.0
-        self._vm = [0.0, 0.0]  # the received master velocity, low-passed
         self.w = (0.0, 0.0)
         self.v_sd = (0.0, 0.0)
         self.energy_j = cfg.energy_reserve_j  # W of the right flow (at the slave)
@@ -212,17 +206,8 @@ class SlaveCoupling:
         if safe:
             v = (0.0, 0.0)
             self.w = (0.0, 0.0)
-        elif self.wave:
-            a = self._fs_a
-            self._fs[0] += a * (fs[0] - self._fs[0])
-            self._fs[1] += a * (fs[1] - self._fs[1])
-            v, self.w = wave_decode_slave(peer_wave, self._fs, cfg.wave_impedance_nspm)
-            v = (v[0] + drift[0], v[1] + drift[1])
         else:
-            a = self._v_a
-            self._vm[0] += a * (x_d[3] - self._vm[0])
-            self._vm[1] += a * (x_d[4] - self._vm[1])
-            v = (self._vm[0] + drift[0], self._vm[1] + drift[1])
+            v = self.commanded_velocity(x_d, peer_wave, fs, drift)
         # right flow: W = reserve + E_in(master) - E_out(slave); output this step h f_s . v
         w = cfg.energy_reserve_j + peer_energy_j - self.port.e_out_j
         if self.tdpa:
@@ -235,6 +220,12 @@ class SlaveCoupling:
         xd = (self.x_sd[0], self.x_sd[1], x_d[2], v[0], v[1], x_d[5])
         xdn = (self.x_sd[0] + h * v[0], self.x_sd[1] + h * v[1], x_d[2] + h * x_d[5], v[0], v[1], x_d[5])
         return xd, xdn
+
+    def commanded_velocity(self, x_d, peer_wave, fs, drift) -> tuple:
+        """The slave's commanded velocity (x, y; m/s) before the passivity controller; may set
+        ``self.w``, the wave the slave sends. x_d: the master's state from the link; fs: the
+        slave's push on its environment (N); drift: the drift compensation's velocity (m/s)."""
+        raise NotImplementedError
 
     @property
     def send_energy_j(self) -> float:
@@ -251,7 +242,7 @@ class ForceChannel:
     def __init__(self, scenario, side: str, x0, rng=None):
         arch = scenario.architecture
         self.side = side
-        self.coupled = arch.kind != "position-position"
+        kind = ARCHITECTURES.get(arch.kind)
         self._observer = arch.force_source == "observer" and side == "slave"
         self._k = scenario.arm.nominal_mass_factor
         self._joint_damping = scenario.arm.joint_damping_nms_per_rad
@@ -260,12 +251,13 @@ class ForceChannel:
         self._bias = arch.force_bias_n
         self._rng = rng
         self.coupling = None
-        if self.coupled and side == "master":
+        if side == "master" and kind.master_coupling is not None:
             ctrl = scenario.controller
-            damping = ctrl.master.damping if ctrl.kind == "dsmc" else ctrl.pd.damping
-            self.coupling = MasterCoupling(arch, scenario.h_s, damping[:2])
-        elif self.coupled:
-            self.coupling = SlaveCoupling(arch, scenario.h_s, x0)
+            damping = CONTROLLERS.get(ctrl.kind).local_damping_nspm(ctrl, side)
+            self.coupling = kind.master_coupling(arch, scenario.h_s, tuple(damping)[:2])
+        elif side == "slave" and kind.slave_coupling is not None:
+            self.coupling = kind.slave_coupling(arch, scenario.h_s, x0)
+        self.coupled = self.coupling is not None
         self.extra: tuple = ((0.0, 0.0, 0.0), (0.0, 0.0), 0.0)
         self.record: tuple = ((0.0, 0.0, 0.0), math.nan)
         self.sent_force: tuple = (0.0, 0.0, 0.0)

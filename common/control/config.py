@@ -5,7 +5,11 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from common.errors import ConfigError, positive, positive_all
+from common.kinds import CONTROLLERS
 from common.plant.config import Vec3
+
+# a Vec3 of zeros as an override value (``controller.master.damping=[0.0, 0.0, 0.0]``)
+OFF3 = "[0.0, 0.0, 0.0]"
 
 ObserverForm = Literal["printed", "symmetric", "right", "constant", "kalman"]
 
@@ -104,14 +108,19 @@ def sound_slave_dsmc() -> DSMCConfig:
 
 @dataclass
 class ControllerConfig:
-    kind: Literal["dsmc", "pd"] = "dsmc"
+    """The ``[controller]`` section: the law (``kind``, a registered controller kind,
+    ``common.kinds``) and its settings."""
+    kind: str = "dsmc"
     # per side; DSMCConfig() alone is the law exactly as printed
     master: DSMCConfig = field(default_factory=sound_master_dsmc)
     slave: DSMCConfig = field(default_factory=sound_slave_dsmc)
     pd: PDConfig = field(default_factory=PDConfig)
+    # the settings of a kind that brings its own ([controller.params]; its build reads them)
+    params: dict = field(default_factory=dict)
     # safe state (no fresh packet for the watchdog timeout): the reference is frozen
     # at the side's own position and this damping is added (N s/m, N s/m, N m s/rad)
     safe_damping: Vec3 = (40.0, 40.0, 2.0)
 
     def __post_init__(self):
         positive_all("safe_damping", self.safe_damping, allow_zero=True)
+        CONTROLLERS.get(self.kind)  # an unknown kind names the field and the known ones

@@ -7,7 +7,9 @@ from __future__ import annotations
 import numpy as np
 
 from common.control.config import PDConfig
+from common.control.law import C_GRAVITY, C_S, C_U, C_X_D, C_X_HAT
 from common.jit import kernel
+from common.kinds import ControllerKind, Variant
 
 
 class DelayedPD:
@@ -28,6 +30,11 @@ class DelayedPD:
 
     def reset(self) -> None:
         self.state[:] = 0.0
+
+    @property
+    def kernel(self):
+        """The law's kernel for the side's step (``common.control.law``)."""
+        return pd_law
 
     def step(self, x: np.ndarray, x_d: np.ndarray, gravity_task: np.ndarray) -> np.ndarray:
         return np.array(self.step_scalar(x, x_d, gravity_task))
@@ -54,3 +61,28 @@ def pd_force(P, S, x, x_d, gravity_task):
     if P[P_GRAVITY]:
         u0, u1, u2 = u0 + gravity_task[0], u1 + gravity_task[1], u2 + gravity_task[2]
     return u0, u1, u2
+
+
+@kernel
+def pd_law(P, S, ctx):
+    """``pd_force`` on the side's context (``common.control.law``): u and s (the position error) into ``ctx``."""
+    c = ctx
+    x = (c[C_X_HAT], c[C_X_HAT + 1], c[C_X_HAT + 2], c[C_X_HAT + 3], c[C_X_HAT + 4], c[C_X_HAT + 5])
+    x_d = (c[C_X_D], c[C_X_D + 1], c[C_X_D + 2], c[C_X_D + 3], c[C_X_D + 4], c[C_X_D + 5])
+    u0, u1, u2 = pd_force(P, S, x, x_d, (c[C_GRAVITY], c[C_GRAVITY + 1], c[C_GRAVITY + 2]))
+    c[C_U], c[C_U + 1], c[C_U + 2] = u0, u1, u2
+    c[C_S], c[C_S + 1], c[C_S + 2] = S[0], S[1], S[2]
+
+
+KIND = ControllerKind(
+    name="pd",
+    build=lambda ctrl, side, h_s: DelayedPD(ctrl.pd, h_s),
+    needs_gravity=True,
+    local_damping_nspm=lambda ctrl, side: tuple(ctrl.pd.damping),
+    variants=(
+        Variant("pd", "PD baseline", ("controller.kind=pd",)),
+        Variant("pd-contact", "delayed PD (position-position)", (
+            "controller.kind=pd", "architecture.kind=position-position", "architecture.passivity=off"),
+            table="contact"),
+    ),
+)

@@ -5,9 +5,11 @@ force, steps the DART arm by one sampling period and returns what the side
 publishes (its estimated state X^) and records (u, s, estimates, ground truth).
 The same object runs in the lockstep simulator and in the real-time process.
 
-The step's arithmetic is two compiled kernels (``common.jit``) around DART's step:
-``side_control`` (kinematics, nominal model, controller, observer; the joint torque
-to apply) and ``side_truth`` (the ground-truth disturbance from DART's q'').
+The step's arithmetic is compiled kernels (``common.jit``) around DART's step:
+``side_model`` (kinematics, nominal model, the reference; the law's context), the
+controller kind's own kernel (``common.kinds.ControllerKind``, ``common.control.law``),
+``side_actuate`` (actuator limits, the joint torque to apply, the observer) and
+``side_truth`` (the ground-truth disturbance from DART's q'').
 """
 from __future__ import annotations
 
@@ -15,12 +17,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from common.control.law import C_F, C_GRAVITY, C_J_INV, C_M, C_S, C_THETA_HAT, C_U, C_X_D, C_X_D_NEXT, C_X_HAT, CONTEXT_SIZE
 from common.control.observer import AESO, aeso_update
-from common.control.pd import DelayedPD, pd_force
-from common.control.sliding_mode import DSMC, dsmc_force
-from common.control.sliding_mode import S_S as DSMC_S
 from common.errors import ConfigError
 from common.jit import kernel
+from common.kinds import CONTROLLERS
 from common.plant.arm import Arm, applied_torque, inv3_scalar, planar3_kinematics_scalar
 
 if TYPE_CHECKING:
@@ -115,14 +116,14 @@ class StepRecord:
 
 
 # SideCore.params: link lengths (3), nominal mass factor, F known to the observer, safe-state
-# damping (3), controller (0 DSMC, 1 PD), actuator limits: task force (3), joint torque (3);
+# damping (3), whether the law reads the task gravity, actuator limits: task force (3), joint torque (3);
 # the reference's wrist radius: largest, smallest
-P_L, P_K, P_FORCE_KNOWN, P_SAFE_DAMPING, P_PD, P_U_MAX, P_TAU_MAX, P_W_MAX, P_W_MIN = 0, 3, 4, 5, 8, 9, 12, 15, 16
+P_L, P_K, P_FORCE_KNOWN, P_SAFE_DAMPING, P_GRAVITY, P_U_MAX, P_TAU_MAX, P_W_MAX, P_W_MIN = 0, 3, 4, 5, 8, 9, 12, 15, 16
 P_SIZE = 17
 # SideCore.state: the safe state's held reference (6) and whether it is held; J (9), J' q' (3)
-# and v (3) of the step, for the ground truth after DART's step
-S_HOLD, S_HOLDING, S_J, S_JD, S_V = 0, 6, 7, 16, 19
-S_SIZE = 22
+# and v (3) of the step, for the ground truth after DART's step; M^-1 (9) and f (3) of the step
+S_HOLD, S_HOLDING, S_J, S_JD, S_V, S_MI, S_F = 0, 6, 7, 16, 19, 22, 31
+S_SIZE = 34
 
 
 class SideCore:
@@ -137,11 +138,8 @@ class SideCore:
         self.arm = Arm(scenario.arm, h_s, side)
         self.observer = AESO(scenario.observer, h_s)
         ctrl = scenario.controller
-        self.kind = ctrl.kind
-        if self.kind == "dsmc":
-            self.controller = DSMC(getattr(ctrl, side), h_s)
-        else:
-            self.controller = DelayedPD(ctrl.pd, h_s)
+        self.kind = CONTROLLERS.get(ctrl.kind)
+        self.controller = self.kind.build(ctrl, side, h_s)
         for part in (self.observer, self.controller):
             if part.h_s != h_s:
                 raise ConfigError("sim.h_s", f"{type(part).__name__} has h = {part.h_s}, side has {h_s}")
@@ -156,13 +154,15 @@ class SideCore:
         # one row of zeros without noise; with noise, blocks drawn as they are used
         self._noise_buf = np.zeros((0 if self.noise_std_m > 0 else 1, 3))
         self._noise_i = 0
-        self._pd = self.kind != "dsmc"
+        self._gravity = self.kind.needs_gravity
+        self._law = self.controller.kernel
+        self._ctx = np.zeros(CONTEXT_SIZE)
         P = np.zeros(P_SIZE)
         P[P_L:P_L + 3] = self.arm.link_lengths
         P[P_K] = self.arm.nominal_k
         P[P_FORCE_KNOWN] = self.force_known
         P[P_SAFE_DAMPING:P_SAFE_DAMPING + 3] = self.safe_damping
-        P[P_PD] = self._pd
+        P[P_GRAVITY] = self._gravity
         P[P_U_MAX:P_U_MAX + 3] = scenario.arm.max_task_force_n
         P[P_TAU_MAX:P_TAU_MAX + 3] = scenario.arm.max_joint_torque_nm
         l1, l2, _ = scenario.arm.link_lengths_m
@@ -173,10 +173,10 @@ class SideCore:
         self.state = np.zeros(S_SIZE)
         self._torque = np.zeros(3)
         self._zeros3 = np.zeros(3)
-        # side_control's arguments that are the same arrays every step (states change in place)
-        self._held = (self.arm.disturbance_params, self.arm.has_disturbance, P, self.state, self.observer._z,
-                      self.observer._gain_rows, self.observer._consts, self.controller.params,
-                      self.controller.state, self._torque)
+        # the kernels' arguments that are the same arrays every step (states change in place)
+        self._model_held = (P, self.state, self.observer._z)
+        self._actuate_held = (self.arm.disturbance_params, self.arm.has_disturbance, P, self.state,
+                              self.observer._z, self.observer._gain_rows, self.observer._consts, self._torque)
         self.j = 0
 
     def reset(self) -> None:
@@ -228,9 +228,14 @@ class SideCore:
             force_ext = np.asarray(force_ext, dtype=float)
         sk = arm.skel
         rec = np.empty(RECORD_SIZE)
-        side_control(q, dq, sk.getMassMatrix(), sk.getCoriolisForces(),
-                     sk.getGravityForces() if self._pd else self._zeros3, self._noise_buf, i,
-                     x_d, x_d_next, force_ext, bool(safe), arm.t_s, obs.j, rec, *self._held)
+        ctx = self._ctx
+        safe = bool(safe)
+        side_model(q, dq, sk.getMassMatrix(), sk.getCoriolisForces(),
+                   sk.getGravityForces() if self._gravity else self._zeros3, self._noise_buf, i,
+                   x_d, x_d_next, safe, *self._model_held, rec, ctx)
+        ctrl = self.controller
+        self._law(ctrl.params, ctrl.state, ctx)
+        side_actuate(force_ext, safe, arm.t_s, obs.j, rec, ctx, *self._actuate_held)
         side_truth(arm.advance(self._torque), self.state, rec)
         obs.j += 1
         self.j += 1
@@ -257,46 +262,47 @@ class SideCore:
         return done
 
 
-_kernels_ready = False
+_compiled_kinds: set[str] = set()
 
 
 def compile_kernels(scenario: Scenario) -> float:
     """Compile the step kernels (or load them from numba's disk cache) by stepping a
-    throwaway side once; returns the seconds it took, 0 once done in this process (every
-    scenario gives the kernels the same argument types). The shells call it before their
-    loops, so that no real step pays for a compile (seconds, the first time on a machine).
-    A catch-up too: its kernels compiled on the first late step of a new machine, which made
-    that step 1.3 s late, and a catch-up over 1.3 s of held torque diverged (a demo's slave).
-    The link's reference limiter: ``common.wire.limiter.compile_limiter``."""
-    global _kernels_ready
-    if _kernels_ready:
-        return 0.0
+    throwaway side once, and every registered controller kind's kernel; returns the seconds
+    it took, 0 once done in this process (every scenario gives the kernels the same argument
+    types; a kind registered later is compiled by the next call). The shells call it before
+    their loops, so that no real step pays for a compile (seconds, the first time on a machine).
+    A catch-up too: its kernels compile on the first late step otherwise, and a catch-up over
+    that long a held torque can diverge. The link's reference limiter:
+    ``common.wire.limiter.compile_limiter``."""
     import time
 
+    missing = [k for k in CONTROLLERS.all() if k.name not in _compiled_kinds]
+    if not missing:
+        return 0.0
     t0 = time.perf_counter()
-    core = SideCore(scenario, "master", np.random.default_rng(0))
-    x0 = core.own_state_estimate_tuple()
-    core.step(x0, x0, np.zeros(3), False)
-    core.catch_up(1)
-    _kernels_ready = True
+    if not _compiled_kinds:
+        core = SideCore(scenario, "master", np.random.default_rng(0))
+        x0 = core.own_state_estimate_tuple()
+        core.step(x0, x0, np.zeros(3), False)
+        core.catch_up(1)
+    for kind in missing:
+        law = kind.build(scenario.controller, "master", scenario.h_s)
+        law.kernel(law.params.copy(), law.state.copy(), np.zeros(CONTEXT_SIZE))
+        _compiled_kinds.add(kind.name)
     return time.perf_counter() - t0
 
 
 @kernel
-def side_control(q, dq, M_joint, Cdq_joint, g_joint, noise, noise_row, x_d, x_d_next, F, safe, t_s, obs_j, rec,
-                 disturbance_params, has_disturbance, P, S, z, gain_rows, obs_consts, ctrl_params, ctrl_state,
-                 torque):
-    """Measure, observe, control: everything of a step before DART's. Writes the joint
-    torque to apply into ``torque`` and the record's fields but theta_true into ``rec``;
-    updates the observer's Z^ and the controller's state in place."""
+def side_model(q, dq, M_joint, Cdq_joint, g_joint, noise, noise_row, x_d, x_d_next, safe, P, S, z, rec, ctx):
+    """Measure and model: everything of a step before the control law. Writes the law's
+    context (``common.control.law``) into ``ctx``, the record's chi, chi_dot, y, x_hat, x_d
+    and theta_hat into ``rec`` and the step's J, J' q', M^-1 and f into ``S``."""
     q0, q1, q2 = q[0], q[1], q[2]
     dq0, dq1, dq2 = dq[0], dq[1], dq[2]
     chi, chi_dot, J, Jd = planar3_kinematics_scalar((P[P_L], P[P_L + 1], P[P_L + 2]), q0, q1, q2, dq0, dq1, dq2)
-    y0 = chi[0] + noise[noise_row, 0]  # (9)
-    y1 = chi[1] + noise[noise_row, 1]
-    y2 = chi[2] + noise[noise_row, 2]
-    x_hat = (z[0], z[1], z[2], z[3], z[4], z[5])
-    theta_hat = (z[6], z[7], z[8])
+    rec[R_Y] = chi[0] + noise[noise_row, 0]  # (9)
+    rec[R_Y + 1] = chi[1] + noise[noise_row, 1]
+    rec[R_Y + 2] = chi[2] + noise[noise_row, 2]
     # nominal model (5)-(7) from the encoders: M_o = J^-T M J^-1, H = M_o^-1 = J M^-1 J^T,
     # f = J' q' - J M^-1 C q' (gravity and the rest are in Theta). The nominal arm is the
     # plant with every link's mass times k: M, C q' and g are k times the plant's.
@@ -313,39 +319,67 @@ def side_control(q, dq, M_joint, Cdq_joint, g_joint, noise, noise_row, x_d, x_d_
     jd0 = Jd[0] * dq0 + Jd[1] * dq1 + Jd[2] * dq2
     jd1 = Jd[3] * dq0 + Jd[4] * dq1 + Jd[5] * dq2
     jd2 = Jd[6] * dq0 + Jd[7] * dq1 + Jd[8] * dq2
-    f = (jd0 - (j0 * mc0 + j1 * mc1 + j2 * mc2),
-         jd1 - (j3 * mc0 + j4 * mc1 + j5 * mc2),
-         jd2 - (j6 * mc0 + j7 * mc1 + j8 * mc2))
+    f0 = jd0 - (j0 * mc0 + j1 * mc1 + j2 * mc2)
+    f1 = jd1 - (j3 * mc0 + j4 * mc1 + j5 * mc2)
+    f2 = jd2 - (j6 * mc0 + j7 * mc1 + j8 * mc2)
     # the reference within the workspace, away from the elbow's singularities
     x_d = _in_workspace(x_d, P[P_L + 2], P[P_W_MIN], P[P_W_MAX])
     x_d_next = _in_workspace(x_d_next, P[P_L + 2], P[P_W_MIN], P[P_W_MAX])
     if safe:
         # safe state: the reference freezes where the side was when it entered it
         if not S[S_HOLDING]:
-            S[S_HOLD], S[S_HOLD + 1], S[S_HOLD + 2] = x_hat[0], x_hat[1], x_hat[2]
+            S[S_HOLD], S[S_HOLD + 1], S[S_HOLD + 2] = z[0], z[1], z[2]
             S[S_HOLD + 3], S[S_HOLD + 4], S[S_HOLD + 5] = 0.0, 0.0, 0.0
             S[S_HOLDING] = 1.0
         x_d = (S[S_HOLD], S[S_HOLD + 1], S[S_HOLD + 2], S[S_HOLD + 3], S[S_HOLD + 4], S[S_HOLD + 5])
         x_d_next = x_d
     else:
         S[S_HOLDING] = 0.0
-    if P[P_PD]:
+    if P[P_GRAVITY]:
         g0, g1, g2 = k * g_joint[0], k * g_joint[1], k * g_joint[2]  # task-space gravity J^-T g
-        u0, u1, u2 = pd_force(ctrl_params, ctrl_state, x_hat, x_d,
-                              (Ji[0] * g0 + Ji[3] * g1 + Ji[6] * g2, Ji[1] * g0 + Ji[4] * g1 + Ji[7] * g2,
-                               Ji[2] * g0 + Ji[5] * g1 + Ji[8] * g2))
-        s0, s1, s2 = ctrl_state[0], ctrl_state[1], ctrl_state[2]
-    else:
-        u0, u1, u2 = dsmc_force(ctrl_params, ctrl_state, x_hat, x_d, x_d_next, Ji, M, f, theta_hat)
-        s0, s1, s2 = ctrl_state[DSMC_S], ctrl_state[DSMC_S + 1], ctrl_state[DSMC_S + 2]
+        ctx[C_GRAVITY] = Ji[0] * g0 + Ji[3] * g1 + Ji[6] * g2
+        ctx[C_GRAVITY + 1] = Ji[1] * g0 + Ji[4] * g1 + Ji[7] * g2
+        ctx[C_GRAVITY + 2] = Ji[2] * g0 + Ji[5] * g1 + Ji[8] * g2
+    for n in range(6):
+        ctx[C_X_HAT + n] = z[n]
+        ctx[C_X_D + n] = x_d[n]
+        ctx[C_X_D_NEXT + n] = x_d_next[n]
+        rec[R_X_HAT + n] = z[n]
+        rec[R_X_D + n] = x_d[n]
+    for n in range(9):
+        ctx[C_J_INV + n] = Ji[n]
+        ctx[C_M + n] = M[n]
+        S[S_J + n] = J[n]
+        S[S_MI + n] = Mi[n]
+    ctx[C_F], ctx[C_F + 1], ctx[C_F + 2] = f0, f1, f2
+    S[S_F], S[S_F + 1], S[S_F + 2] = f0, f1, f2
+    S[S_JD], S[S_JD + 1], S[S_JD + 2] = jd0, jd1, jd2
+    for n in range(3):
+        ctx[C_THETA_HAT + n] = z[6 + n]
+        rec[R_THETA_HAT + n] = z[6 + n]
+        rec[R_CHI + n] = chi[n]
+        rec[R_CHI_DOT + n] = chi_dot[n]
+
+
+@kernel
+def side_actuate(F, safe, t_s, obs_j, rec, ctx, disturbance_params, has_disturbance, P, S, z, gain_rows,
+                 obs_consts, torque):
+    """Act and observe: everything of a step after the control law and before DART's. From the
+    law's u in ``ctx``: the safe state's damping, the actuator limits, the joint torque to apply
+    (into ``torque``), the observer's update of Z^ (in place) and the record's s, u, tau, force_ext."""
+    x3, x4, x5 = ctx[C_X_HAT + 3], ctx[C_X_HAT + 4], ctx[C_X_HAT + 5]
+    u0, u1, u2 = ctx[C_U], ctx[C_U + 1], ctx[C_U + 2]
     if safe:
         b = P_SAFE_DAMPING
-        u0, u1, u2 = u0 - P[b] * x_hat[3], u1 - P[b + 1] * x_hat[4], u2 - P[b + 2] * x_hat[5]
+        u0, u1, u2 = u0 - P[b] * x3, u1 - P[b + 1] * x4, u2 - P[b + 2] * x5
     # what the law asked for, before the actuator limits: the divergence check's input
-    finite = u0 * 0.0 + u1 * 0.0 + u2 * 0.0 + chi[0] * 0.0 + chi[1] * 0.0 + chi[2] * 0.0 == 0.0
+    finite = (u0 * 0.0 + u1 * 0.0 + u2 * 0.0 + rec[R_CHI] * 0.0 + rec[R_CHI + 1] * 0.0
+              + rec[R_CHI + 2] * 0.0 == 0.0)
     u_demand = max(abs(u0), abs(u1), abs(u2)) if finite else np.nan
     # actuator limits: the task force, then the joint torque tau = J^T u
     u0, u1, u2 = _clamp(u0, P[P_U_MAX]), _clamp(u1, P[P_U_MAX + 1]), _clamp(u2, P[P_U_MAX + 2])
+    J = (S[S_J], S[S_J + 1], S[S_J + 2], S[S_J + 3], S[S_J + 4], S[S_J + 5], S[S_J + 6], S[S_J + 7], S[S_J + 8])
+    j0, j1, j2, j3, j4, j5, j6, j7, j8 = J
     tau0, tau1, tau2 = j0 * u0 + j3 * u1 + j6 * u2, j1 * u0 + j4 * u1 + j7 * u2, j2 * u0 + j5 * u1 + j8 * u2
     ts0, ts1, ts2 = _clamp(tau0, P[P_TAU_MAX]), _clamp(tau1, P[P_TAU_MAX + 1]), _clamp(tau2, P[P_TAU_MAX + 2])
     tau_saturated = ts0 != tau0 or ts1 != tau1 or ts2 != tau2
@@ -367,29 +401,20 @@ def side_control(q, dq, M_joint, Cdq_joint, g_joint, noise, noise_row, x_d, x_d_
         t2 = j2 * w0 + j5 * w1 + j8 * w2
     else:
         t0, t1, t2 = tau0, tau1, tau2
+    Mi = S[S_MI:S_MI + 9]
     m0 = Mi[0] * t0 + Mi[1] * t1 + Mi[2] * t2
     m1 = Mi[3] * t0 + Mi[4] * t1 + Mi[5] * t2
     m2 = Mi[6] * t0 + Mi[7] * t1 + Mi[8] * t2
-    v0 = j0 * m0 + j1 * m1 + j2 * m2 + f[0]
-    v1 = j3 * m0 + j4 * m1 + j5 * m2 + f[1]
-    v2 = j6 * m0 + j7 * m1 + j8 * m2 + f[2]
-    for n in range(9):
-        S[S_J + n] = J[n]
-    S[S_JD], S[S_JD + 1], S[S_JD + 2] = jd0, jd1, jd2
+    v0 = j0 * m0 + j1 * m1 + j2 * m2 + S[S_F]
+    v1 = j3 * m0 + j4 * m1 + j5 * m2 + S[S_F + 1]
+    v2 = j6 * m0 + j7 * m1 + j8 * m2 + S[S_F + 2]
     S[S_V], S[S_V + 1], S[S_V + 2] = v0, v1, v2
-    aeso_update(z, gain_rows, obs_j, obs_consts, y0, y1, y2, v0, v1, v2)
+    aeso_update(z, gain_rows, obs_j, obs_consts, rec[R_Y], rec[R_Y + 1], rec[R_Y + 2], v0, v1, v2)
     for n in range(3):
-        rec[R_CHI + n] = chi[n]
-        rec[R_CHI_DOT + n] = chi_dot[n]
-        rec[R_THETA_HAT + n] = theta_hat[n]
         rec[R_FORCE_EXT + n] = F[n]
-    for n in range(6):
-        rec[R_X_HAT + n] = x_hat[n]
-        rec[R_X_D + n] = x_d[n]
-    rec[R_S], rec[R_S + 1], rec[R_S + 2] = s0, s1, s2
+        rec[R_S + n] = ctx[C_S + n]
     rec[R_U], rec[R_U + 1], rec[R_U + 2] = u0, u1, u2
     rec[R_TAU], rec[R_TAU + 1], rec[R_TAU + 2] = tau0, tau1, tau2
-    rec[R_Y], rec[R_Y + 1], rec[R_Y + 2] = y0, y1, y2
     rec[R_U_ABS_MAX] = u_demand
 
 

@@ -5,8 +5,10 @@ from math import exp, tanh
 
 import numpy as np
 
-from common.control.config import DSMCConfig
+from common.control.config import DSMCConfig, OFF3
+from common.control.law import C_F, C_J_INV, C_M, C_S, C_THETA_HAT, C_U, C_X_D, C_X_D_NEXT, C_X_HAT
 from common.jit import kernel
+from common.kinds import ControllerKind, Variant
 
 
 class ReachingLaw:
@@ -86,6 +88,11 @@ class DSMC:
 
     def reset(self) -> None:
         self.state[:] = 0.0
+
+    @property
+    def kernel(self):
+        """The law's kernel for the side's step (``common.control.law``)."""
+        return dsmc_law
 
     def _filter(self, start: int, flag: int, n: int):
         return self.state[start:start + n].copy() if self.state[flag] else None
@@ -259,6 +266,23 @@ def dsmc_force(P, S, x, x_d, x_d_next, J_inv, M, f, theta_hat):
     return u0, u1, u2
 
 
+@kernel
+def dsmc_law(P, S, ctx):
+    """``dsmc_force`` on the side's context (``common.control.law``): u and s into ``ctx``."""
+    c = ctx
+    x = (c[C_X_HAT], c[C_X_HAT + 1], c[C_X_HAT + 2], c[C_X_HAT + 3], c[C_X_HAT + 4], c[C_X_HAT + 5])
+    x_d = (c[C_X_D], c[C_X_D + 1], c[C_X_D + 2], c[C_X_D + 3], c[C_X_D + 4], c[C_X_D + 5])
+    x_dn = (c[C_X_D_NEXT], c[C_X_D_NEXT + 1], c[C_X_D_NEXT + 2], c[C_X_D_NEXT + 3], c[C_X_D_NEXT + 4],
+            c[C_X_D_NEXT + 5])
+    ji = (c[C_J_INV], c[C_J_INV + 1], c[C_J_INV + 2], c[C_J_INV + 3], c[C_J_INV + 4], c[C_J_INV + 5],
+          c[C_J_INV + 6], c[C_J_INV + 7], c[C_J_INV + 8])
+    m = (c[C_M], c[C_M + 1], c[C_M + 2], c[C_M + 3], c[C_M + 4], c[C_M + 5], c[C_M + 6], c[C_M + 7], c[C_M + 8])
+    u0, u1, u2 = dsmc_force(P, S, x, x_d, x_dn, ji, m, (c[C_F], c[C_F + 1], c[C_F + 2]),
+                            (c[C_THETA_HAT], c[C_THETA_HAT + 1], c[C_THETA_HAT + 2]))
+    c[C_U], c[C_U + 1], c[C_U + 2] = u0, u1, u2
+    c[C_S], c[C_S + 1], c[C_S + 2] = S[S_S], S[S_S + 1], S[S_S + 2]
+
+
 def _floats(v) -> tuple:
     """v as a tuple of floats (the kernels' argument type); a tuple is taken as it is."""
     return v if type(v) is tuple else tuple(np.asarray(v, dtype=float).ravel().tolist())
@@ -272,3 +296,25 @@ def switching_band(cfg: DSMCConfig, varsigma: np.ndarray, phi: np.ndarray | floa
     lam = cfg.reaching_gain
     w = cfg.sigma if width is None else width
     return 0.2785 * w * lam / (lam - np.asarray(varsigma) * phi)
+
+
+def _band(ctrl, side: str):
+    return tuple(float(b) for b in switching_band(getattr(ctrl, side), 0.0) * np.ones(3))
+
+
+KIND = ControllerKind(
+    name="dsmc",
+    build=lambda ctrl, side, h_s: DSMC(getattr(ctrl, side), h_s),
+    switching_band=_band,
+    local_damping_nspm=lambda ctrl, side: tuple(getattr(ctrl, side).damping),
+    variants=(
+        Variant("sign", "sign() reaching law", ("controller.master.reaching=sign", "controller.slave.reaching=sign")),
+        Variant("paper-gains", "paper gains p=350, lambda=0.15", (
+            "controller.master.p=350", "controller.master.reaching_gain=0.15",
+            "controller.slave.p=350", "controller.slave.reaching_gain=0.15")),
+        Variant("no-damping", "no damping injection", (f"controller.master.damping={OFF3}",)),
+        Variant("no-reference-lowpass", "no reference low-pass", ("controller.master.reference_cutoff_hz=0",)),
+        Variant("no-disturbance-lowpass", "no disturbance low-pass", (
+            "controller.master.disturbance_cutoff_hz=0", "controller.slave.disturbance_cutoff_hz=0")),
+    ),
+)

@@ -70,7 +70,7 @@ KEY_ROWS = (
     ("ref", "reference X_d (faint sphere, small axes): the pose each side tracks, left master, right slave"),
     ("trail", "thin line: that side's end-effector tip over the last 3 s"),
     ("grey", "grey arm: that side is stale (no telemetry for 0.5 s) or in its safe state"),
-    ("wall", "red line: the slave's wall"),
+    ("surface", "red line: the surface the slave touches"),
 )
 
 
@@ -361,10 +361,10 @@ class Dashboard:
         sc = self.server.scene
         x0, light = KEY_X_M, [light_color(COLORS[side]) for side in dm.SIDES]
         self.key_labels: dict[str, Any] = {}
-        self.key_nodes: dict[str, list] = {"ref": [], "trail": [], "grey": [], "wall": []}
+        self.key_nodes: dict[str, list] = {"ref": [], "trail": [], "grey": [], "surface": []}
         for i, (what, text) in enumerate(KEY_ROWS):
             y = KEY_Y_M - i * KEY_ROW_M
-            visible = what != "wall"
+            visible = what != "surface"  # shown once a surface is drawn
             self.key_labels[what] = sc.add_label(f"/key/{what}/label", text, position=(x0 + 1.9, y, 0.0),
                                                  anchor="center-left", visible=visible)
             if what == "ref":
@@ -383,7 +383,7 @@ class Dashboard:
                     colors=GREY, thickness=0.14))
             else:
                 self.key_nodes[what].append(sc.add_line_segments(
-                    "/key/wall/line", points=np.array([[[x0 - 0.3, y, 0.0], [x0 + 1.1, y, 0.0]]], dtype=np.float32),
+                    "/key/surface/line", points=np.array([[[x0 - 0.3, y, 0.0], [x0 + 1.1, y, 0.0]]], dtype=np.float32),
                     colors=WALL_RGB, thickness=0.08, visible=visible))
 
     @staticmethod
@@ -704,13 +704,13 @@ class Dashboard:
         colour changed; the trails at every other tick."""
         send = self.sender
         if not getattr(self, "_wall_drawn", False):
-            seg = dm.wall_segment(self.model.latest["slave"])
-            if seg is not None:  # the slave's wall, drawn once in its frame, and its key row
+            seg = dm.surface_segment(self.model.latest["slave"])
+            if seg is not None:  # the slave's surface, drawn once in its frame, and its key row
                 off = np.asarray(BASE_OFFSET["slave"])
                 self.server.scene.add_line_segments(
                     "/slave/wall", points=self._link_points(seg, off), colors=WALL_RGB, thickness=0.08)
-                self.key_labels["wall"].visible = True
-                for h in self.key_nodes["wall"]:
+                self.key_labels["surface"].visible = True
+                for h in self.key_nodes["surface"]:
                     h.visible = True
                 self._wall_drawn = True
         looks = False

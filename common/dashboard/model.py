@@ -237,10 +237,11 @@ def _vec3(msg: Mapping[str, Any] | None, key: str) -> np.ndarray:
     return out
 
 
-def wall_segment(slave: Mapping[str, Any] | None, half_length_m: float = 1.5) -> np.ndarray | None:
-    """The slave's wall surface as a (2, 2) segment in its task plane (through the wall's
-    point, along its surface), from its telemetry's ``wall``; None without a wall."""
-    wall = slave.get("wall") if slave is not None else None
+def surface_segment(slave: Mapping[str, Any] | None, half_length_m: float = 1.5) -> np.ndarray | None:
+    """The surface the slave touches (its environment kind's, ``common.kinds``) as a (2, 2)
+    segment in its task plane (through the surface's point, along it), from its telemetry's
+    ``surface``; None in free space."""
+    wall = slave.get("surface") if slave is not None else None
     if not isinstance(wall, Mapping):
         return None
     try:

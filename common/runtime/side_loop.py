@@ -32,6 +32,7 @@ from typing import Callable
 import numpy as np
 
 from common.dataclass_io import json_safe
+from common.kinds import CONTROLLERS
 from common.parts import SideParts
 from common.runtime.loop import MonotonicClock, RateLoop
 from common.runtime.trace import TraceBuffer
@@ -60,7 +61,6 @@ class SideLoop:
                  record_trace: bool = False, on_state_packet: Callable | None = None,
                  on_telemetry: Callable | None = None):
         from common.control.side import SideCore, compile_kernels
-        from common.control.sliding_mode import switching_band
 
         self.scenario = sc = scenario
         self.parts = parts
@@ -113,9 +113,8 @@ class SideLoop:
         self.last_record = None
         self._controller = sc.controller.kind
         self._observer = sc.observer.form
-        dsmc = getattr(sc.controller, side)
-        self._band = (switching_band(dsmc, 0.0) * np.ones(3)).tolist() if self._controller == "dsmc" \
-            else [float("nan")] * 3
+        band = CONTROLLERS.get(self._controller).switching_band(sc.controller, side)
+        self._band = [float(b) for b in band] if band is not None else [float("nan")] * 3
         self._lengths = list(sc.arm.link_lengths_m)
         # Telemetry (~0.1 ms of Python back to back, several times that cold) runs on the
         # loop thread in the slack after a step: only when at least telemetry_slack_ns

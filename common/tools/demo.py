@@ -99,7 +99,7 @@ def write_scenario(sc, path: Path) -> None:
 
 def summarize(out_dir: Path, sc) -> dict:
     """summary.json's content from the children's parts in ``out_dir``."""
-    from common.metrics import compute
+    from common.metrics import compute, surface_metrics
 
     summary: dict = {"scenario": sc.name, "h_s": sc.h_s,
                      "m2s": sc.network.m2s.to_netem(), "s2m": sc.network.s2m.to_netem()}
@@ -115,14 +115,7 @@ def summarize(out_dir: Path, sc) -> dict:
             release = sc.operator.release_s if sc.operator.profile != "none" else 0.0
             delay = sc.network.m2s.delay_ms / 1e3 if sc.realtime.use_netem else 0.0
             summary["metrics"] = compute(trace, sc.h_s, delay, release, sc.sim.divergence_force_n)
-            env = sc.environment
-            if env.kind == "wall":  # as the lockstep (common.tools.sim)
-                from common.metrics import contact_metrics
-
-                norm = math.hypot(*env.normal)
-                summary["metrics"].update(contact_metrics(
-                    trace, sc.h_s, (env.normal[0] / norm, env.normal[1] / norm), (env.wall_x_m, env.wall_y_m),
-                    release))
+            summary["metrics"].update(surface_metrics(trace, sc.h_s, sc.environment, release))  # as the lockstep
             summary["metrics"]["trace_grid"] = "master sample time - master start, h steps"
         else:
             summary["metrics"] = None

@@ -15,8 +15,8 @@ import numpy as np
 
 from common.control.architecture import ForceChannel
 from common.control.side import R_U_ABS_MAX, RECORD_SIZE, ROW_LAYOUT, SideCore, compile_kernels
-from common.control.sliding_mode import switching_band
-from common.metrics import compute, contact_metrics
+from common.kinds import CONTROLLERS
+from common.metrics import compute, surface_metrics
 from common.parts import ForceSource, side_parts
 from common.scenario import Scenario
 from common.seeds import derive_seeds as _seeds
@@ -162,16 +162,14 @@ class Lockstep:
             trace = {k: v[:stopped] for k, v in trace.items()}
         release = sc.operator.release_s if sc.operator.profile != "none" else 0.0
         metrics = compute(trace, sc.h_s, sc.network.m2s.delay_ms / 1e3, release, bound)
-        env = sc.environment
-        if env.kind == "wall":  # the wall n . (p - p0) > 0 of slave.environment
-            norm = float(np.hypot(*env.normal))
-            metrics.update(contact_metrics(trace, sc.h_s, (env.normal[0] / norm, env.normal[1] / norm),
-                                           (env.wall_x_m, env.wall_y_m), release))
+        metrics.update(surface_metrics(trace, sc.h_s, sc.environment, release))
         metrics["wall_time_s"] = wall
         metrics["realtime_factor"] = metrics["sim_time_s"] / wall if wall > 0 else float("nan")
-        if sc.controller.kind == "dsmc":
-            trace["band_m"] = np.asarray(switching_band(sc.controller.master, 0.0))
-            trace["band_s"] = np.asarray(switching_band(sc.controller.slave, 0.0))
+        kind = CONTROLLERS.get(sc.controller.kind)
+        for side in ("master", "slave"):
+            band = kind.switching_band(sc.controller, side)
+            if band is not None:
+                trace[f"band_{side[0]}"] = np.asarray(band)
         links = {"master": self.link_m.stats(), "slave": self.link_s.stats()}
         ems = {"m2s": self.m2s.stats(), "s2m": self.s2m.stats()}
         return SimResult(sc, trace, metrics, links, ems)

@@ -14,52 +14,19 @@ import numpy as np
 
 from common.dataclass_io import to_dict
 from common.errors import ConfigError
+from common.kinds import CONTROLLERS, ENVIRONMENTS
 from common.scenario import Scenario, builtin_scenarios, load_scenario
+from common.tools.variants import table, variant
 from netem.network import NetworkFlags, add_network_arguments
 
-# --compare: (label, overrides on top of the chosen scenario). "as printed" swaps the
-# whole scenario for printed.toml; the rest ablate one choice of the default each.
-_OFF = "[0.0, 0.0, 0.0]"
-COMPARE_VARIANTS: list[tuple[str, str | None, list[str]]] = [
-    ("as printed (observer, gains, lumped F_h)", "printed", []),
-    ("default (sound)", None, []),
-    ("observer form (I+theta)P, printed", None, ["observer.form=printed", "observer.allow_unstable=true"]),
-    ("observer form symmetric", None, ["observer.form=symmetric", "observer.allow_unstable=true"]),
-    ("observer constant theta = 2.5", None, ["observer.form=constant"]),
-    ("observer plain Kalman ESO (theta = 0)", None, ["observer.form=kalman"]),
-    ("sign() reaching law", None, ["controller.master.reaching=sign", "controller.slave.reaching=sign"]),
-    ("paper gains p=350, lambda=0.15", None, [
-        "controller.master.p=350", "controller.master.reaching_gain=0.15",
-        "controller.slave.p=350", "controller.slave.reaching_gain=0.15"]),
-    ("no damping injection", None, [f"controller.master.damping={_OFF}"]),
-    ("no reference low-pass", None, ["controller.master.reference_cutoff_hz=0"]),
-    ("no disturbance low-pass", None, [
-        "controller.master.disturbance_cutoff_hz=0", "controller.slave.disturbance_cutoff_hz=0"]),
-    ("link mode latest (newest wins)", None, ["link.mode=latest"]),
-    ("F_h lumped into Theta (paper-literal)", None, ["operator.force_input=lumped"]),
-    ("PD baseline", None, ["controller.kind=pd"]),
-]
 
-# --compare on a contact scenario (environment.kind = wall): the architectures, each on top
-# of the chosen scenario (README 'Contact')
-CONTACT_VARIANTS: list[tuple[str, str | None, list[str]]] = [
-    ("position-position (paper: its slave, F_e measured)", None, [
-        "architecture.kind=position-position", "architecture.passivity=off",
-        "architecture.slave_force_input=measured"]),
-    ("position-position, F_e lumped (stiff slave)", None, [
-        "architecture.kind=position-position", "architecture.passivity=off"]),
-    ("position-force, no passivity", None, ["architecture.kind=position-force", "architecture.passivity=off"]),
-    ("position-force + TDPA", None, ["architecture.kind=position-force", "architecture.passivity=tdpa"]),
-    ("position-force + TDPA, sensorless F_e (reaction force observer)", None, [
-        "architecture.kind=position-force", "architecture.passivity=tdpa", "architecture.force_source=observer"]),
-    ("position-force, no passivity, push (force-source operator)", None, [
-        "architecture.kind=position-force", "architecture.passivity=off", "operator.profile=push"]),
-    ("position-force + TDPA, push (force-source operator)", None, [
-        "architecture.kind=position-force", "architecture.passivity=tdpa", "operator.profile=push"]),
-    ("wave variables (b = 40 N s/m)", None, ["architecture.kind=wave", "architecture.passivity=off"]),
-    ("delayed PD (position-position)", None, [
-        "controller.kind=pd", "architecture.kind=position-position", "architecture.passivity=off"]),
-]
+def compare_variants(contact: bool, keys: list[str] | None = None) -> list:
+    """The rows of ``--compare`` (``common.tools.variants``): the contact table on a scenario
+    whose environment has a surface, else the free-space ablation; ``keys`` picks rows by key."""
+    if keys:
+        return [variant(k, "--variants") for k in keys]
+    return table("contact" if contact else "free")
+
 
 CONTACT_KEYS = [
     ("status", "status", "{}"),
@@ -114,7 +81,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override any config value (repeatable), e.g. --set observer.form=kalman")
     p.add_argument("--duration-s", type=float, help="simulated time (s)")
-    p.add_argument("--controller", choices=("dsmc", "pd"))
+    p.add_argument("--controller", choices=CONTROLLERS.names(), help="controller kind (common.kinds)")
     p.add_argument("--observer", choices=("printed", "symmetric", "right", "constant", "kalman"),
                    help="form of T_j in (15)-(16); printed and symmetric need --set observer.allow_unstable=true")
     p.add_argument("--noise-std-m", type=float, help="position measurement noise std (m)")
@@ -124,6 +91,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compare", action="store_true",
                    help="run the ablation table at 300 and 500 ms and write DIR/compare.md")
     p.add_argument("--compare-delays-ms", default="300,500")
+    p.add_argument("--variants", metavar="KEY,KEY", help="--compare: only these variants, by key "
+                   "(the keys of bilateral stress's controllers; default: the whole table)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="--compare: local processes")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                    help="--compare: run on this Dask distributed scheduler instead of local processes")
@@ -189,11 +158,11 @@ def write_outputs(result, out: Path, plots: bool = True) -> None:
     if plots:
         write_all(result.trace, out, result.scenario.name)
         env = result.scenario.environment
-        if env.kind == "wall":
+        surface = ENVIRONMENTS.get(env.kind).surface(env)
+        if surface is not None:
             from common.tools.plots import contact_plot
 
-            contact_plot(result.trace, out / "contact.png", tuple(np.asarray(env.normal) / np.hypot(*env.normal)),
-                         (env.wall_x_m, env.wall_y_m),
+            contact_plot(result.trace, out / "contact.png", surface[:2], surface[2:],
                          f"{result.scenario.name}: {result.scenario.architecture.kind}, "
                          f"passivity {result.scenario.architecture.passivity}")
 
@@ -232,13 +201,15 @@ def compare(args) -> int:
     base_overrides = _flag_overrides(args) + list(args.overrides)
     delays = [float(d) for d in args.compare_delays_ms.split(",") if d.strip()]
     jobs = []
-    contact = _resolve(args.scenario, base_overrides).environment.kind == "wall"
-    variants = CONTACT_VARIANTS if contact else COMPARE_VARIANTS
+    env = _resolve(args.scenario, base_overrides).environment
+    contact = ENVIRONMENTS.get(env.kind).surface(env) is not None
+    keys = [k.strip() for k in (getattr(args, "variants", None) or "").split(",") if k.strip()]
+    variants = compare_variants(contact, keys)
     for delay in delays:
-        for label, scen, extra in variants:
+        for v in variants:
             ov = [o for o in base_overrides if not o.startswith("network.")]
-            ov += [f"network.m2s.delay_ms={delay}", f"network.s2m.delay_ms={delay}"] + extra
-            jobs.append((label, scen or args.scenario, ov))
+            ov += [f"network.m2s.delay_ms={delay}", f"network.s2m.delay_ms={delay}", *v.overrides]
+            jobs.append((v.label, v.scenario or args.scenario, ov))
     _resolve(jobs[0][1], jobs[0][2])  # fail fast on a bad config
     from common.tools.executor import make_executor
 

@@ -25,7 +25,7 @@ def bench_per_step(scenario_name: str, n: int) -> dict:
     import numpy as np
 
     from common.control.side import S_V, SideCore
-    from common.plant.arm import Arm, inv3_scalar
+    from common.plant.arm import Arm
     from common.scenario import load_scenario
     from common.wire.link import Link
     from common.wire.packet import Codec, Side
@@ -51,24 +51,16 @@ def bench_per_step(scenario_name: str, n: int) -> dict:
     f_h = np.array([1.24, 0.45, 0.0])  # about the paper profile's F_h at 0.5 s (N, N, N m)
     for _ in range(500):  # past the observer's start and the gain schedule's first steps
         core.step(x0, x0, f_h, False)
-    # the observer and the controller, called from Python with the side's current values
-    # (inside a side step the same compiled code runs without the call's boxing)
+    # the observer and the controller's kernel, called from Python with the side's current values
+    # (inside a side step the observer's update runs in side_actuate without the call's boxing)
     rec = core.step(x0, x0, f_h, False)
     y0, y1, y2 = rec.y.tolist()
     v0, v1, v2 = core.state[S_V:S_V + 3].tolist()
     obs = core.observer
     out["observer_step"] = step_stats(_time_calls(lambda: obs.step_scalar(y0, y1, y2, v0, v1, v2), n))
-    x_hat, theta_hat = obs.estimate()
-    ctl = core.controller
-    if core.kind == "dsmc":
-        J = core.arm.kinematics()[4]
-        M = core.arm.nominal_dynamics_scalar(gravity=False)[0]
-        Ji = inv3_scalar(J)
-        f = (0.0, 0.0, 0.0)
-        out["controller_step"] = step_stats(_time_calls(
-            lambda: ctl.step_scalar(x_hat, x_hat, x_hat, Ji, M, f, theta_hat), n))
-    else:
-        out["controller_step"] = step_stats(_time_calls(lambda: ctl.step_scalar(x_hat, x_hat, theta_hat), n))
+    ctl = core.controller  # its kernel on the context the side's last step left (common.control.law)
+    law, params, state, ctx = ctl.kernel, ctl.params, ctl.state, core._ctx
+    out["controller_step"] = step_stats(_time_calls(lambda: law(params, state, ctx), n))
 
     # packet encode / decode
     codec = Codec(None)
@@ -162,8 +154,9 @@ _PROFILE_PARTS = (
                                                                         "common/wire/sender.py"))),
     ("packets (common/wire/packet.py)", lambda f, fn: f.endswith("common/wire/packet.py")),
     ("emulator (netem/)", lambda f, fn: "/netem/" in f),
-    ("lockstep loop, operator, environment (common/tools/sim.py, master/operator.py, slave/environment.py)",
-     lambda f, fn: f.endswith(("common/tools/sim.py", "master/operator.py", "slave/environment.py"))),
+    ("lockstep loop, operator, environment (common/tools/sim.py, master/operator.py, slave/)",
+     lambda f, fn: f.endswith(("common/tools/sim.py", "master/operator.py", "slave/wall.py",
+                               "slave/free_space.py"))),
 )
 
 
