@@ -43,7 +43,6 @@ from common.errors import ConfigError, UserError
 from netem.network import NetworkFlags, add_network_arguments
 
 GRID_DIR = Path(__file__).with_name("grids")
-IMPAIRMENT_FIELDS = None  # filled lazily (netem.core import is cheap, but keep module import light)
 
 # short name -> label of a variant in common.tools.sim_cli.COMPARE_VARIANTS (one definition)
 CONTROLLERS: dict[str, str] = {
@@ -917,12 +916,14 @@ COMPARE_KEYS = ["status", "sync_error_rms_m", "sync_error_after_release_max_m", 
 
 
 def _demo_module():
+    """``common.tools.demo``, imported when first needed. A build without that module is a
+    UserError; a missing import inside the demo is raised as it is."""
     try:
         return importlib.import_module("common.tools.demo")
     except ModuleNotFoundError as exc:
         if exc.name == "common.tools.demo":
-            raise UserError("--realtime needs `bilateral demo` (common/demo.py), which is not in this "
-                            "build yet; run the stress grid without --realtime") from None
+            raise UserError("--realtime needs `bilateral demo` (common/tools/demo.py), which this build "
+                            "does not have; run the stress grid without --realtime") from None
         raise
 
 
