@@ -21,7 +21,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "router": ("common.runtime.router", "a Zenoh router for multi-host setups"),
     "dashboard": ("common.dashboard.app", "Viser web dashboard of both sides"),
     "demo": ("common.tools.demo", "start master, slave, netem and dashboard together"),
-    "stress": ("netem.stress", "sweep network conditions x controllers in lockstep"),
+    "stress": ("common.tools.stress.cli", "sweep network conditions x controllers in lockstep"),
     "bench": ("common.tools.bench.cli", "benchmarks: per-step cost, lockstep speed, real time"),
     "keygen": ("common.runtime.auth", "write a fresh key file (mode 0600) for --key-file"),
     "fuzz": ("common.tools.atheris_fuzz", "coverage-guided fuzzing (atheris) of what a stranger can send"),

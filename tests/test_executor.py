@@ -85,23 +85,24 @@ def cluster(tmp_path_factory):
 
 def _pure(rows: list[dict]) -> str:
     """The rows without their timings, floats by repr (NaN equals NaN here, unlike in ==)."""
-    from netem.stress import TIMING_COLUMNS
+    from common.tools.stress.runner import TIMING_COLUMNS
 
     return json.dumps([{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows])
 
 
 @pytest.mark.integration
 def test_cluster_gives_the_local_pools_results_bit_for_bit(cluster):
-    from netem import stress
+    from common.tools.stress.grid import parse_grid
+    from common.tools.stress.runner import make_jobs, run_jobs
 
-    grid = stress.parse_grid(tomllib.loads(GRID), "small")
-    jobs = stress.make_jobs(grid)
+    grid = parse_grid(tomllib.loads(GRID), "small")
+    jobs = make_jobs(grid)
     assert len(jobs) == 4
     with ex.LocalPool(2) as pool:
-        local = stress.run_jobs(jobs, pool)
+        local = run_jobs(jobs, pool)
     with ex.DaskCluster(cluster) as dask:
         assert "2 workers" in dask.description
-        remote = stress.run_jobs(jobs, dask)
+        remote = run_jobs(jobs, dask)
     assert all(r["status"] == "ok" for r in local)
     assert len({r["sync_error_rms_m"] for r in local}) == 4  # the seeds and the loss do matter
     assert _pure(remote) == _pure(local)  # every float's repr: bit for bit

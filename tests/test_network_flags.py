@@ -82,7 +82,8 @@ def test_argv_round_trips():
 
 
 def test_stress_jobs_carry_the_flags():
-    from netem.stress import build_scenario, load_grid, make_jobs
+    from common.tools.stress.grid import load_grid
+    from common.tools.stress.runner import build_scenario, make_jobs
 
     jobs = make_jobs(load_grid("quick"), 1.0, [], NetworkFlags(delay_ms=70.0))
     nets = [build_scenario(j).network for j in jobs[:4]]

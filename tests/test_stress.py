@@ -11,7 +11,10 @@ from pathlib import Path
 import pytest
 
 from common.errors import ConfigError, UserError
-from netem import stress
+from common.tools.stress import cli
+from common.tools.stress.grid import CONTROLLERS, GridSpec, load_grid, parse_grid, resolve_controller
+from common.tools.stress.runner import TIMING_COLUMNS, Progress, build_scenario, make_jobs
+from common.tools.stress.stats import cell_stats
 
 TINY = """
 description = "tiny"
@@ -34,7 +37,7 @@ outage_s = 0.3
 
 def _args(grid, out: Path, **kw) -> argparse.Namespace:
     p = argparse.ArgumentParser()
-    stress.add_arguments(p)
+    cli.add_arguments(p)
     argv = ["--grid", str(grid), "--out", str(out)]
     for k, v in kw.items():
         argv += [f"--{k.replace('_', '-')}", str(v)]
@@ -49,7 +52,7 @@ def _png_size(path: Path) -> tuple[int, int]:
 
 # ---- grid parsing -----------------------------------------------------------
 def test_grid_expands_to_the_cartesian_product():
-    g = stress.parse_grid(tomllib.loads("""
+    g = parse_grid(tomllib.loads("""
         controllers = ["default", "pd", "constant"]
         seeds = [0, 1]
         [network]
@@ -72,7 +75,7 @@ def test_grid_expands_to_the_cartesian_product():
     scripted = [c for c in g.conditions if c.scripted]
     assert len(scripted) == 1 and scripted[0].outage_s == 0.5
     assert g.runs == 25 * 3 * 2
-    jobs = stress.make_jobs(g)
+    jobs = make_jobs(g)
     assert len(jobs) == g.runs and sorted(j["index"] for j in jobs) == list(range(g.runs))
     assert {j["controller"] for j in jobs} == {"default", "pd", "constant"}
 
@@ -88,32 +91,32 @@ def test_grid_expands_to_the_cartesian_product():
 ])
 def test_bad_grid_keys_name_the_field(text, field):
     with pytest.raises(ConfigError) as exc:
-        stress.parse_grid(tomllib.loads(text))
+        parse_grid(tomllib.loads(text))
     assert exc.value.field == field, str(exc.value)
 
 
 def test_every_named_controller_is_a_compare_variant():
-    spec = stress.GridSpec()
-    for name in stress.CONTROLLERS:
-        c = stress.resolve_controller(name, spec)
-        assert c.label == stress.CONTROLLERS[name]
-    assert stress.resolve_controller("pd", spec).overrides == ["controller.kind=pd"]
-    assert stress.resolve_controller("printed", spec).scenario == "printed"
+    spec = GridSpec()
+    for name in CONTROLLERS:
+        c = resolve_controller(name, spec)
+        assert c.label == CONTROLLERS[name]
+    assert resolve_controller("pd", spec).overrides == ["controller.kind=pd"]
+    assert resolve_controller("printed", spec).scenario == "printed"
 
 
 def test_builtin_grids_parse_and_unknown_grid_is_a_user_error(tmp_path):
-    quick, full = stress.load_grid("quick"), stress.load_grid("full")
+    quick, full = load_grid("quick"), load_grid("full")
     assert full.runs > quick.runs
     assert {"default", "pd"} <= {c.name for c in quick.controllers}
     assert any(c.outage_s > 0 for c in quick.conditions)
     with pytest.raises(UserError):
-        stress.load_grid(str(tmp_path / "missing.toml"))
+        load_grid(str(tmp_path / "missing.toml"))
 
 
 def test_condition_reaches_the_scenario_and_timeline():
-    g = stress.parse_grid(tomllib.loads(TINY))
-    job = [j for j in stress.make_jobs(g, overrides=["sim.noise_std_m=0"]) if j["condition"].scripted][0]
-    sc = stress.build_scenario(job)
+    g = parse_grid(tomllib.loads(TINY))
+    job = [j for j in make_jobs(g, overrides=["sim.noise_std_m=0"]) if j["condition"].scripted][0]
+    sc = build_scenario(job)
     assert sc.network.m2s.delay_ms == 100.0 and sc.sim.duration_s == 2.0 and sc.operator.release_s == 1.0
     assert sc.sim.noise_std_m == 0.0
     assert sc.network.timeline("m2s").outage_windows_ns() == [(500_000_000, 800_000_000)]
@@ -125,7 +128,7 @@ def test_tiny_grid_end_to_end(tmp_path):
     grid = tmp_path / "tiny.toml"
     grid.write_text(TINY.replace("delay_ms = [50.0, 100.0]", "delay_ms = [100.0]"))  # 2 + 1 conditions
     out = tmp_path / "out"
-    assert stress.run(_args(grid, out, jobs=2)) == 0
+    assert cli.run(_args(grid, out, jobs=2)) == 0
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert len(rows) == 3 * 2
     for col in ("controller", "condition", "delay_ms", "jitter_ms", "loss_pct", "reorder_pct",
@@ -155,6 +158,8 @@ def test_tiny_grid_end_to_end(tmp_path):
 def test_realtime_without_demo_is_a_clear_user_error(tmp_path, monkeypatch):
     import importlib
 
+    from common.tools.stress import realtime
+
     real = importlib.import_module
 
     def fake(name, *a, **k):
@@ -162,11 +167,11 @@ def test_realtime_without_demo_is_a_clear_user_error(tmp_path, monkeypatch):
             raise ModuleNotFoundError("No module named 'common.tools.demo'", name="common.tools.demo")
         return real(name, *a, **k)
 
-    monkeypatch.setattr(stress.importlib, "import_module", fake)
+    monkeypatch.setattr(realtime.importlib, "import_module", fake)
     args = _args("quick", tmp_path)
     args.realtime = True
     with pytest.raises(UserError, match="bilateral demo"):
-        stress.run(args)
+        cli.run(args)
     assert not (tmp_path / "results.csv").exists()  # failed before the sweep
 
 
@@ -174,7 +179,7 @@ def test_progress_lines_when_not_a_tty():
     import io
 
     buf = io.StringIO()
-    p = stress.Progress(4, stream=buf)
+    p = Progress(4, stream=buf)
     p.update("a")
     p.update("b")
     lines = buf.getvalue().splitlines()
@@ -185,8 +190,8 @@ def test_progress_lines_when_not_a_tty():
 @pytest.mark.stress
 def test_quick_grid(tmp_path):
     out = tmp_path / "quick"
-    assert stress.run(_args("quick", out)) == 0
-    grid = stress.load_grid("quick")
+    assert cli.run(_args("quick", out)) == 0
+    grid = load_grid("quick")
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert len(rows) == grid.runs
     for ctrl in ("default", "pd"):
@@ -209,7 +214,7 @@ def _run(status="ok", **metrics):
 def test_cell_stats_wilson_interval_and_quantiles_with_a_diverged_run():
     rows = [_run(sync_error_rms_m=v) for v in (1.0, 2.0, 3.0, 4.0)] + [_run("diverged", sync_error_rms_m=0.5)]
     rows.append(_run("error"))
-    c = stress.cell_stats(rows, ["sync_error_rms_m"])
+    c = cell_stats(rows, ["sync_error_rms_m"])
     assert (c.runs, c.stable, c.failed, c.diverged_at_s) == (5, 4, 1, [1.5])
     # Wilson score interval of 4/5 at 95 %, by its closed form
     z, n, p = 1.959963984540054, 5, 0.8
@@ -220,12 +225,12 @@ def test_cell_stats_wilson_interval_and_quantiles_with_a_diverged_run():
     assert e["p95"] == float("inf") and e["p95_ci"][1] == float("inf")
     lo, hi = e["median_ci"]
     assert 1.0 <= lo <= 3.0 <= hi
-    again = stress.cell_stats(rows, ["sync_error_rms_m"])
+    again = cell_stats(rows, ["sync_error_rms_m"])
     assert again.metrics == c.metrics  # the bootstrap has a fixed seed
 
 
 def test_cell_stats_of_one_run_has_no_intervals_and_its_value_as_p95():
-    c = stress.cell_stats([_run(sync_error_rms_m=0.25)], ["sync_error_rms_m"])
+    c = cell_stats([_run(sync_error_rms_m=0.25)], ["sync_error_rms_m"])
     e = c.metrics["sync_error_rms_m"]
     assert e["median"] == e["p95"] == 0.25 and e["median_ci"] is None and e["p95_ci"] is None
     assert c.stable == 1 and c.stable_ci[1] == 1.0
@@ -256,7 +261,7 @@ def test_seeds_report_per_cell_and_a_failed_run_is_a_row(tmp_path, monkeypatch):
     grid = tmp_path / "small.toml"
     grid.write_text(SMALL)
     out = tmp_path / "out"
-    assert stress.run(_args(grid, out, jobs=1, seeds=3)) == 0
+    assert cli.run(_args(grid, out, jobs=1, seeds=3)) == 0
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert len(rows) == 2 * 3 and [r["seed"] for r in rows] == ["0", "1", "2"] * 2
     bad = [r for r in rows if r["status"] == "error"]
@@ -284,16 +289,16 @@ def test_seeds_report_per_cell_and_a_failed_run_is_a_row(tmp_path, monkeypatch):
 ])
 def test_bad_sweep_options_are_user_errors(tmp_path, argv, message):
     p = argparse.ArgumentParser()
-    stress.add_arguments(p)
+    cli.add_arguments(p)
     argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
     with pytest.raises(UserError, match=message):
-        stress.run(p.parse_args(argv if "--resume" in argv else [*argv, "--out", str(tmp_path / "o")]))
+        cli.run(p.parse_args(argv if "--resume" in argv else [*argv, "--out", str(tmp_path / "o")]))
     assert not (tmp_path / "o").exists()  # nothing written
 
 
 def _without_timings(path: Path) -> list[dict]:
     rows = list(csv.DictReader(path.open()))
-    return [{k: v for k, v in r.items() if k not in stress.TIMING_COLUMNS} for r in rows]
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
 
 
 @pytest.mark.integration
@@ -309,7 +314,7 @@ def test_resume_after_a_kill_mid_sweep_gives_the_uninterrupted_results(tmp_path)
     grid = tmp_path / "small.toml"
     grid.write_text(SMALL)
     whole, cut = tmp_path / "whole", tmp_path / "cut"
-    assert stress.run(_args(grid, whole, jobs=1, seeds=3)) == 0
+    assert cli.run(_args(grid, whole, jobs=1, seeds=3)) == 0
     proc = subprocess.Popen([sys.executable, "-m", "common.cli", "stress", "--grid", str(grid), "--seeds", "3",
                              "--jobs", "2", "--no-plots", "--out", str(cut)], cwd=ROOT,
                             env=dict(os.environ, PYTHONPATH=str(ROOT)), start_new_session=True,
@@ -328,8 +333,8 @@ def test_resume_after_a_kill_mid_sweep_gives_the_uninterrupted_results(tmp_path)
     with runs.open("a") as fh:
         fh.write('{"key": "cut mid-li')  # a kill can leave half a line
     p = argparse.ArgumentParser()
-    stress.add_arguments(p)
-    assert stress.run(p.parse_args(["--resume", str(cut), "--jobs", "1", "--no-plots"])) == 0
+    cli.add_arguments(p)
+    assert cli.run(p.parse_args(["--resume", str(cut), "--jobs", "1", "--no-plots"])) == 0
     assert _without_timings(cut / "results.csv") == _without_timings(whole / "results.csv")
     assert runs.read_text().count("\n") == 6  # the cut line dropped, only the missing runs run
     assert "of them from an earlier, interrupted sweep" in (cut / "report.md").read_text()

@@ -18,21 +18,22 @@ from common.tools.bench.machine import ROOT, _child_env, log
 
 def _jobs(n_runs: int, duration_s: float) -> list[dict]:
     """The quick grid's conditions with the default controller, over as many seeds as it takes."""
-    from netem import stress
+    from common.tools.stress.grid import load_grid
+    from common.tools.stress.runner import make_jobs
 
-    grid = stress.load_grid("quick")
+    grid = load_grid("quick")
     grid.controllers = [c for c in grid.controllers if c.name == "default"]
     per_seed = len(grid.conditions)
     grid.spec.seeds = list(range(-(-n_runs // per_seed)))
-    return stress.make_jobs(grid, duration_s)[:n_runs]
+    return make_jobs(grid, duration_s)[:n_runs]
 
 
 def _timed(executor, jobs: list[dict], warmup: list[dict]) -> tuple[float, list[dict]]:
-    from netem import stress
+    from common.tools.stress.runner import run_jobs
 
-    stress.run_jobs(warmup, executor)  # imports and compiled kernels loaded in every worker
+    run_jobs(warmup, executor)  # imports and compiled kernels loaded in every worker
     t0 = time.perf_counter()
-    rows = stress.run_jobs(jobs, executor)
+    rows = run_jobs(jobs, executor)
     return time.perf_counter() - t0, rows
 
 
@@ -53,7 +54,7 @@ def measure(workers: int = 2, n_runs: int = 16, duration_s: float = 10.0, rounds
     least disturbed); the overhead is 1 - cluster / local. Runs last the quick grid's 10 s: the
     cluster's cost is per task (``cluster_cost_per_run_ms``), so shorter runs show more of it."""
     from common.tools.executor import DaskCluster, LocalPool, loopback_cluster
-    from netem.stress import TIMING_COLUMNS
+    from common.tools.stress.runner import TIMING_COLUMNS
 
     jobs = _jobs(n_runs, duration_s)
     warmup = jobs[:workers]
