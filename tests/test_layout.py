@@ -18,8 +18,6 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("common", "master", "slave", "netem")
 BASE = {"common.errors", "common.jit", "common.dataclass_io", "common.seeds", "common.quantiles"}
-# beyond common.tools itself, what may use the tools: the stress suite runs lockstep grids
-TOOL_USERS = {"netem.stress"}
 # room -> the modules (prefixes) it may import from the project besides BASE and itself
 BELOW = {
     "common.plant": (),
@@ -117,8 +115,8 @@ def violations(graph: dict[str, set[str]]) -> list[str]:
                 bad.append(f"{a} -> {b}: the sides never import each other")
             elif room(a) in ("common", "netem") and room(b) in ("master", "slave"):
                 bad.append(f"{a} -> {b}: {room(a)} imports no side (inject through common.parts)")
-            elif under(b, "common.tools") and not under(a, "common.tools") and a not in TOOL_USERS:
-                bad.append(f"{a} -> {b}: only the tools (and the stress suite) use common.tools")
+            elif under(b, "common.tools") and not under(a, "common.tools"):
+                bad.append(f"{a} -> {b}: only the tools use common.tools")
             for lower, allowed in BELOW.items():
                 if under(a, lower) and not (under(b, lower) or b in BASE or any(under(b, x) for x in allowed)):
                     bad.append(f"{a} -> {b}: {lower} may import only {', '.join(allowed) or 'the base modules'}")
@@ -160,7 +158,7 @@ def test_violations_name_each_broken_rule():
     found = violations(graph)
     assert found == [
         "common.plant.arm -> common.wire.packet: common.plant may import only the base modules",
-        "common.runtime.z -> common.tools.sim: only the tools (and the stress suite) use common.tools",
+        "common.runtime.z -> common.tools.sim: only the tools use common.tools",
         "common.runtime.z -> master.x: common imports no side (inject through common.parts)",
         "master.x -> slave.y: the sides never import each other",
     ]
