@@ -26,7 +26,8 @@ Sections (each can be skipped; skipped sections are ``null`` in bench.json):
   path (encode -> put -> subscriber -> decode -> ``Link.receive``) against a bare
   zenoh-python pair with 200-byte payloads (no emulator); clocks: ``time.monotonic_ns``;
 - ``stress``: wall time of ``bilateral stress --grid quick``;
-- ``executor``: lockstep runs per second on the local pool and on a loopback Dask cluster
-  (``dask scheduler`` + ``dask worker``) on the same cores, and the cluster's overhead;
+- ``executor`` (``sweep_throughput``): lockstep runs per second on the local pool and on a
+  loopback Dask cluster (``dask scheduler`` + ``dask worker``) on the same cores, and the
+  cluster's overhead;
 - ``fuzz``: packets per second through ``common.tools.fuzz`` (if that module exists).
 """

@@ -13,7 +13,6 @@ import sys
 import time
 from pathlib import Path
 
-from common.tools.bench.executor import bench_executor
 from common.tools.bench.machine import ROOT, _child_env, log, machine_info
 from common.tools.bench.packet_path import bench_packet_path
 from common.tools.bench.realtime import bench_realtime, bench_realtime_floor
@@ -30,6 +29,7 @@ from common.tools.bench.step_cost import (
     bench_lockstep_profile,
     bench_per_step,
 )
+from common.tools.bench.sweep_throughput import bench_executor
 from common.tools.bench.traffic_floor import bench_traffic_floor
 from common.tools.bench.wake_cost import bench_wake_cost
 

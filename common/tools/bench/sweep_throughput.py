@@ -1,7 +1,7 @@
 """Sweep throughput: lockstep runs per second on the local pool and on a Dask cluster of the stock
 ``dask scheduler`` + ``dask worker`` processes on loopback, the same cores and the same runs.
 
-Measured in a fresh process (``python -m common.tools.bench.executor OUT.json``), as ``bilateral
+Measured in a fresh process (``python -m common.tools.bench.sweep_throughput OUT.json``), as ``bilateral
 stress`` runs: a pool forked from the bench's own process, after its other sections, ran the same
 runs about 1.5-2x slower than one forked from a fresh process."""
 from __future__ import annotations
@@ -40,7 +40,7 @@ def bench_executor(timeout_s: float = 900.0) -> dict:
     """:func:`measure` in a fresh child process; its result."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "executor.json"
-        proc = subprocess.run([sys.executable, "-m", "common.tools.bench.executor", str(out)], cwd=str(ROOT),
+        proc = subprocess.run([sys.executable, "-m", "common.tools.bench.sweep_throughput", str(out)], cwd=str(ROOT),
                               env=_child_env(), timeout=timeout_s)
         if proc.returncode != 0 or not out.exists():
             raise RuntimeError(f"the executor bench exited {proc.returncode}")
