@@ -25,7 +25,24 @@ def _max(a: np.ndarray) -> float:
 def divergence(trace: dict, force_bound_n: float) -> tuple[str, float | None]:
     """('diverged', t) at the first non-finite state or |u| above the bound, else ('ok', None).
     |u| is what the law asked for before the actuator limits (``u_demand_*``) where the
-    trace has it (the applied u never exceeds the limits)."""
+    trace has it (the applied u never exceeds the limits).
+
+    Parameters
+    ----------
+    trace : dict of ndarray
+        The run's trace: ``t_s`` (N,), ``u_m``, ``u_s``, ``chi_m``, ``chi_s`` (N, 3) and,
+        where present, ``u_demand_m``, ``u_demand_s`` (N,).
+    force_bound_n : float
+        Largest |u| component (N, or N m on the orientation axis) of a run that has not
+        diverged.
+
+    Returns
+    -------
+    status : str
+        ``'diverged'`` or ``'ok'``.
+    t_s : float or None
+        Time of the first bad step (s), None when ``'ok'``.
+    """
     t = trace["t_s"]
     bad = np.zeros(len(t), dtype=bool)
     for key in ("u_m", "u_s", "chi_m", "chi_s"):
@@ -42,7 +59,18 @@ def divergence(trace: dict, force_bound_n: float) -> tuple[str, float | None]:
 
 
 def growth_ratio(u: np.ndarray) -> float:
-    """RMS u over the last 20 % of the run / RMS u over 5 % to 25 %."""
+    """RMS u over the last 20 % of the run / RMS u over 5 % to 25 %.
+
+    Parameters
+    ----------
+    u : ndarray, shape (N, k)
+        Control effort per step (any unit: the ratio has none).
+
+    Returns
+    -------
+    float
+        The ratio; NaN when the early window's RMS is 0 or empty.
+    """
     n = len(u)
     early = u[int(0.05 * n):int(0.25 * n)]
     late = u[int(0.8 * n):]
@@ -51,7 +79,18 @@ def growth_ratio(u: np.ndarray) -> float:
 
 
 def chattering_index(u: np.ndarray) -> float:
-    """Mean over steps of |u(j+1) - u(j)| (N per step)."""
+    """Mean over steps of |u(j+1) - u(j)| (N per step).
+
+    Parameters
+    ----------
+    u : ndarray, shape (N, 3)
+        Control effort per step (N).
+
+    Returns
+    -------
+    float
+        The mean norm of the step-to-step change (N); NaN for fewer than 2 steps.
+    """
     if len(u) < 2:
         return math.nan
     return float(np.mean(np.linalg.norm(np.diff(u, axis=0), axis=1)))
@@ -60,7 +99,34 @@ def chattering_index(u: np.ndarray) -> float:
 def compute(trace: dict, h_s: float, delay_m2s_s: float, release_s: float,
             force_bound_n: float = 1e5) -> dict:
     """All metrics of a run. ``delay_m2s_s`` is the nominal master->slave delay T_m
-    used by the delayed tracking error; ``release_s`` is when F_h stops."""
+    used by the delayed tracking error; ``release_s`` is when F_h stops.
+
+    A diverged run is scored up to its divergence.
+
+    Parameters
+    ----------
+    trace : dict of ndarray
+        The run's trace (see the module docstring for the keys): ``t_s`` (N,) in s, the
+        others (N, 3) in SI units.
+    h_s : float
+        Sampling period h (s).
+    delay_m2s_s : float
+        Nominal master->slave delay T_m (s).
+    release_s : float
+        When the operator's force F_h stops (s).
+    force_bound_n : float, optional
+        |u| (N) above which the run counts as diverged (see :func:`divergence`).
+
+    Returns
+    -------
+    dict
+        Metric name -> value, units in the names: ``status``, ``diverged_at_s``,
+        ``sync_error_rms_m``, ``sync_error_max_m``, ``sync_error_after_release_max_m``,
+        ``delayed_tracking_rms_m``, ``position_estimation_error_max_m``,
+        ``disturbance_estimation_error_rms``, ``chattering_index`` (N per step),
+        ``peak_force_n``, ``peak_torque_nm``, ``operator_displacement_max_m``,
+        ``growth_ratio``, ``sim_time_s``. NaN where a window is empty.
+    """
     t = trace["t_s"]
     n = len(t)
     status, t_div = divergence(trace, force_bound_n)
@@ -131,7 +197,31 @@ def contact_metrics(trace: dict, h_s: float, normal, point, release_s: float) ->
       withdrawal is not a loss); impact bounces: contacts shorter than STEADY_CONTACT_S;
     - slave penetration: max depth; drift after release: max master-slave offset (x, y)
       over the last RELEASE_WINDOW_S after release_s;
-    - channel energy: the minimum over the run of each ``energy_*`` trace (J)."""
+    - channel energy: the minimum over the run of each ``energy_*`` trace (J).
+
+    Parameters
+    ----------
+    trace : dict of ndarray
+        The run's trace: ``t_s`` (N,) in s; ``chi_m``, ``chi_s`` (m), ``chi_dot_m`` (m/s),
+        ``f_h_m``, ``force_ext_s`` (N), each (N, 3); optional ``energy_*`` (N,) in J.
+    h_s : float
+        Sampling period h (s).
+    normal : sequence of float
+        The wall's unit normal n (x, y), pointing into the wall.
+    point : sequence of float
+        A point p0 (x, y) on the wall surface (m).
+    release_s : float
+        When the operator's force F_h stops (s).
+
+    Returns
+    -------
+    dict
+        Metric name -> value: ``steady_contact_s``, ``felt_stiffness_npm`` (N/m),
+        ``force_tracking_error``, ``operator_force_n``, ``master_depth_m``, ``ripple``,
+        ``holds``, ``contact_losses``, ``impact_bounces``, ``contacts``,
+        ``slave_penetration_max_m``, ``master_penetration_max_m``,
+        ``drift_after_release_m`` and ``<energy key>_min`` (J). NaN where undefined.
+    """
     n = np.asarray(normal, dtype=float)[:2]
     p0 = np.asarray(point, dtype=float)[:2]
     t = trace["t_s"]
