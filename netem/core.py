@@ -176,11 +176,20 @@ def _u32_pct(pct: float) -> int:
 class Event(NamedTuple):
     """One entry of the optional event log.
 
-    kind: send, duplicate, corrupt, reorder (sent immediately), enqueue,
-    drop_loss, drop_limit, drop_outage, drop_corrupt (arrived corrupted),
-    deliver.  ``packet_id`` is the number of the ``send`` call (1-based); a
-    duplicate's two copies share it.  ``due_ns`` is the scheduled release time
-    (enqueue, deliver) or -1.
+    Attributes
+    ----------
+    t_ns : int
+        Emulated time of the event (ns).
+    kind : str
+        send, duplicate, corrupt, reorder (sent immediately), enqueue,
+        drop_loss, drop_limit, drop_outage, drop_corrupt (arrived corrupted),
+        deliver.
+    packet_id : int
+        The number of the ``send`` call (1-based); a duplicate's two copies share it.
+    due_ns : int
+        The scheduled release time (enqueue, deliver; ns) or -1.
+    size : int
+        Payload length (bytes).
     """
 
     t_ns: int
@@ -195,7 +204,18 @@ _DELAY_RING = 65536
 
 
 def delay_percentiles_ms(ring_ns) -> tuple[float, float]:
-    """(p50, p99) in ms of an int64 buffer of delays in ns (NaN if empty)."""
+    """(p50, p99) in ms of an int64 buffer of delays in ns (NaN if empty).
+
+    Parameters
+    ----------
+    ring_ns : array-like of int64
+        Delays (ns), e.g. :meth:`Emulator.delay_samples`; any buffer numpy reads.
+
+    Returns
+    -------
+    p50, p99 : float
+        Median and 99th percentile of the delays (ms).
+    """
     p50, p99 = ring_quantiles(ring_ns)
     return p50 / 1e6, p99 / 1e6
 
@@ -214,6 +234,20 @@ class Emulator:
 
     Pure and deterministic: no clock, no I/O; ``now_ns`` must not decrease
     between calls.  See the module docstring for the semantics.
+
+    Parameters
+    ----------
+    impairment : Impairment
+        The direction's impairment.
+    seed : int
+        Seed of the emulator's random streams (send path, slot delays, bit flips).
+    record_events : bool, optional
+        Start with the event log on (see :attr:`record_events`).
+
+    Raises
+    ------
+    TypeError
+        When ``impairment`` is not an :class:`Impairment`.
     """
 
     def __init__(self, impairment: Impairment, seed: int, record_events: bool = False):
@@ -278,7 +312,15 @@ class Emulator:
     def reconfigure(self, impairment: Impairment, now_ns: int | None = None) -> None:
         """Live change at ``now_ns`` (default: the latest time seen).  Queued packets
         keep their due times; loss-model state, correlation memories, the reorder
-        counter and the slot clock (same slot parameters) carry over."""
+        counter and the slot clock (same slot parameters) carry over.
+
+        Parameters
+        ----------
+        impairment : Impairment
+            The new impairment, replacing the whole old one.
+        now_ns : int, optional
+            Emulated time of the change (ns); default: the latest time seen.
+        """
         if not isinstance(impairment, Impairment):
             raise TypeError("impairment must be an Impairment")
         now = self._now if now_ns is None else int(now_ns)
@@ -371,7 +413,13 @@ class Emulator:
 
     def set_outages(self, windows: list[tuple[int, int]]) -> None:
         """Link-down windows [start_ns, end_ns): packets sent in a window and
-        packets whose release time falls in one are dropped (``dropped_outage``)."""
+        packets whose release time falls in one are dropped (``dropped_outage``).
+
+        Parameters
+        ----------
+        windows : list of (int, int)
+            (start_ns, end_ns) pairs in emulated time (ns); they replace any set before.
+        """
         self.outages = sorted((int(a), int(b)) for a, b in windows)
         self._refresh_fast()
 
@@ -482,7 +530,16 @@ class Emulator:
         return len(self._fifo) + len(self._heap) + len(self._immediate)
 
     def send(self, payload: bytes, now_ns: int) -> None:
-        """Offer one packet at ``now_ns``; it may be dropped, duplicated, corrupted."""
+        """Offer one packet at ``now_ns``; it may be dropped, duplicated, corrupted.
+
+        Parameters
+        ----------
+        payload : bytes
+            The packet (its length counts for the rate and slot bytes, plus the frame
+            overhead).
+        now_ns : int
+            Emulated send time (ns), not before the previous call's.
+        """
         self._sent += 1
         pid = self._sent
         if now_ns > self._now:
@@ -743,7 +800,18 @@ class Emulator:
         self._ready.append((t_rel, e[_DATA]))
 
     def poll(self, now_ns: int) -> list[bytes]:
-        """Every packet due at or before ``now_ns``, in release order."""
+        """Every packet due at or before ``now_ns``, in release order.
+
+        Parameters
+        ----------
+        now_ns : int
+            Emulated time (ns), not before the previous call's.
+
+        Returns
+        -------
+        list of bytes
+            The released payloads (corrupted ones in ``"payload"`` mode have a bit flipped).
+        """
         if now_ns > self._now:
             self._now = now_ns
         fifo = self._fifo
@@ -770,7 +838,18 @@ class Emulator:
         return out
 
     def poll_timed(self, now_ns: int) -> list[tuple[int, bytes]]:
-        """Like :meth:`poll` but each packet with its emulated release time (ns)."""
+        """Like :meth:`poll` but each packet with its emulated release time (ns).
+
+        Parameters
+        ----------
+        now_ns : int
+            Emulated time (ns), not before the previous call's.
+
+        Returns
+        -------
+        list of (int, bytes)
+            (release time in ns, payload) per released packet, in release order.
+        """
         if now_ns > self._now:
             self._now = now_ns
         self._advance(now_ns)
@@ -805,7 +884,13 @@ class Emulator:
         """Earliest time at which :meth:`poll` may release something (None: empty).
 
         With slots this is the next dequeue the kernel runs (its watchdog):
-        polling then may release nothing and move the answer on."""
+        polling then may release nothing and move the answer on.
+
+        Returns
+        -------
+        int or None
+            Emulated time (ns), None when nothing is queued.
+        """
         if self._ready:
             return self._ready[0][0]
         if self._wd_mode:
@@ -820,12 +905,19 @@ class Emulator:
 
     @property
     def in_flight(self) -> int:
+        """Packets queued, not yet released."""
         return self._queued()
 
     # ---- statistics ----------------------------------------------------------
     def delay_samples(self) -> array:
         """A copy of the ring of the last delivered packets' delays (ns), for
-        ``delay_percentiles_ms`` away from a lock (``stats(percentiles=False)``)."""
+        ``delay_percentiles_ms`` away from a lock (``stats(percentiles=False)``).
+
+        Returns
+        -------
+        array.array of int64
+            Up to the last 65536 delays (ns), in ring order, not time order.
+        """
         return array("q", self._ring)
 
     def stats(self, percentiles: bool = True) -> dict:
@@ -843,6 +935,22 @@ class Emulator:
         65536 delivered packets; the mean/std/min/max use all of them.  Loss
         bursts are runs of consecutive ``send`` calls dropped by the loss model
         (the running one included).
+
+        Parameters
+        ----------
+        percentiles : bool, optional
+            Compute the delay p50/p99 (a partition of up to 65536 delays); False
+            leaves them NaN.
+
+        Returns
+        -------
+        dict
+            Counters (``sent``, ``delivered``, ``dropped_loss``, ``dropped_limit``,
+            ``dropped_outage``, ``dropped_corrupt``, ``duplicated``, ``corrupted``,
+            ``reordered``, ``delivered_out_of_order``, ``in_flight``, ``loss_bursts``,
+            ``loss_burst_max``), ``loss_rate`` and ``loss_burst_mean``, and the measured
+            delays ``delay_ms_mean``, ``_std``, ``_min``, ``_max``, ``_p50``, ``_p99`` (ms;
+            NaN before a delivery).
         """
         p50, p99 = delay_percentiles_ms(self._ring) if percentiles else (float("nan"), float("nan"))
         n = self._d_n

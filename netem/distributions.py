@@ -67,7 +67,24 @@ def _clip(v: int) -> int:
 
 
 def table(name: str) -> tuple[int, ...]:
-    """The 4096-entry s16 table iproute2 builds for ``name`` (normal, pareto, paretonormal)."""
+    """The 4096-entry s16 table iproute2 builds for ``name`` (normal, pareto, paretonormal).
+
+    Parameters
+    ----------
+    name : str
+        ``'normal'``, ``'pareto'`` or ``'paretonormal'``.
+
+    Returns
+    -------
+    tuple of int, length TABLE_SIZE
+        The inverse CDF in units of sigma / NETEM_DIST_SCALE (8192 is 1 sigma), as the
+        kernel receives it; cached.
+
+    Raises
+    ------
+    ValueError
+        For any other name.
+    """
     tab = _CACHE.get(name)
     if tab is None:
         if name == "normal":
@@ -85,7 +102,20 @@ def table(name: str) -> tuple[int, ...]:
 def quantile(distribution: str, u: "np.ndarray | float") -> np.ndarray:
     """The value (in sigma) netem's table gives for a uniform ``u`` in [0, 1):
     ``table[floor(u * 4096)] / 8192``; ``uniform``: 2u - 1 (netem's default
-    jitter, which uses no table)."""
+    jitter, which uses no table).
+
+    Parameters
+    ----------
+    distribution : str
+        ``'uniform'`` or a built-in table's name.
+    u : float or ndarray
+        Uniform number(s) in [0, 1).
+
+    Returns
+    -------
+    ndarray
+        The value(s) in units of the jitter (sigma), the shape of ``u``.
+    """
     u = np.asarray(u, dtype=float)
     if distribution == "uniform":
         return 2.0 * u - 1.0
@@ -96,7 +126,20 @@ def quantile(distribution: str, u: "np.ndarray | float") -> np.ndarray:
 
 def moments(distribution: str) -> tuple[float, float]:
     """Mean and standard deviation (in sigma) of the table's values, each entry
-    equally likely (as ``table[rnd % 4096]`` picks them)."""
+    equally likely (as ``table[rnd % 4096]`` picks them).
+
+    Parameters
+    ----------
+    distribution : str
+        ``'uniform'`` or a built-in table's name.
+
+    Returns
+    -------
+    mean : float
+        Mean of the delay offset, in units of the jitter (sigma).
+    std : float
+        Its standard deviation, in units of the jitter (1/sqrt(3) for uniform).
+    """
     if distribution == "uniform":
         return 0.0, 1.0 / math.sqrt(3.0)
     t = np.asarray(table(distribution), dtype=float) / NETEM_DIST_SCALE

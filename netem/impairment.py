@@ -87,6 +87,56 @@ class Impairment:
     added to the payload length wherever the kernel counts bytes (``rate``,
     ``slot ... bytes``): netem sees frames, the emulator sees payloads.  tc's
     own ``rate`` PACKETOVERHEAD (``packet_overhead_bytes``) comes on top.
+
+    Parameters
+    ----------
+    delay_ms, jitter_ms : float
+        Mean one-way delay and jitter (ms), >= 0 (``delay TIME JITTER``).
+    delay_correlation_pct : float
+        Delay correlation (%); without ``correlated_jitter`` it has no effect, as in netem.
+    distribution : {'uniform', 'normal', 'pareto', 'paretonormal'}
+        Jitter distribution; ``uniform`` is netem's default (no table).
+    correlated_jitter : bool
+        Ours: the delay correlation correlates successive delays (see above).
+    loss_model : {'random', 'state', 'gemodel'}
+        Which loss generator the ``loss_*`` fields configure.
+    loss_pct, loss_correlation_pct : float
+        ``loss random PCT [CORR]`` (%).
+    loss_p13_pct, loss_p31_pct, loss_p32_pct, loss_p23_pct, loss_p14_pct : float or None
+        ``loss state`` transition probabilities (%); ``loss_p31_pct`` None is 100 - p13.
+    loss_ge_p_pct, loss_ge_r_pct, loss_ge_1_h_pct, loss_ge_1_k_pct : float or None
+        ``loss gemodel p r 1-h 1-k`` (%): good->bad, bad->good (None is 100 - p), loss
+        in the bad state, loss in the good state.
+    duplicate_pct, duplicate_correlation_pct : float
+        Duplication probability and its correlation (%).
+    corrupt_pct, corrupt_correlation_pct : float
+        Corruption probability and its correlation (%).
+    corrupt_mode : {'drop', 'payload'}
+        What a corrupted packet does (see above).
+    reorder_pct, reorder_correlation_pct : float
+        Probability of sending a packet immediately, and its correlation (%); needs a delay.
+    reorder_gap : int
+        tc's ``gap N`` (>= 1).
+    rate_bps : float
+        Link rate (bit/s); 0 is unlimited.
+    frame_overhead_bytes : int
+        Bytes added to each payload where the kernel counts bytes (default 42).
+    packet_overhead_bytes, cell_size_bytes, cell_overhead_bytes : int
+        tc's ``rate RATE PACKETOVERHEAD CELLSIZE CELLOVERHEAD`` (bytes).
+    slot_min_delay_ms, slot_max_delay_ms : float or None
+        ``slot MIN MAX`` (ms); MIN 0 is no slotting, MAX None is MIN.
+    slot_packets, slot_bytes : int
+        ``slot ... packets N bytes B``: what one slot sends at most; 0 is unlimited.
+    limit_packets : int
+        Queue limit (packets); 0 drops every packet, as netem does.
+    preserve_order : bool
+        Ours: jitter never reorders packets.
+
+    Raises
+    ------
+    ConfigError
+        Naming the field, for a value out of range, of the wrong type, or set for a
+        loss model that is not selected.
     """
 
     delay_ms: float = 0.0
@@ -207,18 +257,28 @@ class Impairment:
     # ---- resolved defaults ----------------------------------------------
     @property
     def p31_pct(self) -> float:
+        """p31 of ``loss state`` with tc's default filled in (%)."""
         return 100.0 - self.loss_p13_pct if self.loss_p31_pct is None else self.loss_p31_pct
 
     @property
     def ge_r_pct(self) -> float:
+        """r of ``loss gemodel`` with tc's default filled in (%)."""
         return 100.0 - self.loss_ge_p_pct if self.loss_ge_r_pct is None else self.loss_ge_r_pct
 
     @property
     def slot_max_ms(self) -> float:
+        """The slot's largest delay with its default (the smallest) filled in (ms)."""
         return self.slot_min_delay_ms if self.slot_max_delay_ms is None else self.slot_max_delay_ms
 
     def resolved(self) -> "Impairment":
-        """Same impairment with every ``None`` default filled in (for comparisons)."""
+        """Same impairment with every ``None`` default filled in (for comparisons).
+
+        Returns
+        -------
+        Impairment
+            A copy; None stays where the setting does not apply (another loss model,
+            no slotting).
+        """
         return dataclasses.replace(
             self,
             loss_p31_pct=self.p31_pct if self.loss_model == "state" else None,
@@ -228,7 +288,13 @@ class Impairment:
 
     def loss_rate(self) -> float:
         """Stationary loss probability (0..1) of the configured loss model
-        (exact for ``state``/``gemodel``/uncorrelated ``random``)."""
+        (exact for ``state``/``gemodel``/uncorrelated ``random``).
+
+        Returns
+        -------
+        float
+            The long-run fraction of packets lost, 0..1.
+        """
         if self.loss_model == "random":
             return self.loss_pct / 100.0
         if self.loss_model == "gemodel":
@@ -251,6 +317,24 @@ class Impairment:
         that attribute only when a delay, loss, reorder or corrupt correlation
         is given; so ``duplicate 5% 30%`` alone gives the kernel no duplicate
         correlation.  By default the correlation written is the one applied.
+
+        Parameters
+        ----------
+        text : str
+            tc-netem options, e.g. ``"delay 100ms 10ms loss 1%"``.
+        tc_quirks : bool, optional
+            Read the text as the kernel ends up seeing it (see above).
+
+        Returns
+        -------
+        Impairment
+            The impairment the text configures.
+
+        Raises
+        ------
+        ConfigError
+            For text tc refuses, or accepts but this emulator cannot do (the message
+            says what tc would do).
         """
         return parse_netem(text, tc_quirks=tc_quirks)
 
@@ -262,6 +346,12 @@ class Impairment:
         which tc itself would not accept.  A duplicate correlation without any
         other correlation is written with an explicit ``0%`` delay correlation,
         so that tc sends it to the kernel too.
+
+        Returns
+        -------
+        str
+            The options, space-separated, always ending with ``limit N`` and then our
+            extensions that are not at their defaults.
         """
         return format_netem(self)
 
@@ -287,7 +377,23 @@ def _four_state_stationary(imp: Impairment) -> np.ndarray:
 
 def impairment_from_toml(value: "str | dict | Impairment") -> Impairment:
     """Impairment from a TOML value: a tc-netem string, or a table of fields,
-    or a table ``{netem = "delay ...", <field> = ...}`` (text, then overrides)."""
+    or a table ``{netem = "delay ...", <field> = ...}`` (text, then overrides).
+
+    Parameters
+    ----------
+    value : str or dict or Impairment
+        The TOML value; an Impairment is returned as is.
+
+    Returns
+    -------
+    Impairment
+        The impairment it describes.
+
+    Raises
+    ------
+    ConfigError
+        Naming the field, for bad text, an unknown key or a bad value.
+    """
     from common.dataclass_io import from_dict
 
     if isinstance(value, Impairment):
@@ -510,7 +616,25 @@ _KNOWN = ("limit, delay, distribution, loss, duplicate, corrupt, reorder, gap, r
 
 def parse_netem(text: str, tc_quirks: bool = False) -> Impairment:
     """Parse tc-netem option text into an :class:`Impairment` (see the module docstring;
-    ``tc_quirks``: see :meth:`Impairment.from_netem`)."""
+    ``tc_quirks``: see :meth:`Impairment.from_netem`).
+
+    Parameters
+    ----------
+    text : str
+        tc-netem options.
+    tc_quirks : bool, optional
+        Drop a duplicate correlation that tc would not send to the kernel.
+
+    Returns
+    -------
+    Impairment
+        The impairment the text configures.
+
+    Raises
+    ------
+    ConfigError
+        Field ``netem``, with a message naming the option at fault.
+    """
     if not isinstance(text, str):
         raise ConfigError("netem", f"must be a string of tc-netem options, got {type(text).__name__}")
     t = _Tokens(text)
@@ -679,7 +803,18 @@ def _fmt_rate(bps: float) -> str:
 
 
 def format_netem(imp: Impairment) -> str:
-    """tc-netem text for ``imp`` (see :meth:`Impairment.to_netem`)."""
+    """tc-netem text for ``imp`` (see :meth:`Impairment.to_netem`).
+
+    Parameters
+    ----------
+    imp : Impairment
+        The impairment to write.
+
+    Returns
+    -------
+    str
+        The option text; :func:`parse_netem` reads it back to ``imp``.
+    """
     out: list[str] = []
     other_corr = (imp.delay_correlation_pct or imp.reorder_correlation_pct or imp.corrupt_correlation_pct
                   or (imp.loss_model == "random" and imp.loss_correlation_pct))

@@ -10,7 +10,22 @@ from netem.core import Impairment
 @dataclass
 class NetworkConfig:
     """Per-direction impairment: a table of Impairment fields or tc-netem text,
-    e.g. m2s = "delay 300ms 20ms loss 1%"."""
+    e.g. m2s = "delay 300ms 20ms loss 1%".
+
+    Parameters
+    ----------
+    m2s, s2m : Impairment
+        Master -> slave and slave -> master impairment (default: 300 ms delay each).
+    seed : int
+        Seed of the emulator's randomness; each direction derives its own stream.
+    m2s_timeline, s2m_timeline : str or dict
+        Optional scripted timeline per direction (see :mod:`netem.timeline`).
+
+    Raises
+    ------
+    ConfigError
+        For a timeline that does not load, naming ``<direction>_timeline.<field>``.
+    """
     # master -> slave (what the slave receives)
     m2s: Impairment = field(default_factory=lambda: Impairment(delay_ms=300.0))
     # slave -> master
@@ -30,7 +45,19 @@ class NetworkConfig:
                 raise ConfigError(f"{d}_timeline.{exc.field}", exc.reason) from None
 
     def timeline(self, direction: str):
-        """The direction's ``netem.timeline.Timeline``, or None when none is set."""
+        """The direction's ``netem.timeline.Timeline``, or None when none is set.
+
+        Parameters
+        ----------
+        direction : {'m2s', 's2m'}
+            Which direction.
+
+        Returns
+        -------
+        Timeline or None
+            The timeline from ``<direction>_timeline`` (a TOML path, inline TOML or a
+            table), based on the direction's impairment unless it has its own ``base``.
+        """
         import tomllib
         from pathlib import Path
 
@@ -59,19 +86,41 @@ class NetworkFlags:
     """``--m2s``/``--s2m`` (tc-netem text, replaces that direction whole) and ``--delay-ms``
     (sets both directions' delay_ms, keeps the rest), applied on top of the scenario and
     its ``--set`` overrides. A flag and a ``--set`` that both give the same setting are an
-    error, not an order to remember."""
+    error, not an order to remember.
+
+    Parameters
+    ----------
+    m2s, s2m : str or None
+        tc-netem text for that direction (None: not given).
+    delay_ms : float or None
+        One-way delay of both directions (ms; None: not given).
+    """
     m2s: str | None = None
     s2m: str | None = None
     delay_ms: float | None = None
 
     def __bool__(self) -> bool:
+        """Whether any flag was given."""
         return self.m2s is not None or self.s2m is not None or self.delay_ms is not None
 
     @classmethod
     def from_args(cls, args, overrides=None) -> "NetworkFlags":
         """The flags of ``args`` (``add_network_arguments``), checked: bad text or delay, and
         conflicts with the ``--set`` overrides (``args.overrides`` unless given), raise
-        ConfigError naming the flag."""
+        ConfigError naming the flag.
+
+        Parameters
+        ----------
+        args : argparse.Namespace
+            Parsed arguments; missing flags count as not given.
+        overrides : list of str, optional
+            The ``--set SECTION.KEY=VALUE`` overrides (default: ``args.overrides``).
+
+        Returns
+        -------
+        NetworkFlags
+            The flags.
+        """
         import math
 
         flags = cls(getattr(args, "m2s", None), getattr(args, "s2m", None), getattr(args, "delay_ms", None))
@@ -105,7 +154,23 @@ class NetworkFlags:
         return flags
 
     def apply(self, network: NetworkConfig) -> NetworkConfig:
-        """``network`` with the flags applied (texts first, then the delay)."""
+        """``network`` with the flags applied (texts first, then the delay).
+
+        Parameters
+        ----------
+        network : NetworkConfig
+            The scenario's network section.
+
+        Returns
+        -------
+        NetworkConfig
+            A copy with the flags applied (``network`` itself when no flag was given).
+
+        Raises
+        ------
+        ConfigError
+            When the result is invalid (e.g. a timeline that no longer fits its direction).
+        """
         import dataclasses
 
         changes = {d: Impairment.from_netem(getattr(self, d)) for d in DIRECTIONS if getattr(self, d) is not None}
@@ -120,14 +185,26 @@ class NetworkFlags:
             raise ConfigError(f"network.{exc.field}", f"{exc.reason} (after {self.describe()})") from None
 
     def describe(self) -> str:
-        """The flags as typed (for messages)."""
+        """The flags as typed (for messages).
+
+        Returns
+        -------
+        str
+            E.g. ``--m2s "delay 100ms" --delay-ms 50``.
+        """
         out = [f"--{d} {flags_text(getattr(self, d))}" for d in DIRECTIONS if getattr(self, d) is not None]
         if self.delay_ms is not None:
             out.append(f"--delay-ms {self.delay_ms:g}")
         return " ".join(out)
 
     def argv(self) -> list[str]:
-        """The flags as arguments for a child command."""
+        """The flags as arguments for a child command.
+
+        Returns
+        -------
+        list of str
+            ``argv`` items, e.g. ``["--m2s", "delay 100ms", "--delay-ms", "50.0"]``.
+        """
         out = []
         for d in DIRECTIONS:
             if getattr(self, d) is not None:
@@ -138,6 +215,18 @@ class NetworkFlags:
 
 
 def flags_text(text: str) -> str:
+    """A flag's text as typed on a command line.
+
+    Parameters
+    ----------
+    text : str
+        The flag's value.
+
+    Returns
+    -------
+    str
+        ``text`` in double quotes.
+    """
     return '"' + text + '"'
 
 
@@ -158,7 +247,13 @@ def _override_sets_delay(parts: list[str], value: str) -> bool:
 
 
 def add_network_arguments(parser) -> None:
-    """``--m2s``, ``--s2m`` and ``--delay-ms`` (see ``NetworkFlags``)."""
+    """``--m2s``, ``--s2m`` and ``--delay-ms`` (see ``NetworkFlags``).
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+        The command's parser; the flags go in a ``network`` argument group.
+    """
     g = parser.add_argument_group("network", "on top of the scenario; the same as --set network.m2s=\"TEXT\", "
                                   "--set network.m2s.delay_ms=MS (a flag and a --set of the same setting are "
                                   "an error)")

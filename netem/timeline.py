@@ -67,7 +67,24 @@ def _kind(name: str) -> str:
 
 @dataclass
 class Step:
-    """One timeline step (see the module docstring)."""
+    """One timeline step (see the module docstring).
+
+    Parameters
+    ----------
+    at_s : float
+        When the step starts (s from the start of the run), >= 0.
+    set : dict
+        Impairment fields and their targets.
+    ramp_s : float
+        Time to reach the numeric targets linearly (s); 0 switches at ``at_s``.
+    outage_s : float
+        Length of a link outage from ``at_s`` (s); 0 is none.
+
+    Raises
+    ------
+    ConfigError
+        For a negative or non-finite time, an unknown field, or a ramp without targets.
+    """
 
     at_s: float
     set: dict[str, Any] = field(default_factory=dict)
@@ -89,23 +106,49 @@ class Step:
 
     @property
     def at_ns(self) -> int:
+        """``at_s`` in whole ns."""
         return int(round(self.at_s * 1e9))
 
     @property
     def ramp_ns(self) -> int:
+        """``ramp_s`` in whole ns."""
         return int(round(self.ramp_s * 1e9))
 
 
 @dataclass
 class TimelineSpec:
-    """The TOML shape: optional ``base`` and a list of ``[[step]]`` tables."""
+    """The TOML shape: optional ``base`` and a list of ``[[step]]`` tables.
+
+    Parameters
+    ----------
+    base : str or dict or None
+        tc-netem text or a table of Impairment fields (see
+        :func:`~netem.impairment.impairment_from_toml`).
+    step : list of Step
+        The steps, in file order.
+    """
 
     base: Any = None
     step: list[Step] = field(default_factory=list)
 
 
 class Timeline:
-    """Impairment in force at any time, from a base and a list of steps."""
+    """Impairment in force at any time, from a base and a list of steps.
+
+    Parameters
+    ----------
+    base : Impairment, optional
+        The impairment before the first step (default: a perfect link).
+    steps : sequence of Step
+        The steps, applied in order of ``at_s`` (ties: this order). Their ``set``
+        values are converted to the fields' types in place.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``step[i].set.<field>`` when a step gives an invalid impairment, right
+        after it starts or after its ramp.
+    """
 
     def __init__(self, base: Impairment | None = None, steps: "list[Step] | tuple[Step, ...]" = ()):
         self.base = base if base is not None else Impairment()
@@ -149,7 +192,20 @@ class Timeline:
     @classmethod
     def from_dict(cls, data: dict, base: Impairment | None = None) -> "Timeline":
         """From a TOML table (``[[step]]`` list, optional ``base``); ``base``
-        given here wins over the one in the table."""
+        given here wins over the one in the table.
+
+        Parameters
+        ----------
+        data : dict
+            The parsed TOML table.
+        base : Impairment, optional
+            Overrides the table's ``base``.
+
+        Returns
+        -------
+        Timeline
+            The timeline.
+        """
         from common.dataclass_io import from_dict
 
         spec = from_dict(TimelineSpec, data)
@@ -162,6 +218,20 @@ class Timeline:
 
     @classmethod
     def load(cls, path: "str | Path", base: Impairment | None = None) -> "Timeline":
+        """From a timeline TOML file (see :meth:`from_dict`).
+
+        Parameters
+        ----------
+        path : str or Path
+            The TOML file.
+        base : Impairment, optional
+            Overrides the file's ``base``.
+
+        Returns
+        -------
+        Timeline
+            The timeline.
+        """
         from common.dataclass_io import load_toml
 
         return cls.from_dict(load_toml(path), base)
@@ -189,11 +259,33 @@ class Timeline:
         return cur
 
     def values_at(self, t_ns: int) -> dict[str, Any]:
-        """Field values in force at ``t_ns`` (ns from the start of the run)."""
+        """Field values in force at ``t_ns`` (ns from the start of the run).
+
+        Parameters
+        ----------
+        t_ns : int
+            Time from the start of the run (ns).
+
+        Returns
+        -------
+        dict
+            Impairment field name -> value (ramped fields interpolated).
+        """
         return self._values(int(t_ns))
 
     def impairment_at(self, t_ns: int) -> Impairment:
-        """The :class:`Impairment` in force at ``t_ns``."""
+        """The :class:`Impairment` in force at ``t_ns``.
+
+        Parameters
+        ----------
+        t_ns : int
+            Time from the start of the run (ns).
+
+        Returns
+        -------
+        Impairment
+            The impairment (the same object as long as the values do not change).
+        """
         values = self._values(int(t_ns))
         key = tuple(values.values())
         if key != self._cache_key:
@@ -202,15 +294,48 @@ class Timeline:
         return self._cache_imp  # type: ignore[return-value]
 
     def outage_windows_ns(self) -> list[tuple[int, int]]:
-        """Outage windows ``[start_ns, end_ns)``."""
+        """Outage windows ``[start_ns, end_ns)``.
+
+        Returns
+        -------
+        list of (int, int)
+            (start_ns, end_ns) per outage, in order of start (ns from the start of the run).
+        """
         return list(self._outages)
 
     def in_outage(self, t_ns: int) -> bool:
+        """Whether the link is down at ``t_ns``.
+
+        Parameters
+        ----------
+        t_ns : int
+            Time from the start of the run (ns).
+
+        Returns
+        -------
+        bool
+            True inside an outage window.
+        """
         return any(a <= t_ns < b for a, b in self._outages)
 
     def segment(self, t_ns: int) -> tuple[int, int | None, bool]:
         """(start, end, ramping) of the piece of the timeline containing ``t_ns``:
-        between two breakpoints the impairment is constant unless ramping."""
+        between two breakpoints the impairment is constant unless ramping.
+
+        Parameters
+        ----------
+        t_ns : int
+            Time from the start of the run (ns).
+
+        Returns
+        -------
+        start : int
+            The breakpoint at or before ``t_ns`` (ns).
+        end : int or None
+            The next breakpoint (ns), None after the last.
+        ramping : bool
+            Whether a ramp is under way at ``t_ns``.
+        """
         i = bisect_right(self._breakpoints, t_ns) - 1
         start = self._breakpoints[max(i, 0)]
         end = self._breakpoints[i + 1] if i + 1 < len(self._breakpoints) else None
@@ -219,7 +344,19 @@ class Timeline:
 
 
 class ScheduledEmulator:
-    """An :class:`Emulator` driven by a :class:`Timeline` (same API as Emulator)."""
+    """An :class:`Emulator` driven by a :class:`Timeline` (same API as Emulator).
+
+    Parameters
+    ----------
+    timeline : Timeline
+        The impairment over time; its outages are set on the emulator.
+    seed : int
+        The emulator's seed.
+    record_events : bool, optional
+        The emulator's event log on.
+    ramp_resolution_ns : int, optional
+        During a ramp, re-evaluate the impairment at most this often (ns; 1 ms).
+    """
 
     def __init__(self, timeline: Timeline, seed: int, record_events: bool = False,
                  ramp_resolution_ns: int = 1_000_000):
@@ -244,27 +381,76 @@ class ScheduledEmulator:
             self.emulator.reconfigure(imp, now)
 
     def send(self, payload: bytes, now_ns: int) -> None:
+        """:meth:`Emulator.send` under the impairment in force at ``now_ns``.
+
+        Parameters
+        ----------
+        payload : bytes
+            The packet.
+        now_ns : int
+            Emulated send time (ns from the start of the run).
+        """
         self._update(now_ns)
         self.emulator.send(payload, now_ns)
 
     def poll(self, now_ns: int) -> list[bytes]:
+        """:meth:`Emulator.poll` under the impairment in force at ``now_ns``.
+
+        Parameters
+        ----------
+        now_ns : int
+            Emulated time (ns from the start of the run).
+
+        Returns
+        -------
+        list of bytes
+            The released payloads, in release order.
+        """
         self._update(now_ns)
         return self.emulator.poll(now_ns)
 
     def poll_timed(self, now_ns: int) -> list[tuple[int, bytes]]:
+        """:meth:`Emulator.poll_timed` under the impairment in force at ``now_ns``.
+
+        Parameters
+        ----------
+        now_ns : int
+            Emulated time (ns from the start of the run).
+
+        Returns
+        -------
+        list of (int, bytes)
+            (release time in ns, payload) per released packet.
+        """
         self._update(now_ns)
         return self.emulator.poll_timed(now_ns)
 
     def next_due_ns(self) -> int | None:
+        """:meth:`Emulator.next_due_ns`.
+
+        Returns
+        -------
+        int or None
+            The next time a poll may release something (ns), None when empty.
+        """
         return self.emulator.next_due_ns()
 
     def stats(self) -> dict:
+        """:meth:`Emulator.stats`.
+
+        Returns
+        -------
+        dict
+            The emulator's counters and measured delays.
+        """
         return self.emulator.stats()
 
     @property
     def impairment(self) -> Impairment:
+        """The impairment the emulator runs now."""
         return self.emulator.impairment
 
     @property
     def events(self):
+        """The emulator's event log."""
         return self.emulator.events
