@@ -2,8 +2,9 @@
 
 ``RateLoop.wait()`` returns once per period on a fixed grid of deadlines t0 + n*P.
 With ``MonotonicClock`` it sleeps until ``spin_ns`` before the deadline, then spins:
-on these VMs plain sleeps wake late by tens to hundreds of us, the spin makes the
-p50 period exact (README, Benchmarks). On the real clock the spin adapts (``AdaptiveSpin``):
+a plain sleep wakes late, by an amount that varies from wake to wake (see
+common/tools/bench/BENCHMARKS.md, "Runtime, transport and loops"), and the spin makes the
+p50 period exact. On the real clock the spin adapts (``AdaptiveSpin``):
 at most ``spin_ns``, only as long as the recent wake-up lateness needs for a 50 us p99
 residue. With ``FakeClock`` time moves only when the loop sleeps
 or the test says so, so the same loop runs in lockstep, exactly and as fast as the CPU
@@ -41,7 +42,8 @@ class RealtimeConfig:
     realtime_priority: bool = True
     spin_us: float = 200.0
     # without SCHED_FIFO, ask the fair scheduler for this time slice (us; 0 = the kernel's
-    # default, 1.4 ms here): a waking loop then waits less behind other tasks
+    # default, which can be longer than the 1 ms period): a waking loop then waits less
+    # behind other tasks
     fair_slice_us: float = 100.0
     # telemetry is built on the loop thread only when this much time is left before the
     # loop starts to spin for the next deadline (else a later step sends it)
@@ -150,8 +152,9 @@ class AdaptiveSpin:
       and the median wake-up stays exact,
 
     within ``[0, max_ns]``. Until then, and always with ``allowance_ns=None``, ``spin_ns``
-    is ``max_ns`` (a fixed spin). With the lateness of a quiet host here (40 us p50, 140-190 us
-    p99) a side spins 90-140 us instead of 200. On a loaded one the p99 is out of reach (beyond
+    is ``max_ns`` (a fixed spin). On a quiet host a side so spins less than ``max_ns`` (the
+    latenesses and spins measured: see common/tools/bench/BENCHMARKS.md, "Runtime, transport
+    and loops"). On a loaded one the p99 is out of reach (beyond
     ``max_ns`` plus the allowance): spinning ``max_ns`` would not meet it, and would cost
     ``max_ns`` minus the lateness on every wake that was nearly on time (most of them, and a
     core's fifth per loop), so it spins the median (``out_of_reach="median"``, the sides: no
@@ -194,8 +197,8 @@ class AdaptiveSpin:
             self._due = True
 
     def update(self) -> int:
-        """Recompute ``spin_ns`` (and the lateness quantiles) if due (~30 us: call it where
-        there is slack, before a sleep, not after a wake)."""
+        """Recompute ``spin_ns`` (and the lateness quantiles) if due (a partition of the whole
+        window: call it where there is slack, before a sleep, not after a wake)."""
         if self._due:
             self._due = False
             p50, p99, q = ring_quantiles(self._ring, self._w, (0.5, 0.99, self.quantile))
@@ -357,7 +360,8 @@ class RateLoop:
         n = min(self._n_errors, self._window)
         if n:
             # a partition, not a sort: the sides call this for every telemetry message (50 Hz),
-            # and sorted() of their 2000-entry window was 2 % of a core (40 us against 400)
+            # and partitioning their 2000-entry window costs a fraction of sorting it (see
+            # common/tools/bench/BENCHMARKS.md, "Runtime, transport and loops")
             p50, p99 = (v / 1e3 for v in ring_quantiles(self._errors_ns, n))
             mx = self._max_error_ns / 1e3
         else:
@@ -389,7 +393,9 @@ SPIN_ALLOWANCE_NS = 50_000
 def set_realtime_priority(priority: int = 50) -> tuple[bool, str]:
     """Ask for SCHED_FIFO at ``priority`` for this thread; (ok, message), never raises.
 
-    As root it removed most missed deadlines of two 1 kHz loops on a 2-core VM (README, Benchmarks).
+    A FIFO thread preempts every normally scheduled one, so a 1 kHz loop does not wait out
+    other tasks' time slices (the missed deadlines measured with and without it: see
+    common/tools/bench/BENCHMARKS.md, "Runtime, transport and loops").
     Linux's RT throttling (95% by default) keeps a spinning FIFO loop from freezing it.
     """
     if not hasattr(os, "sched_setscheduler") or not hasattr(os, "SCHED_FIFO"):
@@ -452,9 +458,10 @@ def set_fair_slice(slice_us: float) -> tuple[bool, str]:
     this thread (sched_setattr with sched_runtime under SCHED_OTHER: no privilege needed;
     the kernel takes 100 us to 100 ms). (ok, message); never raises.
 
-    The default slice here is 1.4 ms: a loop that wakes while another task has just
-    started its slice may wait that long, which is a missed deadline at 1 kHz. With 100 us
-    the 1 kHz demo without SCHED_FIFO missed about half as many deadlines."""
+    The kernel's default slice can be longer than a 1 kHz period: a loop that wakes while
+    another task has just started its slice may wait that long, which is a missed deadline.
+    A 100 us slice shortens that wait (measured: see common/tools/bench/BENCHMARKS.md,
+    "Runtime, transport and loops")."""
     import ctypes
     import platform
     import struct

@@ -240,8 +240,9 @@ def run_side(args: argparse.Namespace, parts: SideParts) -> int:
         timeout_ns = int(rt.peer_timeout_s * 1e9)
         step = node.step
         # what start-up built lives as long as the process: out of the collector's sight,
-        # so a collection in the loop walks only what the loop made (a 1-gen collection
-        # took 0.3-0.9 ms in the loop; the one full collection here takes ~8 ms, once)
+        # so a collection in the loop walks only what the loop made; the one full collection
+        # runs here, before the first deadline (the costs: see common/tools/bench/BENCHMARKS.md,
+        # "Runtime, transport and loops")
         gc.collect()
         gc.freeze()
         while not stop.is_set():
@@ -279,8 +280,8 @@ def run_side(args: argparse.Namespace, parts: SideParts) -> int:
         stop.restore()
         # The liveliness poller ends before the session closes and the interpreter exits: a
         # daemon thread still inside a zenoh call at exit tries to take the GIL back during
-        # finalization, and CPython's pthread_exit then unwinds through native frames (seen
-        # once: "FATAL: exception not rethrown", SIGABRT after a clean stop).
+        # finalization, and CPython's pthread_exit then unwinds through native frames, which
+        # aborts the process after a clean stop ("FATAL: exception not rethrown", SIGABRT).
         stop.event.set()
         if poller is not None:
             poller.join(timeout=2.0)

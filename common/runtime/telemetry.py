@@ -121,7 +121,7 @@ _dumps = json.JSONEncoder(separators=(",", ":"), check_circular=False).encode
 
 def encode(msg: dict) -> bytes:
     """Compact JSON with non-finite floats as null. Straight to ``json`` when it can take
-    the message as is (the common case, a third of the cost of cleaning it first)."""
+    the message as is (the common case, and cheaper than cleaning every message first)."""
     try:
         text = _dumps(msg)
     except TypeError:  # numpy scalars or arrays somewhere

@@ -25,7 +25,8 @@ class TraceBuffer:
     preallocated arrays so appending costs no allocation per step; bounded by
     ``max_steps`` (the oldest chunks are dropped beyond it). A step's record goes in as
     its one 36-float row (``StepRecord.row``), split into fields by ``arrays()``: one copy
-    a step instead of eleven (about 3 us against 10-15 us a step)."""
+    a step instead of one per field (the cost of each: see common/tools/bench/BENCHMARKS.md,
+    "Runtime, transport and loops")."""
 
     CHUNK = 4096
 

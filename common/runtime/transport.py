@@ -37,12 +37,11 @@ PASSWORD_ENV = "BILATERAL_ZENOH_PASSWORD"
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 
 # Zenoh runs five tokio runtimes (rx with two worker threads, tx, net, acc, app), each with its
-# own threads, and a paced message wakes several of them in turn: a side's net thread alone woke
-# 970 times a second for its 1,000 messages. On this VM a wake-up costs 14 us of CPU (C
-# clock_nanosleep; README "What is missed"). So all five are handed over to one worker thread, as
-# zenoh-runtime documents: the demo's context switches fall from 24,800 to 15,700 a second and
-# its four processes use 0.09 of a core less (13 alternated 30 s pairs, lower in 10). A user's
-# own ZENOH_RUNTIME wins. Zenoh reads it when its first session opens, so set it before that.
+# own threads, and a paced message wakes several of them in turn; on a VM every wake-up costs
+# CPU. So all five are handed over to one worker thread, as zenoh-runtime documents: fewer
+# threads wake per message, with fewer context switches and less CPU (measured: see
+# common/tools/bench/BENCHMARKS.md, "Runtime, transport and loops"). A user's own
+# ZENOH_RUNTIME wins. Zenoh reads it when its first session opens, so set it before that.
 ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
 ZENOH_RUNTIME_DEFAULT = ("(rx: (worker_threads: 1), tx: (handover: rx), net: (handover: rx), "
                          "acc: (handover: rx), app: (handover: rx))")
@@ -457,8 +456,7 @@ def free_port_block(n: int = 1, host: str = "127.0.0.1", tries: int = 500) -> in
 
     Drawn at random (other runs share this machine) from 20000 up to the kernel's ephemeral
     range, never inside it: any connection's source port comes from that range, so a port
-    from it (bind port 0) can be taken between this check and the listener's bind. A CI run
-    lost a dashboard's listener that way on base + 3 of a bind-0 base."""
+    from it (bind port 0) can be taken between this check and the listener's bind."""
     eph_lo, eph_hi = _ephemeral_port_range()
     below = range(20000, max(20000, min(eph_lo, 65536) - n + 1))
     above = range(max(20000, eph_hi + 1), 65536 - n + 1)

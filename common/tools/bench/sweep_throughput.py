@@ -1,9 +1,10 @@
 """Sweep throughput: lockstep runs per second on the local pool and on a Dask cluster of the stock
 ``dask scheduler`` + ``dask worker`` processes on loopback, the same cores and the same runs.
 
-Measured in a fresh process (``python -m common.tools.bench.sweep_throughput OUT.json``), as ``bilateral
-stress`` runs: a pool forked from the bench's own process, after its other sections, ran the same
-runs about 1.5-2x slower than one forked from a fresh process."""
+Measured in a fresh process (``python -m common.tools.bench.sweep_throughput OUT.json``), as
+``bilateral stress`` runs: a pool forked from the bench's own process, after its other sections,
+runs the same runs slower than one forked from a fresh process, which would make the cluster look
+faster than the pool (see common/tools/bench/BENCHMARKS.md, "Runtime, transport and loops")."""
 from __future__ import annotations
 
 import json
