@@ -299,7 +299,7 @@ class Emulator:
         self._d_m2 = 0.0
         self._d_min: int | None = None
         self._d_max: int | None = None
-        self._ring = array("q")  # int64: numpy reads it in place (a list costs 3x)
+        self._ring = array("q")  # int64: numpy reads it in place, with no list to convert
         self._ring_i = 0
         self._burst = 0
         self._bursts_n = 0

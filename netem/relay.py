@@ -248,13 +248,14 @@ class Relay:
 
     def stats(self, percentiles: bool = True) -> dict:
         """Counters, delays and release errors. The percentiles (p50/p99 of each direction's
-        last 65536 delays, p50/p90/p99 of 2^17 release errors) cost 2.5-6 ms of a core to
-        compute; ``percentiles=False`` repeats the last computed ones (None before the
-        first), for a caller that publishes more often than they can change."""
+        last 65536 delays, p50/p90/p99 of 2^17 release errors) are the costly part (their cost:
+        see common/tools/bench/BENCHMARKS.md, "Network emulator and relay");
+        ``percentiles=False`` repeats the last computed ones (None before the first), for a
+        caller that publishes more often than they can change."""
         # Under the lock only what is cheap: the counters and a copy of each delay ring.
         # The percentiles would hold up arrivals and releases. Outside it numpy still holds
-        # the GIL while it partitions (2.1 ms for the 2^17 errors, as long as a sort), so the
-        # release thread waits that long: the reason they are computed once a second.
+        # the GIL while it partitions, so the release thread waits for the whole partition:
+        # the reason they are computed once a second.
         with self.cond:
             out = {}
             rings = {}
@@ -380,7 +381,9 @@ def run(args: argparse.Namespace) -> int:
         period = 1.0 / STATS_RATE_HZ
         next_t = time.monotonic()
         published = 0
-        # the percentiles once a second: at 10 Hz they took the main thread 0.048 -> 0.015 cores
+        # the percentiles once a second (PERCENTILE_RATE_HZ), not at every 10 Hz publish: a
+        # tenth of a second hardly moves them, and they cost the main thread far more than the
+        # counters (see common/tools/bench/BENCHMARKS.md, "Network emulator and relay")
         every = max(1, round(STATS_RATE_HZ / PERCENTILE_RATE_HZ))
         while not stop.is_set():
             now = time.monotonic()
