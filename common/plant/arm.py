@@ -286,8 +286,9 @@ class Arm:
 
         Once at rest with every joint's largest load (gravity there plus the disturbance's
         amplitude) below its brake, nothing moves until the brakes are released, so the
-        remaining periods are not integrated: 2,750 braked steps cost 127 ms of DART, which
-        the side would spend in the step that resumes from a 3 s stall, a stall of its own."""
+        remaining periods are not integrated: integrating them would cost the side's step
+        that resumes from a long stall a stall of its own (measured: see
+        common/tools/bench/BENCHMARKS.md, "Plant and control")."""
         if not self.braked:
             self._set_brakes(*self.cfg.brake_torque_nm)
             self.braked = True
