@@ -12,7 +12,7 @@ import pytest
 
 from common.errors import ConfigError, UserError
 from common.tools.stress import cli
-from common.tools.stress.grid import CONTROLLERS, GridSpec, load_grid, parse_grid, resolve_controller
+from common.tools.stress.grid import GridSpec, load_grid, parse_grid, resolve_controller
 from common.tools.stress.runner import TIMING_COLUMNS, Progress, build_scenario, make_jobs
 from common.tools.stress.stats import cell_stats
 
@@ -96,10 +96,14 @@ def test_bad_grid_keys_name_the_field(text, field):
 
 
 def test_every_named_controller_is_a_compare_variant():
+    from common.tools.variants import all_variants
+
     spec = GridSpec()
-    for name in CONTROLLERS:
-        c = resolve_controller(name, spec)
-        assert c.label == CONTROLLERS[name]
+    variants = all_variants()
+    assert len({v.key for v in variants}) == len(variants), "two variants share a key"
+    for v in variants:
+        c = resolve_controller(v.key, spec)
+        assert (c.label, c.scenario, c.overrides) == (v.label, v.scenario, list(v.overrides))
     assert resolve_controller("pd", spec).overrides == ["controller.kind=pd"]
     assert resolve_controller("printed", spec).scenario == "printed"
 

@@ -128,7 +128,8 @@ def _resolve(scenario: str, overrides: list[str], flags: NetworkFlags | None = N
     return dataclasses.replace(sc, network=flags.apply(sc.network)) if flags else sc
 
 
-def print_summary(m: dict, sc: Scenario, file=sys.stdout) -> None:
+def print_summary(m: dict, sc: Scenario, file=None) -> None:
+    file = file or sys.stdout  # the stream of the call, not of the import
     print(f"scenario {sc.name}: {sc.controller.kind} + AESO[{sc.observer.form}], "
           f"delay {sc.network.m2s.delay_ms:g}/{sc.network.s2m.delay_ms:g} ms, noise "
           f"{sc.sim.noise_std_m * 1e3:g} mm, {sc.sim.duration_s:g} s, seed {sc.sim.seed}", file=file)

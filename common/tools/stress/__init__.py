@@ -11,8 +11,8 @@ file) names a base scenario, the run length, the controllers and the network con
   and ``[[condition.step]]`` tables -- a scripted timeline
   (:mod:`netem.timeline`: ``at_s``, ``set``, ``ramp_s``, ``outage_s``) on top
   of the condition's impairment;
-* ``controllers``: names from :data:`~common.tools.stress.grid.CONTROLLERS` (the variants of
-  ``bilateral sim --compare``) or ``[variant.NAME]`` tables defined in the grid.
+* ``controllers``: variant keys of ``bilateral sim --compare`` (``common.tools.variants``: the
+  general ones and each kind's, ``common.kinds``) or ``[variant.NAME]`` tables defined in the grid.
 
 Every (controller, condition, seed) is one lockstep run (:func:`common.tools.sim.simulate`,
 the one metrics definition of :mod:`common.metrics`), run in parallel over

@@ -12,11 +12,12 @@ import time
 from pathlib import Path
 
 from common.errors import ConfigError, UserError
-from common.tools.stress.grid import CONTROLLERS, Grid, load_grid_data, parse_grid, resolve_controller
+from common.tools.stress.grid import Grid, load_grid_data, parse_grid, resolve_controller
 from common.tools.stress.realtime import demo_module, realtime_compare
 from common.tools.stress.report import report_markdown, write_cells_csv, write_csv, write_figures
 from common.tools.stress.runner import Progress, RunLog, build_scenario, job_key, make_jobs, run_jobs
 from common.tools.stress.stats import grid_cells
+from common.tools.variants import all_variants
 from netem.network import NetworkFlags, add_network_arguments
 
 # the options that shape a sweep: --resume takes them from DIR/sweep.json instead
@@ -30,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, help="output directory (default: out/stress)")
     p.add_argument("--duration-s", type=float, help="simulated time per run (default: the grid's)")
     p.add_argument("--controllers", help=f"comma-separated subset of the grid's controllers "
-                   f"(known: {', '.join(CONTROLLERS)})")
+                   f"(known: {', '.join(v.key for v in all_variants())}, and the grid's [variant.NAME])")
     p.add_argument("--seed", type=int, help="run every condition with this one seed (default: the grid's seeds)")
     p.add_argument("--seeds", type=int, metavar="N",
                    help="run every condition with seeds 0 .. N-1 (default: the grid's seeds)")

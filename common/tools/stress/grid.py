@@ -10,21 +10,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 from common.errors import ConfigError, UserError
+from common.tools.variants import all_variants, variant
 
 GRID_DIR = Path(__file__).with_name("grids")
-
-# short name -> label of a variant in common.tools.sim_cli.COMPARE_VARIANTS (one definition)
-CONTROLLERS: dict[str, str] = {
-    "default": "default (sound)",
-    "printed": "as printed (observer, gains, lumped F_h)",
-    "printed-observer": "observer form (I+theta)P, printed",
-    "symmetric": "observer form symmetric",
-    "constant": "observer constant theta = 2.5",
-    "kalman": "observer plain Kalman ESO (theta = 0)",
-    "sign": "sign() reaching law",
-    "pd": "PD baseline",
-}
-
 
 def _impairment_fields() -> dict:
     from netem.core import Impairment
@@ -146,19 +134,17 @@ def _check_impairment(imp: dict[str, Any], where: str) -> dict[str, Any]:
 
 
 def resolve_controller(name: str, spec: GridSpec) -> Controller:
-    from common.tools.sim_cli import COMPARE_VARIANTS
-
+    """A grid's controller: its own ``[variant.NAME]`` table, or a variant of ``bilateral sim
+    --compare`` by key (``common.tools.variants``)."""
     if name in spec.variant:
         v = spec.variant[name]
         return Controller(name, v.label or name, v.scenario or None, list(v.set))
-    if name not in CONTROLLERS:
+    keys = [v.key for v in all_variants()]
+    if name not in keys:
         raise ConfigError("controllers", f"unknown controller '{name}' (known: "
-                          f"{', '.join([*CONTROLLERS, *spec.variant])}; define others in [variant.NAME])")
-    label = CONTROLLERS[name]
-    for lab, scen, ov in COMPARE_VARIANTS:
-        if lab == label:
-            return Controller(name, lab, scen, list(ov))
-    raise RuntimeError(f"controller '{name}': no variant labelled '{label}' in common.tools.sim_cli.COMPARE_VARIANTS")
+                          f"{', '.join([*keys, *spec.variant])}; define others in [variant.NAME])")
+    v = variant(name)
+    return Controller(name, v.label, v.scenario, list(v.overrides))
 
 
 def parse_grid(data: dict, name: str = "grid") -> Grid:
