@@ -532,10 +532,16 @@ def test_contact_telemetry_rows_and_the_wall_segment():
     assert row[dm.COL["f_sent_s_x"]] == -19.0 and row[dm.COL["f_sent_m_x"]] == 20.0
     assert row[dm.COL["f_render_m_x"]] == -18.5 and row[dm.COL["energy_s"]] == 0.4
     assert np.isnan(row[dm.COL["energy_m"]])
+    # along the surface, centred where the slave's tip is (y = 3.3), not at its point (y = 0)
     seg = dm.surface_segment(slave, 1.0)
-    np.testing.assert_allclose(seg, [[2.8, -1.0], [2.8, 1.0]])
+    np.testing.assert_allclose(seg, [[2.8, 2.3], [2.8, 4.3]])
+    tilted = {"chi": [1.0, 1.0, 0.0], "surface": {"normal": [0.6, 0.8], "point_m": [0.0, 0.0]}}
+    np.testing.assert_allclose(dm.surface_segment(tilted, 1.0), [[0.96, -0.72], [-0.64, 0.48]], atol=1e-12)
+    assert dm.surface_segment({"surface": {"normal": [1.0, 0.0], "point_m": [2.8, 0.0]}}, 1.0)[0].tolist() == \
+        [2.8, -1.0]
     assert dm.surface_segment({"side": "slave"}) is None
     assert dm.surface_segment({"surface": {"normal": [0, 0], "point_m": [1, 2]}}) is None
+    assert dm.surface_segment({"surface": {"normal": [2.0, 0.0], "point_m": [1, 2]}}) is None
 
 
 def test_a_tick_sends_only_what_changed_in_a_few_batched_messages(peers):

@@ -239,8 +239,9 @@ def _vec3(msg: Mapping[str, Any] | None, key: str) -> np.ndarray:
 
 def surface_segment(slave: Mapping[str, Any] | None, half_length_m: float = 1.5) -> np.ndarray | None:
     """The surface the slave touches (its environment kind's, ``common.kinds``) as a (2, 2)
-    segment in its task plane (through the surface's point, along it), from its telemetry's
-    ``surface``; None in free space."""
+    segment in its task plane along it, centred on the slave's tip ``chi`` projected onto it
+    (on the surface's own point without ``chi``), from its telemetry's ``surface``; None in free
+    space or for a normal that is not a unit vector."""
     wall = slave.get("surface") if slave is not None else None
     if not isinstance(wall, Mapping):
         return None
@@ -249,10 +250,17 @@ def surface_segment(slave: Mapping[str, Any] | None, half_length_m: float = 1.5)
         px, py = (float(v) for v in wall["point_m"])
     except (KeyError, TypeError, ValueError):
         return None
-    if not all(math.isfinite(v) for v in (nx, ny, px, py)) or math.hypot(nx, ny) == 0:
+    # the slave's environment kind sends its surface's unit normal; anything else is not drawn
+    if not all(math.isfinite(v) for v in (nx, ny, px, py)) or abs(math.hypot(nx, ny) - 1.0) > 1e-6:
         return None
-    n = math.hypot(nx, ny)
-    tx, ty = -ny / n, nx / n
+    tx, ty = -ny, nx
+    chi = slave.get("chi")
+    try:  # centred where the slave's tip is along the surface (its own point may be metres away)
+        along = (float(chi[0]) - px) * tx + (float(chi[1]) - py) * ty
+    except (TypeError, ValueError, IndexError):
+        along = 0.0
+    if math.isfinite(along):
+        px, py = px + along * tx, py + along * ty
     return np.array([[px - half_length_m * tx, py - half_length_m * ty],
                      [px + half_length_m * tx, py + half_length_m * ty]])
 
