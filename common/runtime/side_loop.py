@@ -116,11 +116,10 @@ class SideLoop:
         band = CONTROLLERS.get(self._controller).switching_band(sc.controller, side)
         self._band = [float(b) for b in band] if band is not None else [float("nan")] * 3
         self._lengths = list(sc.arm.link_lengths_m)
-        # Telemetry (~0.1 ms of Python back to back, several times that cold) runs on the
-        # loop thread in the slack after a step: only when at least telemetry_slack_ns
-        # remain before the loop starts to spin for the next deadline, else it waits for a
-        # later step (newest wins). A telemetry thread instead held the GIL while the loop
-        # woke: p99 period error 300 us with SCHED_FIFO, 6 us without telemetry.
+        # Telemetry runs on the loop thread in the slack after a step: only when at least
+        # telemetry_slack_ns remain before the loop starts to spin for the next deadline, else
+        # it waits for a later step (newest wins). A telemetry thread would hold the GIL while
+        # the loop wakes (BENCHMARKS.md, "Runtime, transport and loops").
         self._tel_pending = None
         self.telemetry_slack_ns = int(sc.realtime.telemetry_slack_us * 1e3)
         self.telemetry_deferred = 0   # steps a due message waited for slack
