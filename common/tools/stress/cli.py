@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from common.errors import ConfigError, UserError
-from common.tools.stress.grid import Grid, load_grid_data, parse_grid, resolve_controller
+from common.tools.stress.grid import GRID_DIR, Grid, load_grid_data, parse_grid, resolve_controller
 from common.tools.stress.realtime import demo_module, realtime_compare
 from common.tools.stress.report import report_markdown, write_cells_csv, write_csv, write_figures
 from common.tools.stress.runner import Progress, RunLog, build_scenario, job_key, make_jobs, run_jobs
@@ -27,7 +27,8 @@ _SWEEP_OPTIONS = {"grid": "--grid", "duration_s": "--duration-s", "controllers":
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--grid", help="built-in grid (quick, full) or a grid TOML file (default: quick)")
+    builtin = ", ".join(sorted(g.stem for g in GRID_DIR.glob("*.toml")))
+    p.add_argument("--grid", help=f"built-in grid ({builtin}) or a grid TOML file (default: quick)")
     p.add_argument("--out", type=Path, help="output directory (default: out/stress)")
     p.add_argument("--duration-s", type=float, help="simulated time per run (default: the grid's)")
     p.add_argument("--controllers", help=f"comma-separated subset of the grid's controllers "
