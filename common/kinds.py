@@ -138,7 +138,17 @@ K = TypeVar("K")
 
 @dataclass
 class Registry(Generic[K]):
-    """The kinds of one sort, by name: the entry points of ``group``, then those registered."""
+    """The kinds of one sort, by name: the entry points of ``group``, then those registered.
+
+    Parameters
+    ----------
+    what : str
+        The sort's name in messages (``"controller"``).
+    group : str
+        The entry-point group the built-in kinds are loaded from (``"bilateral.controllers"``).
+    field_name : str
+        The scenario field an unknown name is reported on (a ``ConfigError``).
+    """
     what: str
     group: str
     field_name: str
@@ -160,15 +170,51 @@ class Registry(Generic[K]):
         return self._kinds
 
     def register(self, kind: K) -> K:
-        """Add ``kind`` (or replace the one of its name); returns it."""
+        """Add ``kind`` (or replace the one of its name); returns it.
+
+        Parameters
+        ----------
+        kind : ControllerKind, ArchitectureKind or EnvironmentKind
+            The kind, registered under ``kind.name``.
+
+        Returns
+        -------
+        same as ``kind``
+            ``kind`` itself (so that it can be used as ``KIND = CONTROLLERS.register(...)``).
+        """
         self._load()[kind.name] = kind
         return kind
 
     def unregister(self, name: str) -> None:
+        """Remove the kind called ``name``; an unknown name is ignored.
+
+        Parameters
+        ----------
+        name : str
+            The kind's name.
+        """
         self._load().pop(name, None)
 
     def get(self, name: str) -> K:
-        """The kind called ``name``; an unknown name is a ``ConfigError`` on ``field_name``."""
+        """The kind called ``name``; an unknown name is a ``ConfigError`` on ``field_name``.
+
+        Parameters
+        ----------
+        name : str
+            The kind's name (``controller.kind``, ``architecture.kind``, ``environment.kind``).
+
+        Returns
+        -------
+        ControllerKind, ArchitectureKind or EnvironmentKind
+            The registered kind.
+
+        Raises
+        ------
+        ConfigError
+            When no kind of this sort is called ``name`` (the message lists the known ones).
+        UserError
+            When no kind at all is registered under ``group`` (the project is not installed).
+        """
         kinds = self._load()
         if name not in kinds:
             raise ConfigError(self.field_name, f"unknown {self.what} kind {name!r} (known: {', '.join(kinds)}; "
@@ -177,9 +223,23 @@ class Registry(Generic[K]):
         return kinds[name]
 
     def names(self) -> list[str]:
+        """The registered kinds' names.
+
+        Returns
+        -------
+        list of str
+            The names, the entry points' first, in registration order.
+        """
         return list(self._load())
 
     def all(self) -> list[K]:
+        """The registered kinds.
+
+        Returns
+        -------
+        list of ControllerKind, ArchitectureKind or EnvironmentKind
+            The kinds, in the order of ``names``.
+        """
         return list(self._load().values())
 
 
@@ -189,12 +249,48 @@ ENVIRONMENTS: Registry[EnvironmentKind] = Registry("environment", "bilateral.env
 
 
 def controller(name: str) -> ControllerKind:
+    """The controller kind called ``name`` (``CONTROLLERS.get``).
+
+    Parameters
+    ----------
+    name : str
+        ``controller.kind`` (``"dsmc"``, ``"pd"``).
+
+    Returns
+    -------
+    ControllerKind
+        The registered kind.
+    """
     return CONTROLLERS.get(name)
 
 
 def architecture(name: str) -> ArchitectureKind:
+    """The architecture kind called ``name`` (``ARCHITECTURES.get``).
+
+    Parameters
+    ----------
+    name : str
+        ``architecture.kind`` (``"position-position"``, ``"position-force"``, ``"wave"``).
+
+    Returns
+    -------
+    ArchitectureKind
+        The registered kind.
+    """
     return ARCHITECTURES.get(name)
 
 
 def environment(name: str) -> EnvironmentKind:
+    """The environment kind called ``name`` (``ENVIRONMENTS.get``).
+
+    Parameters
+    ----------
+    name : str
+        ``environment.kind`` (``"free"``, ``"wall"``).
+
+    Returns
+    -------
+    EnvironmentKind
+        The registered kind.
+    """
     return ENVIRONMENTS.get(name)

@@ -30,6 +30,9 @@ ROOT = Path(__file__).resolve().parents[1]
 CORE_MODULES = [
     "common.control.observer",
     "common.control.passivity",
+    "common.control.pd",
+    "common.control.sliding_mode",
+    "common.kinds",
     "common.metrics",
     "netem.core",
     "netem.distributions",

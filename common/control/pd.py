@@ -13,6 +13,18 @@ from common.kinds import ControllerKind, Variant
 
 
 class DelayedPD:
+    """Delayed task-space PD with local damping and gravity compensation (the baseline):
+    u = -Kp e_p - Kd e_v - B chi_dot + g_task, e = X - X_d.
+
+    Parameters
+    ----------
+    cfg : PDConfig
+        Kp (N/m, N/m, N m/rad), Kd and the damping B (N s/m, N s/m, N m s/rad), and whether
+        the task gravity is compensated.
+    h_s : float
+        Sampling period h (s).
+    """
+
     def __init__(self, cfg: PDConfig, h_s: float):
         self.cfg = cfg
         self.h_s = h_s
@@ -37,10 +49,41 @@ class DelayedPD:
         return pd_law
 
     def step(self, x: np.ndarray, x_d: np.ndarray, gravity_task: np.ndarray) -> np.ndarray:
+        """The law on arrays.
+
+        Parameters
+        ----------
+        x : array_like, shape (6,)
+            The side's estimate X^ = (chi^, chi_dot^) (m, m, rad; m/s, m/s, rad/s).
+        x_d : array_like, shape (6,)
+            The reference X_d, as ``x``.
+        gravity_task : array_like, shape (3,)
+            The nominal task-space gravity J^-T g (N, N, N m).
+
+        Returns
+        -------
+        ndarray, shape (3,)
+            The task force u (N, N, N m), before the actuator limits.
+        """
         return np.array(self.step_scalar(x, x_d, gravity_task))
 
     def step_scalar(self, x, x_d, gravity_task) -> tuple:
-        """``step`` on floats (x, x_d: 6; gravity_task: 3); returns u (3 floats)."""
+        """``step`` on floats (x, x_d: 6; gravity_task: 3); returns u (3 floats).
+
+        Parameters
+        ----------
+        x : sequence of 6 float
+            The side's estimate X^ = (chi^, chi_dot^) (m, m, rad; m/s, m/s, rad/s).
+        x_d : sequence of 6 float
+            The reference X_d, as ``x``.
+        gravity_task : sequence of 3 float
+            The nominal task-space gravity J^-T g (N, N, N m).
+
+        Returns
+        -------
+        tuple of 3 float
+            The task force u (N, N, N m), before the actuator limits.
+        """
         f = lambda v: tuple(np.asarray(v, dtype=float).tolist())  # noqa: E731
         return pd_force(self.params, self.state, f(x), f(x_d), f(gravity_task))
 
@@ -51,7 +94,26 @@ P_KP, P_KD, P_DAMP, P_GRAVITY = 0, 3, 6, 9
 
 @kernel
 def pd_force(P, S, x, x_d, gravity_task):
-    """u = -Kp e_p - Kd e_v - B chi_dot (+ g_task), e = X - X_d; S: e_p (reported as s)."""
+    """u = -Kp e_p - Kd e_v - B chi_dot (+ g_task), e = X - X_d; S: e_p (reported as s).
+
+    Parameters
+    ----------
+    P : ndarray, shape (10,)
+        The law's parameters, float64, indexed by the ``P_*`` constants (``DelayedPD.params``).
+    S : ndarray, shape (3,)
+        The law's state, float64 (``DelayedPD.state``): the position error e_p, written in place.
+    x : tuple of 6 float
+        The side's estimate X^ = (chi^, chi_dot^) (m, m, rad; m/s, m/s, rad/s).
+    x_d : tuple of 6 float
+        The reference X_d, as ``x``.
+    gravity_task : tuple of 3 float
+        The nominal task-space gravity J^-T g (N, N, N m), added when ``P[P_GRAVITY]``.
+
+    Returns
+    -------
+    tuple of 3 float
+        The task force u (N, N, N m), before the actuator limits.
+    """
     e0, e1, e2, e3, e4, e5 = (x[0] - x_d[0], x[1] - x_d[1], x[2] - x_d[2],
                               x[3] - x_d[3], x[4] - x_d[4], x[5] - x_d[5])
     S[0], S[1], S[2] = e0, e1, e2
@@ -65,7 +127,18 @@ def pd_force(P, S, x, x_d, gravity_task):
 
 @kernel
 def pd_law(P, S, ctx):
-    """``pd_force`` on the side's context (``common.control.law``): u and s (the position error) into ``ctx``."""
+    """``pd_force`` on the side's context (``common.control.law``): u and s (the position error) into ``ctx``.
+
+    Parameters
+    ----------
+    P : ndarray, shape (10,)
+        The law's parameters, float64, indexed by the ``P_*`` constants (``DelayedPD.params``).
+    S : ndarray, shape (3,)
+        The law's state, float64 (``DelayedPD.state``): the position error e_p, written in place.
+    ctx : ndarray, shape (CONTEXT_SIZE,)
+        The law's context (``common.control.law``): reads x_hat, x_d and gravity_task, writes
+        u (N, N, N m) and s.
+    """
     c = ctx
     x = (c[C_X_HAT], c[C_X_HAT + 1], c[C_X_HAT + 2], c[C_X_HAT + 3], c[C_X_HAT + 4], c[C_X_HAT + 5])
     x_d = (c[C_X_D], c[C_X_D + 1], c[C_X_D + 2], c[C_X_D + 3], c[C_X_D + 4], c[C_X_D + 5])

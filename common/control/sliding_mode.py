@@ -14,7 +14,16 @@ from common.kinds import ControllerKind, Variant
 class ReachingLaw:
     """s(j+1) = (1 - p h) Phi s - (lambda / Phi) tanh(s / sigma)   (82)
     Phi(s) = delta + (1 - delta) exp(-phi |s|^gamma)               (83)
-    elementwise; ``sign`` replaces tanh(s / sigma) by sign(s)."""
+    elementwise; ``sign`` replaces tanh(s / sigma) by sign(s).
+
+    Parameters
+    ----------
+    cfg : DSMCConfig
+        The side's law: p (1/s), lambda = ``reaching_gain``, delta, phi, gamma, sigma and
+        ``reaching`` (``"tanh"`` or ``"sign"``).
+    h_s : float
+        Sampling period h (s).
+    """
 
     def __init__(self, cfg: DSMCConfig, h_s: float):
         self.cfg = cfg
@@ -22,15 +31,51 @@ class ReachingLaw:
         self.decay = 1.0 - cfg.p * h_s
 
     def index(self, s: np.ndarray) -> np.ndarray:
+        """The index term Phi(s) of (83), elementwise.
+
+        Parameters
+        ----------
+        s : ndarray, shape (3,)
+            The sliding variable s(j) (54).
+
+        Returns
+        -------
+        ndarray, shape (3,)
+            Phi(s), in (delta, 1]: 1 at s = 0, towards delta far from the surface.
+        """
         c = self.cfg
         return c.delta + (1.0 - c.delta) * np.exp(-c.phi * np.abs(s) ** c.gamma)
 
     def switching(self, s: np.ndarray) -> np.ndarray:
+        """The switching term of (82): tanh(s / sigma), or sign(s) with ``reaching = "sign"``.
+
+        Parameters
+        ----------
+        s : ndarray, shape (3,)
+            The sliding variable s(j) (54).
+
+        Returns
+        -------
+        ndarray, shape (3,)
+            The switching term, in [-1, 1].
+        """
         if self.cfg.reaching == "sign":
             return np.sign(s)
         return np.tanh(s / self.cfg.sigma)
 
     def step(self, s: np.ndarray) -> np.ndarray:
+        """The reaching law's target s*(j+1) of (82).
+
+        Parameters
+        ----------
+        s : ndarray, shape (3,)
+            The sliding variable s(j) (54).
+
+        Returns
+        -------
+        ndarray, shape (3,)
+            s*(j+1), the sliding variable the law (84) steers to at the next step.
+        """
         phi = self.index(s)
         return self.decay * phi * s - (self.cfg.reaching_gain / phi) * self.switching(s)
 
@@ -43,6 +88,15 @@ class DSMC:
     (Lambda B is diagonal). Additions that make the loop sound, each off when 0:
     damping injection -B chi_dot and a first-order low-pass on the received
     reference, whose next value X_d(j+1) is then known causally.
+
+    Parameters
+    ----------
+    cfg : DSMCConfig
+        The side's law: Lambda = [diag(lambda1), diag(lambda2)] of (54), the reaching law
+        (82)-(83), the damping B (N s/m, N s/m, N m s/rad) and the low-passes' cut-offs (Hz;
+        0 = off).
+    h_s : float
+        Sampling period h (s).
     """
 
     def __init__(self, cfg: DSMCConfig, h_s: float):
@@ -122,13 +176,46 @@ class DSMC:
         return self._filter(S_THETA_COMP, S_HAS_THETA_COMP, 3)
 
     def sliding_variable(self, x: np.ndarray, x_d: np.ndarray) -> np.ndarray:
-        """s = Lambda e, e = X - X_d (54)."""
+        """s = Lambda e, e = X - X_d (54).
+
+        Parameters
+        ----------
+        x : array_like, shape (6,)
+            The side's state X = (chi, chi_dot) (m, m, rad; m/s, m/s, rad/s).
+        x_d : array_like, shape (6,)
+            The reference X_d, as ``x``.
+
+        Returns
+        -------
+        ndarray, shape (3,)
+            s = lambda1 e_chi + lambda2 e_chi_dot, per task axis.
+        """
         e = np.asarray(x) - np.asarray(x_d)
         return self.lambda1 * e[:3] + self.lambda2 * e[3:]
 
     def step(self, x: np.ndarray, x_d: np.ndarray, x_d_next: np.ndarray, M_o: np.ndarray,
              f: np.ndarray, theta_hat: np.ndarray) -> np.ndarray:
-        """The law with the task inertia M_o given as a 3 x 3 array."""
+        """The law with the task inertia M_o given as a 3 x 3 array.
+
+        Parameters
+        ----------
+        x : array_like, shape (6,)
+            The side's estimate X^ = (chi^, chi_dot^) at j (m, m, rad; m/s, m/s, rad/s).
+        x_d, x_d_next : array_like, shape (6,)
+            The received reference X_d at j and j + 1, as ``x``.
+        M_o : array_like, shape (3, 3)
+            The nominal task inertia J^-T M J^-1 (kg, kg, kg m^2 on the diagonal).
+        f : array_like, shape (3,)
+            The nominal task drift J' q' - J M^-1 C q' of (5)-(7) (m/s^2, m/s^2, rad/s^2).
+        theta_hat : array_like, shape (3,)
+            The observer's lumped disturbance estimate Theta^ (m/s^2, m/s^2, rad/s^2).
+
+        Returns
+        -------
+        ndarray, shape (3,)
+            The task force u (N, N, N m), before the actuator limits. The law's state (its
+            filters, s and s*(j+1)) is updated.
+        """
         w0, w1, w2, xd0, xd1, xd2 = dsmc_w(self.params, self.state, _floats(x), _floats(x_d),
                                            _floats(x_d_next), _floats(f), _floats(theta_hat))
         m = np.asarray(M_o, dtype=float).ravel().tolist()
@@ -141,7 +228,28 @@ class DSMC:
 
     def step_scalar(self, x, x_d, x_d_next, J_inv, M, f, theta_hat) -> tuple:
         """The law on floats (x, x_d, x_d_next: 6; f, theta_hat: 3; J^-1 and the joint-space
-        M row-major, 9). Returns u (3 floats)."""
+        M row-major, 9). Returns u (3 floats).
+
+        Parameters
+        ----------
+        x : sequence of 6 float
+            The side's estimate X^ = (chi^, chi_dot^) at j (m, m, rad; m/s, m/s, rad/s).
+        x_d, x_d_next : sequence of 6 float
+            The received reference X_d at j and j + 1, as ``x``.
+        J_inv : sequence of 9 float
+            The inverse task Jacobian J^-1, row-major.
+        M : sequence of 9 float
+            The nominal joint mass matrix, row-major (kg m^2).
+        f : sequence of 3 float
+            The nominal task drift J' q' - J M^-1 C q' of (5)-(7) (m/s^2, m/s^2, rad/s^2).
+        theta_hat : sequence of 3 float
+            The observer's lumped disturbance estimate Theta^ (m/s^2, m/s^2, rad/s^2).
+
+        Returns
+        -------
+        tuple of 3 float
+            The task force u (N, N, N m), before the actuator limits.
+        """
         return dsmc_force(self.params, self.state, _floats(x), _floats(x_d), _floats(x_d_next),
                           _floats(J_inv), _floats(M), _floats(f), _floats(theta_hat))
 
@@ -164,7 +272,26 @@ def _sign(x):
 
 @kernel
 def dsmc_reference(P, S, x_d, x_d_next):
-    """(X_d(j), X_d(j+1)) the law tracks: as received, or low-passed (6 floats each)."""
+    """(X_d(j), X_d(j+1)) the law tracks: as received, or low-passed (6 floats each).
+
+    Parameters
+    ----------
+    P : ndarray, shape (P_SIZE,)
+        The law's parameters, float64, indexed by the ``P_*`` constants (``DSMC.params``).
+    S : ndarray, shape (S_SIZE,)
+        The law's state, float64, indexed by the ``S_*`` constants (``DSMC.state``); updated
+        in place.
+    x_d, x_d_next : tuple of 6 float
+        The received reference X_d at j and j + 1 (m, m, rad; m/s, m/s, rad/s).
+
+    Returns
+    -------
+    ref : tuple of 6 float
+        X_d(j) the law tracks: ``x_d``, or the low-pass's previous output (``x_d`` on the
+        first step).
+    ref_next : tuple of 6 float
+        X_d(j+1): ``x_d_next``, or the low-pass's new output (stored in ``S``).
+    """
     a = P[P_REF_A]
     if a == 0.0:
         return x_d, x_d_next
@@ -184,7 +311,34 @@ def dsmc_reference(P, S, x_d, x_d_next):
 
 @kernel
 def dsmc_w(P, S, x, x_d, x_d_next, f, theta_hat):
-    """w with u = -M_o w (84), and the velocity the damping acts on."""
+    """w with u = -M_o w (84), and the velocity the damping acts on.
+
+    Also writes s (54) and s*(j+1) (82)-(83) and the filters' states into ``S``.
+
+    Parameters
+    ----------
+    P : ndarray, shape (P_SIZE,)
+        The law's parameters, float64, indexed by the ``P_*`` constants (``DSMC.params``).
+    S : ndarray, shape (S_SIZE,)
+        The law's state, float64, indexed by the ``S_*`` constants (``DSMC.state``); updated
+        in place.
+    x : tuple of 6 float
+        The side's estimate X^ = (chi^, chi_dot^) at j (m, m, rad; m/s, m/s, rad/s).
+    x_d, x_d_next : tuple of 6 float
+        The received reference X_d at j and j + 1 (m, m, rad; m/s, m/s, rad/s).
+    f : tuple of 3 float
+        The nominal task drift J' q' - J M^-1 C q' of (5)-(7) (m/s^2, m/s^2, rad/s^2).
+    theta_hat : tuple of 3 float
+        The observer's lumped disturbance estimate Theta^ (m/s^2, m/s^2, rad/s^2).
+
+    Returns
+    -------
+    w0, w1, w2 : float
+        w, an acceleration (m/s^2, m/s^2, rad/s^2): u = -M_o w before the damping.
+    xd0, xd1, xd2 : float
+        The own velocity chi_dot^ the surface and the damping use, low-passed when
+        ``velocity_cutoff_hz`` > 0 (m/s, m/s, rad/s).
+    """
     ref, ref_next = dsmc_reference(P, S, x_d, x_d_next)
     x0, x1, x2, xd0, xd1, xd2 = x
     va = P[P_VEL_A]
@@ -243,7 +397,33 @@ def dsmc_w(P, S, x, x_d, x_d_next, f, theta_hat):
 @kernel
 def dsmc_force(P, S, x, x_d, x_d_next, J_inv, M, f, theta_hat):
     """The law (84) as task force u (3 floats). M_o = J^-T M J^-1 is applied as
-    J^-T (M (J^-1 w)), never formed; J^-1 and the joint-space M row-major (9)."""
+    J^-T (M (J^-1 w)), never formed; J^-1 and the joint-space M row-major (9).
+
+    Parameters
+    ----------
+    P : ndarray, shape (P_SIZE,)
+        The law's parameters, float64, indexed by the ``P_*`` constants (``DSMC.params``).
+    S : ndarray, shape (S_SIZE,)
+        The law's state, float64, indexed by the ``S_*`` constants (``DSMC.state``); updated
+        in place.
+    x : tuple of 6 float
+        The side's estimate X^ = (chi^, chi_dot^) at j (m, m, rad; m/s, m/s, rad/s).
+    x_d, x_d_next : tuple of 6 float
+        The received reference X_d at j and j + 1 (m, m, rad; m/s, m/s, rad/s).
+    J_inv : tuple of 9 float
+        The inverse task Jacobian J^-1, row-major.
+    M : tuple of 9 float
+        The nominal joint mass matrix, row-major (kg m^2).
+    f : tuple of 3 float
+        The nominal task drift J' q' - J M^-1 C q' of (5)-(7) (m/s^2, m/s^2, rad/s^2).
+    theta_hat : tuple of 3 float
+        The observer's lumped disturbance estimate Theta^ (m/s^2, m/s^2, rad/s^2).
+
+    Returns
+    -------
+    tuple of 3 float
+        The task force u (N, N, N m), damping included, before the actuator limits.
+    """
     w0, w1, w2, xd0, xd1, xd2 = dsmc_w(P, S, x, x_d, x_d_next, f, theta_hat)
     a, b, c, d, e, g, h, i, k = J_inv
     # r = J^-1 w
@@ -268,7 +448,19 @@ def dsmc_force(P, S, x, x_d, x_d_next, J_inv, M, f, theta_hat):
 
 @kernel
 def dsmc_law(P, S, ctx):
-    """``dsmc_force`` on the side's context (``common.control.law``): u and s into ``ctx``."""
+    """``dsmc_force`` on the side's context (``common.control.law``): u and s into ``ctx``.
+
+    Parameters
+    ----------
+    P : ndarray, shape (P_SIZE,)
+        The law's parameters, float64, indexed by the ``P_*`` constants (``DSMC.params``).
+    S : ndarray, shape (S_SIZE,)
+        The law's state, float64, indexed by the ``S_*`` constants (``DSMC.state``); updated
+        in place.
+    ctx : ndarray, shape (CONTEXT_SIZE,)
+        The law's context (``common.control.law``): reads x_hat, x_d, x_d_next, J_inv, M, f
+        and theta_hat, writes u (N, N, N m) and s.
+    """
     c = ctx
     x = (c[C_X_HAT], c[C_X_HAT + 1], c[C_X_HAT + 2], c[C_X_HAT + 3], c[C_X_HAT + 4], c[C_X_HAT + 5])
     x_d = (c[C_X_D], c[C_X_D + 1], c[C_X_D + 2], c[C_X_D + 3], c[C_X_D + 4], c[C_X_D + 5])
@@ -292,7 +484,24 @@ def switching_band(cfg: DSMCConfig, varsigma: np.ndarray, phi: np.ndarray | floa
                    width: float | None = None) -> np.ndarray:
     """Theorem 3 (87): |s_k| <= 0.2785 w lambda / (lambda - varsigma_k Phi), for a
     per-step disturbance on s bounded by varsigma_k <= lambda (86). The paper writes
-    delta for w; Lemma 5's width is tanh's, sigma, which is the default here."""
+    delta for w; Lemma 5's width is tanh's, sigma, which is the default here.
+
+    Parameters
+    ----------
+    cfg : DSMCConfig
+        The side's law: lambda = ``reaching_gain`` and sigma.
+    varsigma : array_like, shape (3,) or scalar
+        The bound varsigma_k of the per-step disturbance on s_k, at most lambda (86).
+    phi : array_like or float, optional
+        The index term Phi (83); 1, its largest, by default.
+    width : float or None, optional
+        w of (87); None takes sigma.
+
+    Returns
+    -------
+    ndarray
+        The bound on |s_k|, shaped as ``varsigma`` broadcast with ``phi``.
+    """
     lam = cfg.reaching_gain
     w = cfg.sigma if width is None else width
     return 0.2785 * w * lam / (lam - np.asarray(varsigma) * phi)
