@@ -31,6 +31,7 @@ CORE_MODULES = [
     "common.control.observer",
     "common.control.passivity",
     "common.control.pd",
+    "common.control.side",
     "common.control.sliding_mode",
     "common.kinds",
     "common.metrics",

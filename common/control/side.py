@@ -62,6 +62,11 @@ class StepRecord:
     theta_hat; theta_true: ground-truth lumped disturbance at j; s; u: task force
     (N, N, N m) after its limit; tau: joint torque (N m) after its limit (``arm.max_*``);
     force_ext: F_h on the master, -F_e on the slave.
+
+    Parameters
+    ----------
+    data : ndarray, shape (RECORD_SIZE,)
+        The record, float64, indexed by the ``R_*`` constants (held, not copied).
     """
 
     __slots__ = ("data",)
@@ -71,6 +76,34 @@ class StepRecord:
 
     @classmethod
     def from_fields(cls, chi, chi_dot, y, x_hat, x_d, theta_hat, theta_true, s, u, tau, force_ext) -> StepRecord:
+        """A record built from its fields (tests, replays); ``within``'s max |u_k| is computed.
+
+        Parameters
+        ----------
+        chi, chi_dot : array_like, shape (3,)
+            True task position (m, m, rad) and velocity (m/s, m/s, rad/s) before the step.
+        y : array_like, shape (3,)
+            Measured position (m, m, rad).
+        x_hat : array_like, shape (6,)
+            The published estimate (chi^, chi_dot^) at j.
+        x_d : array_like, shape (6,)
+            The reference tracked at j.
+        theta_hat, theta_true : array_like, shape (3,)
+            Estimated and ground-truth lumped disturbance (m/s^2, m/s^2, rad/s^2).
+        s : array_like, shape (3,)
+            The law's reported sliding variable.
+        u : array_like, shape (3,)
+            Task force (N, N, N m).
+        tau : array_like, shape (3,)
+            Joint torque (N m).
+        force_ext : array_like, shape (3,)
+            External task force (N, N, N m).
+
+        Returns
+        -------
+        StepRecord
+            A record on a new array.
+        """
         data = np.empty(RECORD_SIZE)
         for name, v in zip(_FIELDS, (chi, chi_dot, y, x_hat, x_d, theta_hat, theta_true, s, u, tau, force_ext)):
             start, width = _SLICES[name]
@@ -103,12 +136,29 @@ class StepRecord:
         return tuple(self.data[R_X_HAT:R_X_HAT + 6].tolist())
 
     def row(self) -> np.ndarray:
-        """The trace row: 36 floats in ``ROW_LAYOUT`` order (a view)."""
+        """The trace row: 36 floats in ``ROW_LAYOUT`` order (a view).
+
+        Returns
+        -------
+        ndarray, shape (ROW_WIDTH,)
+            A view of the record's first ``ROW_WIDTH`` floats.
+        """
         return self.data[:ROW_WIDTH]
 
     def within(self, bound: float) -> bool:
         """|u_k| <= bound for all k as the law asked for it, before the actuator limits (False for
-        NaN), and chi finite: the divergence check."""
+        NaN), and chi finite: the divergence check.
+
+        Parameters
+        ----------
+        bound : float
+            The largest |u_k| allowed (N for x, y; N m for phi).
+
+        Returns
+        -------
+        bool
+            True when the step is within the bound.
+        """
         return bool(self.data[R_U_ABS_MAX] <= bound)
 
     def __repr__(self) -> str:
@@ -127,7 +177,26 @@ S_SIZE = 34
 
 
 class SideCore:
-    """One arm with its observer and controller, stepped at h."""
+    """One arm with its observer and controller, stepped at h.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The run's settings: the arm, observer, controller, operator and architecture sections
+        and h (``sim.h_s``, s).
+    side : {"master", "slave"}
+        Which arm this is.
+    rng : numpy.random.Generator
+        The source of the measurement noise (``sim.noise_std_m``).
+
+    Raises
+    ------
+    ValueError
+        When ``side`` is neither ``"master"`` nor ``"slave"``.
+    ConfigError
+        When the observer or the controller was built for another h, or the observer's
+        error dynamics are unstable (``AESO``).
+    """
 
     def __init__(self, scenario: Scenario, side: str, rng: np.random.Generator):
         if side not in ("master", "slave"):
@@ -187,11 +256,24 @@ class SideCore:
         self.j = 0
 
     def own_state_estimate(self) -> np.ndarray:
-        """X^(j) = (chi^, chi_dot^): what this side publishes at j."""
+        """X^(j) = (chi^, chi_dot^): what this side publishes at j.
+
+        Returns
+        -------
+        ndarray, shape (6,)
+            (chi^, chi_dot^) (m, m, rad; m/s, m/s, rad/s); before the first step, the arm's
+            true pose with zero velocity.
+        """
         return np.array(self.own_state_estimate_tuple())
 
     def own_state_estimate_tuple(self) -> tuple:
-        """``own_state_estimate`` as 6 floats."""
+        """``own_state_estimate`` as 6 floats.
+
+        Returns
+        -------
+        tuple of 6 float
+            (chi^, chi_dot^) (m, m, rad; m/s, m/s, rad/s).
+        """
         if not self.observer._started:
             return self.arm.kinematics()[2] + (0.0, 0.0, 0.0)
         return self.observer.estimate()[0]
@@ -213,7 +295,24 @@ class SideCore:
 
     def step(self, x_d, x_d_next, force_ext, safe: bool = False) -> StepRecord:
         """One step (see the module docstring). x_d, x_d_next: 6 values; force_ext: 3
-        values (arrays or sequences)."""
+        values (arrays or sequences).
+
+        Parameters
+        ----------
+        x_d, x_d_next : array_like, shape (6,)
+            The reference the link delivered for j and j + 1 (m, m, rad; m/s, m/s, rad/s).
+        force_ext : array_like, shape (3,)
+            The external task force on the end effector this step (N, N, N m): F_h on the
+            master, the environment's force source on the slave.
+        safe : bool, optional
+            The side is in its safe state (no fresh packet): the reference is held where the
+            side entered it and ``controller.safe_damping`` is added.
+
+        Returns
+        -------
+        StepRecord
+            What the step produced (on a new array).
+        """
         arm = self.arm
         obs = self.observer
         q, dq = arm.joint_state()
@@ -251,7 +350,18 @@ class SideCore:
         (``ArmConfig.drive_timeout_ms``) the brakes held the arm: the observer predicts over
         the held part only and then takes the hand where the brakes left it, at rest once
         they stopped it (its lumped disturbance estimate kept). The lockstep never calls this.
-        Returns the substeps done (0 before the first step)."""
+        Returns the substeps done (0 before the first step).
+
+        Parameters
+        ----------
+        n : int
+            Sampling periods that went by with no control step.
+
+        Returns
+        -------
+        int
+            The substeps done (0 before the first step).
+        """
         arm = self.arm
         done = arm.advance_held(n)
         if done:
@@ -273,7 +383,18 @@ def compile_kernels(scenario: Scenario) -> float:
     their loops, so that no real step pays for a compile (seconds, the first time on a machine).
     A catch-up too: its kernels compile on the first late step otherwise, and a catch-up over
     that long a held torque can diverge. The link's reference limiter:
-    ``common.wire.limiter.compile_limiter``."""
+    ``common.wire.limiter.compile_limiter``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Any valid scenario (its master side is built and stepped once).
+
+    Returns
+    -------
+    float
+        The seconds the compilation took (0.0 when nothing was left to compile).
+    """
     import time
 
     missing = [k for k in CONTROLLERS.all() if k.name not in _compiled_kinds]
@@ -296,7 +417,39 @@ def compile_kernels(scenario: Scenario) -> float:
 def side_model(q, dq, M_joint, Cdq_joint, g_joint, noise, noise_row, x_d, x_d_next, safe, P, S, z, rec, ctx):
     """Measure and model: everything of a step before the control law. Writes the law's
     context (``common.control.law``) into ``ctx``, the record's chi, chi_dot, y, x_hat, x_d
-    and theta_hat into ``rec`` and the step's J, J' q', M^-1 and f into ``S``."""
+    and theta_hat into ``rec`` and the step's J, J' q', M^-1 and f into ``S``.
+
+    Parameters
+    ----------
+    q, dq : ndarray, shape (3,)
+        Joint positions (rad) and velocities (rad/s), the encoders'.
+    M_joint : ndarray, shape (3, 3)
+        The plant's joint mass matrix from DART (kg m^2); the nominal model takes k times it.
+    Cdq_joint : ndarray, shape (3,)
+        The plant's Coriolis and centrifugal joint forces C q' (N m).
+    g_joint : ndarray, shape (3,)
+        The plant's gravity joint forces (N m); zeros when the law does not read the task
+        gravity.
+    noise : ndarray, shape (n, 3)
+        Measurement noise samples (m, m, rad).
+    noise_row : int
+        The row of ``noise`` this step adds to chi (9).
+    x_d, x_d_next : tuple of 6 float
+        The reference for j and j + 1 (m, m, rad; m/s, m/s, rad/s), moved into the workspace.
+    safe : bool
+        The side is in its safe state: the reference is held where it entered it.
+    P : ndarray, shape (P_SIZE,)
+        The side's parameters, float64, indexed by the ``P_*`` constants (``SideCore.params``).
+    S : ndarray, shape (S_SIZE,)
+        The side's state, float64, indexed by the ``S_*`` constants (``SideCore.state``);
+        updated in place.
+    z : ndarray, shape (9,)
+        The observer's Z^ row-major (chi^, chi_dot^, Theta^), read.
+    rec : ndarray, shape (RECORD_SIZE,)
+        The step's record, indexed by the ``R_*`` constants (``StepRecord``), written.
+    ctx : ndarray, shape (CONTEXT_SIZE,)
+        The law's context (``common.control.law``), written.
+    """
     q0, q1, q2 = q[0], q[1], q[2]
     dq0, dq1, dq2 = dq[0], dq[1], dq[2]
     chi, chi_dot, J, Jd = planar3_kinematics_scalar((P[P_L], P[P_L + 1], P[P_L + 2]), q0, q1, q2, dq0, dq1, dq2)
@@ -366,7 +519,43 @@ def side_actuate(F, safe, t_s, obs_j, rec, ctx, disturbance_params, has_disturba
                  obs_consts, torque):
     """Act and observe: everything of a step after the control law and before DART's. From the
     law's u in ``ctx``: the safe state's damping, the actuator limits, the joint torque to apply
-    (into ``torque``), the observer's update of Z^ (in place) and the record's s, u, tau, force_ext."""
+    (into ``torque``), the observer's update of Z^ (in place) and the record's s, u, tau, force_ext.
+
+    Parameters
+    ----------
+    F : ndarray, shape (3,)
+        The external task force on the end effector (N, N, N m), float64: F_h on the master,
+        the environment's force source on the slave.
+    safe : bool
+        The side is in its safe state: ``P[P_SAFE_DAMPING:]`` damps chi_dot^.
+    t_s : float
+        The arm's time (s), for the joint disturbance B_q(t).
+    obs_j : int
+        The observer's step index into its gain schedule.
+    rec : ndarray, shape (RECORD_SIZE,)
+        The step's record (``side_model`` wrote its first part); s, u, tau, force_ext and
+        max |u_k| written.
+    ctx : ndarray, shape (CONTEXT_SIZE,)
+        The law's context (``common.control.law``) after the law: x_hat, u and s read.
+    disturbance_params : ndarray, shape (9,)
+        The joint disturbance's (amplitude N m, frequency rad/s, phase rad) per joint
+        (``Arm.disturbance_params``).
+    has_disturbance : bool
+        Whether any amplitude is non-zero.
+    P : ndarray, shape (P_SIZE,)
+        The side's parameters, float64, indexed by the ``P_*`` constants (``SideCore.params``).
+    S : ndarray, shape (S_SIZE,)
+        The side's state, float64, indexed by the ``S_*`` constants: J, M^-1 and f read, the
+        observer's input v written.
+    z : ndarray, shape (9,)
+        The observer's Z^ row-major (chi^, chi_dot^, Theta^), updated in place (13).
+    gain_rows : ndarray, shape (N, 3)
+        The observer's gain schedule L_j (``AESO._gain_rows``).
+    obs_consts : ndarray, shape (4,)
+        (A~_01, A~_02, B~_0, B~_1) of (13) (``AESO._consts``).
+    torque : ndarray, shape (3,)
+        Output: the joint torque to hold over the step (N m), tau - B_q(t) + J^T F.
+    """
     x3, x4, x5 = ctx[C_X_HAT + 3], ctx[C_X_HAT + 4], ctx[C_X_HAT + 5]
     u0, u1, u2 = ctx[C_U], ctx[C_U + 1], ctx[C_U + 2]
     if safe:
@@ -448,7 +637,17 @@ def _clamp(v, limit):
 
 @kernel
 def side_truth(ddq, S, rec):
-    """theta_true = chi'' - v with chi'' = J q'' + J' q', from DART's q'' after the step."""
+    """theta_true = chi'' - v with chi'' = J q'' + J' q', from DART's q'' after the step.
+
+    Parameters
+    ----------
+    ddq : ndarray, shape (3,)
+        Joint accelerations q'' of DART's step (rad/s^2).
+    S : ndarray, shape (S_SIZE,)
+        The side's state, float64, indexed by the ``S_*`` constants: the step's J, J' q' and v.
+    rec : ndarray, shape (RECORD_SIZE,)
+        The step's record: theta_true (m/s^2, m/s^2, rad/s^2) written.
+    """
     a0, a1, a2 = ddq[0], ddq[1], ddq[2]
     J = S[S_J:S_J + 9]
     rec[R_THETA_TRUE] = J[0] * a0 + J[1] * a1 + J[2] * a2 + S[S_JD] - S[S_V]
