@@ -28,11 +28,16 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: dotted names of the modules whose public API must carry numpydoc sections
 CORE_MODULES = [
+    "common.control.architecture",
+    "common.control.law",
     "common.control.observer",
     "common.control.passivity",
     "common.control.pd",
+    "common.control.position_force",
+    "common.control.position_position",
     "common.control.side",
     "common.control.sliding_mode",
+    "common.control.wave",
     "common.kinds",
     "common.metrics",
     "netem.core",

@@ -111,7 +111,32 @@ def reaction_force(M, g, dq, J, theta_hat, tau_prev, k: float, joint_damping: fl
     Theta_free = J M^-1 ((1 - 1/k) tau - g - d q'), and
     F_e^ = J^-T M J^-1 (Theta^ - Theta_free) = J^-T (M J^-1 Theta^ - (1 - 1/k) tau + g + d q').
     M, g: joint mass matrix and gravity forces (3x3, 3); J task Jacobian (3x3); tau_prev: the
-    controller's joint torque of the last step. Returns (F_x, F_y, 0): the wall acts in (x, y)."""
+    controller's joint torque of the last step. Returns (F_x, F_y, 0): the wall acts in (x, y).
+
+    Parameters
+    ----------
+    M : ndarray, shape (3, 3)
+        The identified arm's joint mass matrix (kg m^2).
+    g : ndarray, shape (3,)
+        Its gravity joint forces (N m).
+    dq : ndarray, shape (3,)
+        Joint velocities q' (rad/s).
+    J : ndarray, shape (3, 3)
+        The task Jacobian.
+    theta_hat : array_like, shape (3,)
+        The observer's lumped disturbance estimate Theta^ (m/s^2, m/s^2, rad/s^2).
+    tau_prev : array_like, shape (3,)
+        The controller's joint torque of the last step (N m).
+    k : float
+        The nominal mass factor: the nominal model's masses are k times the arm's.
+    joint_damping : float
+        The identified joint damping d (N m s/rad).
+
+    Returns
+    -------
+    tuple of 3 float
+        F_e^ = (F_x, F_y, 0) (N, N, N m).
+    """
     Ji = np.linalg.inv(J)
     w = M @ (Ji @ np.asarray(theta_hat)) - (1.0 - 1.0 / k) * np.asarray(tau_prev) + g + joint_damping * dq
     f = Ji.T @ w
@@ -124,7 +149,18 @@ def _clip(x: float, m: float) -> float:
 
 class MasterCoupling:
     """The master's port: what it tracks and what it renders (see the module docstring). An
-    architecture kind's master subclasses it with ``render``, the force before its limits."""
+    architecture kind's master subclasses it with ``render``, the force before its limits.
+
+    Parameters
+    ----------
+    cfg : ArchitectureConfig
+        The ``[architecture]`` section.
+    h_s : float
+        Sampling period h (s).
+    damping_nspm : sequence of 2 float, optional
+        The master's local damping in (x, y) (N s/m), whose dissipation refills the left flow
+        with ``refill_from_damping``.
+    """
 
     def __init__(self, cfg: ArchitectureConfig, h_s: float, damping_nspm=(0.0, 0.0)):
         self.cfg = cfg
@@ -145,7 +181,31 @@ class MasterCoupling:
 
     def step(self, x_hat, x_peer, peer_force, peer_wave, peer_energy_j: float, safe: bool):
         """-> (x_d, rendered force F_r (3)). x_hat: own (chi^, chi_dot^); x_peer: the slave's
-        state from the link (its phi stays position-coupled); the rest from the link."""
+        state from the link (its phi stays position-coupled); the rest from the link.
+
+        Parameters
+        ----------
+        x_hat : sequence of 6 float
+            The master's own estimate (chi^, chi_dot^) (m, m, rad; m/s, m/s, rad/s).
+        x_peer : sequence of 6 float
+            The slave's state from the link, as ``x_hat``.
+        peer_force : sequence of 3 float
+            The slave's reported F_e, newest (N, N, N m).
+        peer_wave : sequence of 2 float
+            The slave's wave variable w, newest (sqrt(W)).
+        peer_energy_j : float
+            The slave's E_in of the left flow so far (J).
+        safe : bool
+            The master is in its safe state: nothing is rendered.
+
+        Returns
+        -------
+        x_d : tuple of 6 float
+            The master's reference: its own (x, y) state, the slave's phi and phi rate.
+        F_r : tuple of 3 float
+            The rendered force (N, N, 0), after ``render_limit_n`` and, with ``tdpa``, the
+            passivity controller.
+        """
         cfg = self.cfg
         a = self._v_a
         self._v[0] += a * (x_hat[3] - self._v[0])
@@ -171,7 +231,22 @@ class MasterCoupling:
 
     def render(self, v, peer_force, peer_wave) -> tuple:
         """The force (x, y; N) to render on the master before its limits; may set ``self.u``, the
-        wave the master sends. v: its port velocity (m/s); the rest as received from the slave."""
+        wave the master sends. v: its port velocity (m/s); the rest as received from the slave.
+
+        Parameters
+        ----------
+        v : tuple of 2 float
+            The master's port velocity v_m, low-passed (m/s).
+        peer_force : sequence of 3 float
+            The slave's reported F_e (N, N, N m).
+        peer_wave : sequence of 2 float
+            The slave's wave variable w (sqrt(W)).
+
+        Returns
+        -------
+        tuple of 2 float
+            The force to render in (x, y) (N).
+        """
         raise NotImplementedError
 
     @property
@@ -181,7 +256,18 @@ class MasterCoupling:
 
 class SlaveCoupling:
     """The slave's port: the reference it tracks from the master's (see the module docstring).
-    An architecture kind's slave subclasses it with ``commanded_velocity``."""
+    An architecture kind's slave subclasses it with ``commanded_velocity``.
+
+    Parameters
+    ----------
+    cfg : ArchitectureConfig
+        The ``[architecture]`` section.
+    h_s : float
+        Sampling period h (s).
+    x0 : sequence of float
+        The slave's initial task state (chi, chi_dot); its (x, y) (m) start the commanded
+        position x_sd.
+    """
 
     def __init__(self, cfg: ArchitectureConfig, h_s: float, x0):
         self.cfg = cfg
@@ -198,7 +284,29 @@ class SlaveCoupling:
 
     def step(self, x_d, peer_wave, peer_energy_j: float, force_e, safe: bool):
         """-> (x_d, x_d_next) for the slave's controller. x_d: the master's state from the
-        link; force_e: the slave's (sensed) F_e."""
+        link; force_e: the slave's (sensed) F_e.
+
+        Parameters
+        ----------
+        x_d : sequence of 6 float
+            The master's state from the link (m, m, rad; m/s, m/s, rad/s).
+        peer_wave : sequence of 2 float
+            The master's wave variable u, newest (sqrt(W)).
+        peer_energy_j : float
+            The master's E_in of the right flow so far (J).
+        force_e : sequence of 3 float
+            The slave's sensed F_e (N, N, N m).
+        safe : bool
+            The slave is in its safe state: the commanded velocity is 0.
+
+        Returns
+        -------
+        x_d : tuple of 6 float
+            The slave's reference at j: (x_sd, y_sd) and v_sd in (x, y), the master's phi and
+            phi rate.
+        x_d_next : tuple of 6 float
+            The reference at j + 1, one step of h ahead.
+        """
         cfg, h = self.cfg, self.h_s
         fs = (-force_e[0], -force_e[1])  # the slave's push on its environment
         k = cfg.drift_gain_per_s
@@ -224,7 +332,24 @@ class SlaveCoupling:
     def commanded_velocity(self, x_d, peer_wave, fs, drift) -> tuple:
         """The slave's commanded velocity (x, y; m/s) before the passivity controller; may set
         ``self.w``, the wave the slave sends. x_d: the master's state from the link; fs: the
-        slave's push on its environment (N); drift: the drift compensation's velocity (m/s)."""
+        slave's push on its environment (N); drift: the drift compensation's velocity (m/s).
+
+        Parameters
+        ----------
+        x_d : sequence of 6 float
+            The master's state from the link (m, m, rad; m/s, m/s, rad/s).
+        peer_wave : sequence of 2 float
+            The master's wave variable u (sqrt(W)).
+        fs : tuple of 2 float
+            f_s = -F_e, the slave's push on its environment (N).
+        drift : tuple of 2 float
+            The drift compensation's velocity drift_gain (x_m - x_sd) (m/s).
+
+        Returns
+        -------
+        tuple of 2 float
+            The commanded velocity v_sd in (x, y) (m/s).
+        """
         raise NotImplementedError
 
     @property
@@ -237,7 +362,20 @@ class ForceChannel:
     the slave senses its F_e (noise, bias) and reports it; under position-force or wave the
     side's coupling (``MasterCoupling``/``SlaveCoupling``) sets its reference and, on the
     master, the rendered force. ``extra`` is what the side's packet carries (force, wave,
-    energy_j); ``record`` is (F_r (3), W of the flow this side observes) for traces."""
+    energy_j); ``record`` is (F_r (3), W of the flow this side observes) for traces.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The run's settings (architecture, arm, controller, h).
+    side : {"master", "slave"}
+        Which side's channel this is.
+    x0 : sequence of float
+        The side's initial task state (chi, chi_dot); the slave's coupling starts x_sd at its
+        (x, y) (m).
+    rng : numpy.random.Generator or None, optional
+        The source of the force sensor's noise; needed when ``force_noise_std_n`` > 0.
+    """
 
     def __init__(self, scenario, side: str, x0, rng=None):
         arch = scenario.architecture
@@ -263,7 +401,18 @@ class ForceChannel:
         self.sent_force: tuple = (0.0, 0.0, 0.0)
 
     def sensed(self, f_e) -> tuple:
-        """The slave's reported F_e: a force sensor with white noise and a constant bias."""
+        """The slave's reported F_e: a force sensor with white noise and a constant bias.
+
+        Parameters
+        ----------
+        f_e : sequence of 3 float
+            The true F_e on the slave (N, N, N m).
+
+        Returns
+        -------
+        tuple of 3 float
+            (F_x, F_y, 0) as the sensor reports it (N, N, N m).
+        """
         if self._std > 0:
             n = self._rng.normal(0.0, self._std, 2)
             return (f_e[0] + n[0] + self._bias[0], f_e[1] + n[1] + self._bias[1], 0.0)
@@ -271,7 +420,15 @@ class ForceChannel:
 
     def observe(self, core, prev_tau) -> None:
         """The slave's sensorless F_e^ before its step (``force_source = "observer"``): from its
-        arm (the identified model), its observer's Theta^ and the last step's joint torque."""
+        arm (the identified model), its observer's Theta^ and the last step's joint torque.
+
+        Parameters
+        ----------
+        core : SideCore
+            The slave's side: its arm and observer are read.
+        prev_tau : ndarray, shape (3,) or None
+            The last step's joint torque (N m); None before the first step (nothing is done).
+        """
         if not self._observer or prev_tau is None:
             return
         arm = core.arm
@@ -282,7 +439,30 @@ class ForceChannel:
                                        core.observer._z[6:9], prev_tau, self._k, self._joint_damping)
 
     def step(self, own_x_hat, x_d, x_d_next, link, f_ext, safe: bool):
-        """-> (x_d, x_d_next, force applied to this side's arm). f_ext: F_h (master) or F_e (slave)."""
+        """-> (x_d, x_d_next, force applied to this side's arm). f_ext: F_h (master) or F_e (slave).
+
+        Parameters
+        ----------
+        own_x_hat : sequence of 6 float
+            This side's estimate (chi^, chi_dot^) (m, m, rad; m/s, m/s, rad/s).
+        x_d, x_d_next : sequence of 6 float
+            The reference from the link for j and j + 1, as ``own_x_hat``.
+        link : Link
+            The side's link (``common.wire.link``): its ``peer_force``, ``peer_wave`` and
+            ``peer_energy_j`` are read.
+        f_ext : array_like, shape (3,)
+            F_h (master) or F_e (slave) (N, N, N m).
+        safe : bool
+            The side is in its safe state.
+
+        Returns
+        -------
+        x_d, x_d_next : tuple of 6 float
+            The reference for the side's controller (the link's own without a coupling).
+        force : array_like, shape (3,)
+            The force applied to this side's arm (N, N, N m): F_h + F_r on a coupled master,
+            ``f_ext`` otherwise.
+        """
         c = self.coupling
         if self.side == "master":
             f_h = (float(f_ext[0]), float(f_ext[1]), float(f_ext[2]))

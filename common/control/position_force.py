@@ -16,18 +16,63 @@ class ForceRenderingMaster(MasterCoupling):
     """The master's port of position-force: it renders the slave's force."""
 
     def render(self, v, peer_force, peer_wave) -> tuple:
+        """``force_scale`` times the slave's received F_e.
+
+        Parameters
+        ----------
+        v : tuple of 2 float
+            The master's port velocity v_m, low-passed (m/s); unused.
+        peer_force : sequence of 3 float
+            The slave's reported F_e (N, N, N m).
+        peer_wave : sequence of 2 float
+            The slave's wave variable (sqrt(W)); unused.
+
+        Returns
+        -------
+        tuple of 2 float
+            The force to render in (x, y) (N).
+        """
         k = self.cfg.force_scale
         return (k * peer_force[0], k * peer_force[1])
 
 
 class VelocityCommandSlave(SlaveCoupling):
-    """The slave's port of position-force: it follows the master's velocity (low-passed) and drift."""
+    """The slave's port of position-force: it follows the master's velocity (low-passed) and drift.
+
+    Parameters
+    ----------
+    cfg : ArchitectureConfig
+        The ``[architecture]`` section (``port_velocity_cutoff_hz`` sets the low-pass).
+    h_s : float
+        Sampling period h (s).
+    x0 : sequence of float
+        The slave's initial task state (chi, chi_dot); its (x, y) (m) start the commanded
+        position x_sd.
+    """
 
     def __init__(self, cfg, h_s: float, x0):
         super().__init__(cfg, h_s, x0)
         self._vm = [0.0, 0.0]  # the received master velocity, low-passed
 
     def commanded_velocity(self, x_d, peer_wave, fs, drift) -> tuple:
+        """The master's received velocity, low-passed, plus the drift compensation.
+
+        Parameters
+        ----------
+        x_d : sequence of 6 float
+            The master's state from the link (m, m, rad; m/s, m/s, rad/s).
+        peer_wave : sequence of 2 float
+            The master's wave variable (sqrt(W)); unused.
+        fs : tuple of 2 float
+            f_s = -F_e, the slave's push on its environment (N); unused.
+        drift : tuple of 2 float
+            The drift compensation's velocity (m/s).
+
+        Returns
+        -------
+        tuple of 2 float
+            The commanded velocity v_sd in (x, y) (m/s).
+        """
         a = self._v_a
         self._vm[0] += a * (x_d[3] - self._vm[0])
         self._vm[1] += a * (x_d[4] - self._vm[1])
