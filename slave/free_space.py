@@ -7,22 +7,59 @@ from common.kinds import EnvironmentKind
 
 
 class FreeSpace:
-    """F_e = 0, without reading the arm's state (``common.parts.ForceSource``)."""
+    """F_e = 0, without reading the arm's state (``common.parts.ForceSource``).
+
+    Parameters
+    ----------
+    env : EnvironmentConfig
+        The ``[environment]`` section (only its ``kind`` is read).
+    """
 
     def __init__(self, env):
         self.env = env
         self._zero = np.zeros(3)
 
     def force(self, arm) -> np.ndarray:
+        """This step's F_e: zero.
+
+        Parameters
+        ----------
+        arm : Arm
+            The slave's arm; not read.
+
+        Returns
+        -------
+        ndarray, shape (3,)
+            Zeros (N, N, N m): the same array every call, not to be modified.
+        """
         return self._zero
 
     def reset(self) -> None:
         pass
 
     def handle(self, data: bytes) -> bool:
+        """Refuse a live command: free space takes none.
+
+        Parameters
+        ----------
+        data : bytes
+            A command message.
+
+        Returns
+        -------
+        bool
+            False (counted as invalid).
+        """
         return False  # free space takes no live commands
 
     def telemetry(self) -> dict:
+        """What free space adds to the slave's telemetry and summary.
+
+        Returns
+        -------
+        dict
+            ``{"environment": kind}``.
+        """
         return {"environment": self.env.kind}
 
 

@@ -35,7 +35,20 @@ def wall_geometry(env) -> tuple[float, float, float, float]:
 
 
 def wall_depth(env, chi) -> float:
-    """Signed depth of ``chi`` (m, m, rad) into the wall (m; > 0 inside)."""
+    """Signed depth of ``chi`` (m, m, rad) into the wall (m; > 0 inside).
+
+    Parameters
+    ----------
+    env : EnvironmentConfig
+        The ``[environment]`` section.
+    chi : sequence of 3 floats
+        The end effector's pose (m, m, rad).
+
+    Returns
+    -------
+    float
+        d = n . (p - p0) (m); > 0 inside.
+    """
     nx, ny, px, py = wall_geometry(env)
     return nx * (chi[0] - px) + ny * (chi[1] - py)
 
@@ -65,12 +78,30 @@ def wall_force(env, chi, chi_dot) -> np.ndarray:
 
 
 class WallSource:
-    """The wall's F_e(chi, chi_dot) as the slave loop's force source (``common.parts.ForceSource``)."""
+    """The wall's F_e(chi, chi_dot) as the slave loop's force source (``common.parts.ForceSource``).
+
+    Parameters
+    ----------
+    env : EnvironmentConfig
+        The ``[environment]`` section (the wall's geometry, stiffness N/m and damping N s/m).
+    """
 
     def __init__(self, env):
         self.env = env
 
     def force(self, arm) -> np.ndarray:
+        """This step's F_e at the arm's current state (``wall_force``).
+
+        Parameters
+        ----------
+        arm : Arm
+            The slave's arm; its end effector's pose and velocity are read.
+
+        Returns
+        -------
+        ndarray, shape (3,)
+            (F_x, F_y, 0) in N, N, N m.
+        """
         kin = arm.kinematics()
         return wall_force(self.env, kin[2], kin[3])
 
@@ -78,9 +109,29 @@ class WallSource:
         pass
 
     def handle(self, data: bytes) -> bool:
+        """Refuse a live command: the wall takes none.
+
+        Parameters
+        ----------
+        data : bytes
+            A command message.
+
+        Returns
+        -------
+        bool
+            False (counted as invalid).
+        """
         return False  # the wall takes no live commands
 
     def telemetry(self) -> dict:
+        """What the wall adds to the slave's telemetry and summary.
+
+        Returns
+        -------
+        dict
+            ``{"environment": kind, "surface": {"normal": [n_x, n_y], "point_m": [p_x, p_y]}}``,
+            the unit normal into the wall and a point of its surface (m).
+        """
         nx, ny, px, py = wall_geometry(self.env)
         return {"environment": self.env.kind, "surface": {"normal": [nx, ny], "point_m": [px, py]}}
 

@@ -45,6 +45,8 @@ CORE_MODULES = [
     "netem.impairment",
     "netem.network",
     "netem.timeline",
+    "slave.free_space",
+    "slave.wall",
 ]
 
 _PROPERTY_DECORATORS = {"property", "cached_property", "functools.cached_property"}
