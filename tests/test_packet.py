@@ -1,8 +1,10 @@
 """State packet wire format: layout, every rejection reason, fuzzing."""
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import hmac
+import inspect
 import math
 import re
 import struct
@@ -120,6 +122,47 @@ def test_docstring_table_is_contiguous_and_matches_sizes():
     assert offsets[-2][0] + offsets[-2][1] == PACKET_SIZE  # CRC ends the base packet
     assert offsets[-1][0] + offsets[-1][1] == TAGGED_PACKET_SIZE
     assert P.CRC_OFFSET == offsets[-2][0]
+
+
+def test_docstring_table_offsets_are_those_of_the_field_declaration():
+    rows = re.findall(r"^(\d+)\s+(\d+)\s+(\S+(?: x f64)?)\s+\S", P.__doc__, re.M)
+    # magic, version, the declared fields in wire order, CRC, tag
+    assert [int(o) for o, _, _ in rows[2:-2]] == [P.OFFSETS[n] for n, _, _ in P.FIELDS]
+    assert [int(s) for _, s, _ in rows[2:-2]] == [struct.calcsize("<" + f) for _, f, _ in P.FIELDS]
+
+
+ORDER = ("side", "seq", "sample_index", "sample_time_ns", "x", "flags", "session", "force", "wave", "energy_j")
+
+
+def test_one_field_order_everywhere():
+    """StatePacket's order is the order of encode_fields' arguments and decode_fields' tuple;
+    it is the declaration's required fields, then the defaulted ones, each in wire order."""
+    assert P.FIELD_NAMES == ORDER
+    assert tuple(f.name for f in dataclasses.fields(StatePacket)) == ORDER
+    params = list(inspect.signature(Codec.encode_fields).parameters.values())[1:]
+    assert tuple(p.name for p in params) == ORDER
+    defaults = {f.name: f.default for f in dataclasses.fields(StatePacket)}
+    for p in params:
+        assert (p.default is inspect.Parameter.empty) == (defaults[p.name] is dataclasses.MISSING)
+        if p.default is not inspect.Parameter.empty:
+            assert p.default == defaults[p.name]
+    q = pkt(flags=FLAG_SAFE_STATE, session=5, force=F, wave=WAVE, energy_j=2.0)
+    values = tuple(getattr(q, n) for n in ORDER)
+    assert Codec().encode_fields(*values) == encode(q) == hand_built(flags=FLAG_SAFE_STATE, session=5, force=F,
+                                                                      wave=WAVE, energy_j=2.0)
+    assert Codec().decode_fields(encode(q)) == values
+
+
+def test_encode_error_names_the_packet_in_field_order():
+    with pytest.raises(ValueError, match=r"StatePacket\(side=2, seq=7, sample_index=-1, .*session=9"):
+        Codec().encode_fields(2, 7, -1, 0, X, 0, 9)
+
+
+def test_magic_is_the_protocol_not_a_version():
+    """The same magic in every version: a version-1 packet is another version of this protocol
+    (bad_version), not foreign traffic (bad_magic)."""
+    assert P.MAGIC == b"BLT1" and P.VERSION == 2
+    assert hand_built(version=1, v1=True)[:4] == encode(pkt())[:4] == P.MAGIC
 
 
 def test_seq_and_session_wrap_to_u32_and_bad_fields_raise_value_error():
@@ -257,7 +300,7 @@ def test_property_bit_flips_and_truncations_rejected(p, key, data):
         decode(raw[:n], key)
 
 
-@given(packets, keys, st.integers(0, 255).filter(lambda v: v != 1))
+@given(packets, keys, st.integers(0, 255).filter(lambda v: v != P.VERSION))
 def test_property_wrong_version_rejected(p, key, version):
     raw = bytearray(encode(p, key))
     raw[4] = version

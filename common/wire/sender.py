@@ -39,5 +39,5 @@ class StateSender:
         """``codec.encode(self.packet(...))`` without the packet object (same bytes)."""
         seq = self.seq
         self.seq = (seq + 1) & 0xFFFFFFFF
-        return self.codec.encode_fields(self.side, seq, self.nonce, j, sample_time_ns, tuple(x_hat),
-                                        FLAG_SAFE_STATE if safe else 0, None, force, wave, energy_j)
+        return self.codec.encode_fields(self.side, seq, j, sample_time_ns, tuple(x_hat),
+                                        FLAG_SAFE_STATE if safe else 0, self.nonce, force, wave, energy_j)
