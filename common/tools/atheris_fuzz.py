@@ -2,8 +2,12 @@
 
 Targets (``TARGETS``), each a function of one byte string that raises only on a bug:
 - ``packet``: state packets into the receiving ``Link`` (no key / key, latest / playout)
-  after a valid stream; the first byte asks the target to fix the CRC and the tag, so the
-  fuzzer reaches the link's logic and not only the CRC check. Every reference must be finite.
+  after a valid stream. The first byte picks the lane (bits 0-1), the other packet size
+  (bit 3: tagged chunks to a keyless link, untagged to a keyed one), asks the target to fix
+  the chunks (bit 2: magic, version, TAG flag, CRC and tag made right, so the fuzzer's body
+  reaches the side, tag, finiteness and link checks, not only the CRC), to put their sample
+  time near now (bit 4), and the time between them (bits 5-7). The chunk sizes are the
+  packet module's. Every reference must be finite.
 - ``netem_text``: tc-netem text -> ``Impairment.from_netem``, then an emulator with it.
 - ``netem_config``: a ``netem/config`` JSON message -> ``parse_config_message``.
 - ``operator``: ``master/operator`` JSON messages -> the master's force source, then its
@@ -39,16 +43,32 @@ KEY = b"atheris-fuzz-key-0123456789abcdef"
 
 # ---------------------------------------------------------------------------- targets
 
-def _packet_target():
+def _packet_target(outcomes: dict | None = None):
+    """The ``packet`` target; ``outcomes``: a dict that counts what the link did with each
+    fuzzed chunk (``accepted`` or the drop reason; the valid stream before them not counted)."""
     import hmac
     import struct
     import zlib
 
     from common.wire.link import Link, LinkConfig
-    from common.wire.packet import CRC_OFFSET, PACKET_SIZE, TAG_SIZE, Codec, Side, StatePacket
+    from common.wire.packet import (
+        CRC_OFFSET,
+        FLAG_TAG,
+        MAGIC,
+        OFFSETS,
+        PACKET_SIZE,
+        TAG_SIZE,
+        TAGGED_PACKET_SIZE,
+        VERSION,
+        Codec,
+        Side,
+        StatePacket,
+    )
 
     lanes = (("latest", None), ("playout", None), ("latest", KEY), ("playout", KEY))
     t0 = 10_000_000_000
+    flags_at = OFFSETS["flags"]
+    t_at = OFFSETS["sample_time_ns"]
 
     def stream(key):
         codec = Codec(key)
@@ -58,10 +78,18 @@ def _packet_target():
     streams = {k: stream(k) for k in (None, KEY)}
 
     def fix(b: bytearray, key) -> bytes:
+        """The fuzzer's bytes with the header, the TAG flag, the CRC and (with a key) the tag
+        made right for the chunk's length, so that what the fuzzer wrote in the body meets the
+        checks after them (side, tag, finite values, the link's)."""
         if len(b) >= PACKET_SIZE:
+            b[:len(MAGIC) + 1] = MAGIC + bytes([VERSION])
+            tagged = len(b) >= TAGGED_PACKET_SIZE
+            flags = int.from_bytes(b[flags_at:flags_at + 2], "little")
+            flags = (flags | FLAG_TAG) if tagged else (flags & ~FLAG_TAG)
+            b[flags_at:flags_at + 2] = flags.to_bytes(2, "little")
             b[CRC_OFFSET:PACKET_SIZE] = struct.pack("<I", zlib.crc32(bytes(b[:CRC_OFFSET])))
-            if key is not None and len(b) >= PACKET_SIZE + TAG_SIZE:
-                b[PACKET_SIZE:PACKET_SIZE + TAG_SIZE] = hmac.digest(key, bytes(b[:PACKET_SIZE]), "sha256")[:TAG_SIZE]
+            if tagged and key is not None:  # without a key the tag stays: unexpected_tag
+                b[PACKET_SIZE:TAGGED_PACKET_SIZE] = hmac.digest(key, bytes(b[:PACKET_SIZE]), "sha256")[:TAG_SIZE]
         return bytes(b)
 
     def target(data: bytes) -> None:
@@ -77,17 +105,27 @@ def _packet_target():
             now = t0 + j * H_NS + 2 * H_NS
             link.receive(pkt, now)
             link.reference(now)
-        size = 100 if ctl & 8 else 84
+        # chunks of the lane's packet size (bit 3: the other one: a tag where none is expected,
+        # or none where one is)
+        size = TAGGED_PACKET_SIZE if (key is not None) != bool(ctl & 8) else PACKET_SIZE
         chunks = [body[i:i + size] for i in range(0, len(body), size)] or [b""]
         for k, chunk in enumerate(chunks[:16]):
             b = bytearray(chunk)
-            if ctl & 4:  # the fuzzer's bytes with a correct CRC (and tag)
+            if ctl & 4:  # the fuzzer's bytes as a well-formed packet (fix)
                 # a sample time near now, from a byte of the chunk, keeps the link's logic in reach
-                if ctl & 16 and len(b) >= 32:
-                    b[24:32] = struct.pack("<q", now + (b[31] - 128) * H_NS)
+                if ctl & 16 and len(b) >= t_at + 8:
+                    b[t_at:t_at + 8] = struct.pack("<q", now + (b[t_at + 7] - 128) * H_NS)
                 chunk = fix(b, key)
             now += H_NS * (1 + (ctl >> 5))
-            link.receive(chunk, now)
+            if outcomes is None:
+                link.receive(chunk, now)
+            else:
+                dropped = dict(link.dropped)
+                if link.receive(chunk, now):
+                    outcomes["accepted"] = outcomes.get("accepted", 0) + 1
+                for r, v in link.dropped.items():
+                    if v != dropped[r]:
+                        outcomes[r] = outcomes.get(r, 0) + 1
             ref = link.reference(now)
             for v in ref.x_d_tuple + ref.x_d_next_tuple:
                 if not math.isfinite(v):
@@ -96,6 +134,37 @@ def _packet_target():
         assert link.received == link.accepted + sum(link.dropped.values())
 
     return target
+
+
+def packet_seeds() -> dict[str, bytes]:
+    """The saved corpus of the ``packet`` target (``tests/fuzz_corpus/packet``): each a control
+    byte and packets that continue its lane's stream, arriving 2 ms after their sample time:
+    raw, fixed, with the sample time near now, tagged and not, a sequence jump, the force
+    channel and the SAFE flag, a tagged packet to the keyless link."""
+    from common.wire.packet import FLAG_SAFE_STATE, OFFSETS, Codec, Side, StatePacket
+
+    t0 = 10_000_000_000
+
+    def pkts(ctl: int, *extra: dict) -> bytes:
+        key = KEY if ctl & 2 else None
+        if ctl & 8:  # the other size
+            key = None if key is not None else KEY
+        out = bytes([ctl])
+        for k, kw in enumerate(extra):
+            j = 8 + k  # after the target's stream of 8; it arrives at t0 + (10 + k) ms
+            f = dict(side=Side.MASTER, seq=100 + j, sample_index=j, sample_time_ns=t0 + j * H_NS,
+                     x=(0.5 + 1e-4 * j, 0.3, 0.2, 0.1, 0.0, 0.0), flags=0, session=77)
+            f.update(kw)
+            b = bytearray(Codec(key).encode(StatePacket(**f)))
+            if ctl & 16:  # the target sets the time to its previous now + (this byte - 128) ms
+                b[OFFSETS["sample_time_ns"] + 7] = 128 - 1  # the time of the step before arrival
+            out += bytes(b)
+        return out
+
+    channel = dict(force=(1.5, -2.0, 0.25), wave=(0.5, -0.5), energy_j=0.75, flags=FLAG_SAFE_STATE)
+    return {"seed0": pkts(0x00, {}), "seed1": pkts(0x14, {}, {}), "seed2": pkts(0x06, {}, {}),
+            "seed3": pkts(0x15, {}, dict(seq=5100)), "seed4": pkts(0x17, channel),
+            "seed5": pkts(0x0c, {})}
 
 
 def _netem_text_target():
@@ -179,9 +248,10 @@ TARGETS = {"packet": _packet_target, "netem_text": _netem_text_target, "netem_co
            "operator": _operator_target, "scenario": _scenario_target}
 
 
-def target(name: str):
-    """The target function ``name`` (uninstrumented: for corpus replays in tests)."""
-    return TARGETS[name]()
+def target(name: str, **kw):
+    """The target function ``name`` (uninstrumented: for corpus replays in tests); ``kw``
+    goes to its factory (``packet``: ``outcomes``)."""
+    return TARGETS[name](**kw)
 
 
 # ---------------------------------------------------------------------------- the libFuzzer child
