@@ -56,7 +56,6 @@ import dataclasses
 import enum
 import hmac
 import linecache
-import operator
 import os
 import struct
 import zlib
@@ -110,7 +109,7 @@ OFFSETS = {n: struct.calcsize("<4sB" + "".join(f for _, f, _ in FIELDS[:i])) for
 CRC_OFFSET = _BODY.size  # 128
 PACKET_SIZE = _LAYOUT.size  # 132
 TAGGED_PACKET_SIZE = PACKET_SIZE + TAG_SIZE  # 148
-HEADER_SIZE = 8  # magic, version, side, flags: the least a receiver reads a reason from
+HEADER_SIZE = 8  # magic, version, side, flags: anything shorter is "short"
 assert CRC_OFFSET == PACKET_SIZE - 4 and {"side", "flags"} <= set(OFFSETS)
 
 # Reasons decode() raises.
@@ -218,12 +217,17 @@ def _check_key(key: bytes | None) -> bytes | None:
 
 
 # ----------------------------------------------------------------- the hot path, from FIELDS
-# encode_fields and decode_fields are written out from FIELDS at import (as dataclasses writes
-# __init__): one struct call and no loop per packet, as fast as the hand-written ones were.
+# encode, encode_fields and decode_fields are written out from FIELDS at import (as dataclasses
+# writes __init__): one struct call and no loop per packet, as fast as hand-written code
+# (common/tools/bench/BENCHMARKS.md, "Wire: link, packets, sender, limiter").
 # The checks are the text below; only the field lists are filled in. GENERATED_SOURCE holds
 # the result, and tracebacks show its lines.
 
 _ENCODE = '''\
+def encode(self, pkt):
+    return self.encode_fields({attributes})
+
+
 def encode_fields(self, {params}):
     key = self.key
     flags = (flags & ~FLAG_TAG) | (FLAG_TAG if key is not None else 0)
@@ -292,7 +296,9 @@ def _generated_source() -> str:
     finite = " + ".join(f"{v} * 0.0" for n, f, _ in FIELDS if f.endswith("d") for v in values(n, f))
     fields = ", ".join(f"({', '.join(values(n, _BY_NAME[n][0]))})" if _width(_BY_NAME[n][0]) > 1 else n
                        for n in FIELD_NAMES)
-    return (_ENCODE.format(params=params, split=split, packed=packed, names=", ".join(FIELD_NAMES))
+    attributes = ", ".join(f"pkt.{n}" for n in FIELD_NAMES)  # plain loads: faster than attrgetter + a * call
+    return (_ENCODE.format(attributes=attributes, params=params, split=split, packed=packed,
+                           names=", ".join(FIELD_NAMES))
             + "\n\n" + _DECODE.format(unpacked=unpacked, finite=finite, fields=fields))
 
 
@@ -302,7 +308,6 @@ linecache.cache[_FILENAME] = (len(GENERATED_SOURCE), None, GENERATED_SOURCE.spli
 _generated: dict = {}
 exec(compile(GENERATED_SOURCE, _FILENAME, "exec"),  # noqa: S102 - our own text, from FIELDS
      globals() | {f"_DEFAULT_{n}": d for n, _, d in FIELDS if d is not REQUIRED}, _generated)
-_fields_of = operator.attrgetter(*FIELD_NAMES)
 
 
 class Codec:
@@ -325,8 +330,9 @@ class Codec:
     def __init__(self, key: bytes | None = None):
         self.key = _check_key(key)
 
-    def encode(self, pkt: StatePacket) -> bytes:
-        """The bytes of a packet.
+    encode = _generated["encode"]
+    encode.__qualname__ = "Codec.encode"
+    encode.__doc__ = """The bytes of a packet.
 
         Parameters
         ----------
@@ -344,7 +350,6 @@ class Codec:
             A field does not fit its wire type (a negative index, a time beyond i64, not 6
             values in ``x`` ...).
         """
-        return self.encode_fields(*_fields_of(pkt))
 
     encode_fields = _generated["encode_fields"]
     encode_fields.__qualname__ = "Codec.encode_fields"
