@@ -42,8 +42,31 @@ S_SIZE = 9
 
 class ReferenceLimiter:
     """Per-axis speed and acceleration limits on a stream of references (see the module
-    docstring). ``max_speed``, ``max_accel``: 3 values each, (m/s, m/s, rad/s) and
-    (m/s^2, m/s^2, rad/s^2)."""
+    docstring).
+
+    Parameters
+    ----------
+    max_speed : sequence of 3 float
+        Speed limits on x, y, phi: m/s, m/s, rad/s (> 0).
+    max_accel : sequence of 3 float
+        Limits on the change of the velocity: m/s^2, m/s^2, rad/s^2 (> 0).
+    h_s : float
+        The control period, s: the step X_d(j+1) is limited over.
+    names : tuple of 2 str
+        The config names of ``max_speed`` and ``max_accel``, for the errors.
+
+    Attributes
+    ----------
+    implausible : int
+        Input steps the peer's arm could not have made.
+    limited : int
+        Calls whose X_d differs from their input.
+
+    Raises
+    ------
+    ConfigError
+        Not 3 values, or a value not finite and > 0.
+    """
 
     def __init__(self, max_speed, max_accel, h_s: float, names=("max_speed", "max_accel")):
         max_speed, max_accel = tuple(max_speed), tuple(max_accel)
@@ -60,6 +83,7 @@ class ReferenceLimiter:
         self.reset()
 
     def reset(self) -> None:
+        """Forget the stream: the next sample is taken as a first one (counters kept)."""
         self.state[:] = 0.0
         self._have = False
         self._last_ns = 0
@@ -67,8 +91,23 @@ class ReferenceLimiter:
         self._result = None
 
     def step(self, x_d: tuple, x_d_next: tuple, now_ns: int) -> tuple[tuple, tuple]:
-        """(X_d, X_d(j+1)) limited at ``now_ns`` (tuples of 6 floats). A second call at the
-        same (or an earlier) time returns the first one's result and changes nothing."""
+        """The reference limited at ``now_ns``.
+
+        A second call at the same (or an earlier) time returns the first one's result and
+        changes nothing.
+
+        Parameters
+        ----------
+        x_d, x_d_next : sequence of 6 float
+            X_d(j) and X_d(j+1) as received, (chi, chi_dot): m, m, rad, m/s, m/s, rad/s.
+        now_ns : int
+            The step time, ns.
+
+        Returns
+        -------
+        x_d, x_d_next : tuple of 6 float
+            The limited X_d(j) and X_d(j+1); the inputs themselves inside the limits.
+        """
         if self._have:
             if now_ns <= self._last_ns:
                 return self._result
@@ -98,6 +137,13 @@ class ReferenceLimiter:
         return self._result
 
     def stats(self) -> dict:
+        """The counters.
+
+        Returns
+        -------
+        dict
+            ``{"implausible": int, "limited": int}``.
+        """
         return {"implausible": self.implausible, "limited": self.limited}
 
 
@@ -108,10 +154,24 @@ _compiled = False
 
 def compile_limiter(h_s: float) -> float:
     """Compile ``limit_step`` (or load it from numba's disk cache) by stepping a throwaway
-    limiter; returns the seconds it took, 0 once done in this process. The real-time sides
-    call it before their loops with ``common.control.side.compile_kernels``: otherwise it
-    compiled on the first packet received, in the loop (a fresh clone's first CI test: the
-    master stalled 1.5 s, its drives braked, and it jumped on resuming)."""
+    limiter.
+
+    The real-time sides call it before their loops, with
+    ``common.control.side.compile_kernels``: otherwise the kernel compiles on the first packet
+    received, inside the loop, which stalls for as long as the compile takes (without the
+    disk cache, long enough for the drives to brake and the arm to jump on resuming; see
+    common/tools/bench/BENCHMARKS.md, "Wire: link, packets, sender, limiter").
+
+    Parameters
+    ----------
+    h_s : float
+        The control period, s.
+
+    Returns
+    -------
+    float
+        The seconds it took; 0.0 once done in this process.
+    """
     global _compiled
     if _compiled:
         return 0.0
@@ -158,8 +218,32 @@ def _axes(L, p0, p1, p2, vf0, vf1, vf2, x, dt_s, out, o):
 
 @kernel
 def limit_step(L, S, x, xn, dt_s, since_input_s, have, h_s, out):
-    """The limiter's step (``ReferenceLimiter.step``): writes the limited X_d and X_d(j+1)
-    into out[0:6], out[6:12] and updates S; returns the F_* flags."""
+    """The limiter's step (``ReferenceLimiter.step``), compiled.
+
+    Parameters
+    ----------
+    L : ndarray of 6 float
+        The speed limits (3), then the acceleration limits (3).
+    S : ndarray of ``S_SIZE`` float
+        The limiter's state, updated.
+    x, xn : tuple of 6 float
+        X_d(j) and X_d(j+1) as received.
+    dt_s : float
+        Time since the previous step, s (0.0: the first sample).
+    since_input_s : float
+        Time since the input position last moved, s.
+    have : bool
+        A previous step exists.
+    h_s : float
+        The control period, s.
+    out : ndarray of 12 float
+        Receives the limited X_d(j) (out[0:6]) and X_d(j+1) (out[6:12]).
+
+    Returns
+    -------
+    int
+        The ``F_*`` flags: changed, next changed, implausible, input moved.
+    """
     flags = 0
     if not have:
         flags |= F_INPUT_MOVED

@@ -53,8 +53,9 @@ bounds what gets through before that.)
 Resets (``reset(now_ns)``, the run-level reset both sides get on the control key). Each
 side starts over and takes a new session nonce (``StateSender.new_session``: sequence numbers
 from 0, as after a process restart). Without more, the peer's packets sent before its reset,
-still in flight (300 ms through a delaying relay), would open the reset link's new session and
-the arm would jump to where the peer was before the reset (15 cm, issue 20). So a reset link
+still in flight (for as long as the network delays them: 300 ms through a delaying relay), would
+open the reset link's new session and the arm would jump back to where the peer was before the
+reset. So a reset link
 remembers the nonces it had (the last ``_NONCES_KEPT`` it took) and drops their packets stamped
 up to R + ``reset_grace_ms`` + ``max_clock_skew_ms`` (R: the reset, on the receiver's clock) as
 ``pre_reset``; the first packet of another nonce opens the session, as at start.
@@ -130,7 +131,7 @@ import numpy as np
 from common.errors import ConfigError
 from common.quantiles import ring_quantiles
 from common.wire.limiter import ReferenceLimiter
-from common.wire.packet import FLAG_SAFE_STATE, REASONS, Codec, PacketError, Side
+from common.wire.packet import FIELD_NAMES, FLAG_SAFE_STATE, REASONS, Codec, PacketError, Side
 
 NextSource = Literal["buffer", "interpolated", "extrapolated", "none"]
 
@@ -148,47 +149,83 @@ def _check_count(name: str, value: int, minimum: int) -> None:
 
 @dataclass
 class LinkConfig:
-    """How a side turns received state packets into its reference X_d."""
-    # playout: constant delay D (the paper's assumption); latest: lowest delay, varying.
-    # Playout is the default: with netem reordering, latest-mode references jump between
-    # the short and the long delay (stress grid: 13.5 mm vs 3.4 mm tracking RMS).
+    """How a side turns received state packets into its reference X_d.
+
+    Parameters
+    ----------
+    mode : {"playout", "latest"}
+        ``playout``: the controller sees a constant delay D (the paper's assumption);
+        ``latest``: the newest sample, the lowest delay but a varying one. Playout is the
+        default: under reordering, latest-mode references jump between the short and the
+        long delay (stress grid: 13.5 mm against 3.4 mm tracking RMS).
+    playout_delay_ms : float
+        D, ms (the start value when ``playout_auto``).
+    playout_auto : bool
+        D follows the measured delay: its p99 over the delay window plus
+        ``playout_margin_ms``, raised at once, lowered by at most ``playout_slew_ms_per_s``
+        (a falling D replays the reference faster).
+    playout_margin_ms : float
+        What D keeps above the delay's p99, ms.
+    playout_slew_ms_per_s : float
+        The fastest decrease of D, ms per s.
+    stall_guard_ms : float
+        After a stall of the receiver itself longer than this, arrivals up to this long
+        (ms) after it are its backlog: used, but their delay does not feed D or the delay
+        statistics (``Link.receiver_stalled``).
+    watchdog_timeout_ms : float
+        No accepted packet for this long (ms): stale, the side enters its safe state.
+    max_clock_skew_ms : float
+        A sample time beyond now + this (ms) is ``from_future`` (clock offset between the
+        hosts).
+    reset_grace_ms : float
+        After ``Link.reset`` at R, the packets of a nonce the link had and stamped up to
+        R + this + ``max_clock_skew_ms`` (ms) are ``pre_reset``: the command reaches the two
+        sides at different times, so the peer's own reset may come this much later. Later
+        ones are taken again (a reset the peer did not see). See "Resets" in the module
+        docstring.
+    max_age_ms : float
+        A measured delay (now - sample time) beyond this (ms) is ``too_old``; bounds
+        replays in time.
+    max_abs_state : float
+        A state value beyond this (m, rad, m/s, rad/s), a force or a wave value beyond it,
+        or an energy outside [0, this] (J) is ``out_of_range`` (keeps extrapolation finite).
+    playout_buffer_size : int
+        Playout buffer capacity, packets (D/h are pending in steady state).
+    seq_window : int
+        Sequence numbers remembered for duplicate and reorder detection.
+    delay_window : int
+        Arrivals kept for the delay quantiles.
+    max_speed_mps, max_accel_mps2 : float
+        The reference the controller gets is limited to what the peer's arm could do
+        (``common.wire.limiter``): on x and y, its speed (m/s) and the acceleration of its
+        velocity estimate (m/s^2). In the paper scenario the received position moves at most
+        0.96 m/s per step (its 0.2 mm sensor noise through the peer's observer; the arm
+        itself at 0.2 m/s) and the velocity estimate changes at 68 m/s^2 at most. A step
+        beyond the speed in the time since the previous sample is counted as
+        ``implausible``.
+    max_rate_radps, max_angular_accel_radps2 : float
+        The same on phi, rad/s and rad/s^2.
+
+    Raises
+    ------
+    ConfigError
+        A value out of its range.
+    """
+
     mode: Literal["latest", "playout"] = "playout"
-    # D: the constant delay the controller sees in playout mode (the start value when auto)
     playout_delay_ms: float = 300.0
-    # playout: D follows the measured delay: p99 over the delay window + margin, raised at
-    # once, lowered by at most playout_slew_ms_per_s (a falling D replays the reference faster)
     playout_auto: bool = True
     playout_margin_ms: float = 2.0
     playout_slew_ms_per_s: float = 20.0
-    # after the receiver's own stall (if longer than this), arrivals up to this long after it
-    # ends are its backlog: used, but their delay does not feed D or the delay statistics
-    # (Link.receiver_stalled)
     stall_guard_ms: float = 20.0
-    # no accepted packet for this long -> stale (the side enters its safe state)
     watchdog_timeout_ms: float = 500.0
-    # sample time > now + this -> "from_future" (clock offset between the hosts)
     max_clock_skew_ms: float = 50.0
-    # after Link.reset at R: the peer's packets with a nonce the link had, stamped up to
-    # R + this + max_clock_skew_ms, are "pre_reset" (the peer's own reset may come this much
-    # later: the command reaches the two sides at different times); later ones are taken
-    # again (a reset the peer did not see). See "Resets" in the module docstring.
     reset_grace_ms: float = 100.0
-    # measured delay (now - sample time) > this -> "too_old"; bounds replays in time
     max_age_ms: float = 2000.0
-    # |any state value| > this -> "out_of_range" (keeps extrapolation finite; m, rad, m/s)
     max_abs_state: float = 1.0e6
-    # playout buffer capacity in packets (D/h packets are pending in steady state)
     playout_buffer_size: int = 4096
-    # sequence numbers remembered for duplicate/reorder detection
     seq_window: int = 4096
-    # arrivals kept for the delay quantiles
     delay_window: int = 4096
-    # the reference the controller gets is limited to what the peer's arm could do
-    # (common.wire.limiter): per axis, the speed of x and y, and the acceleration of their
-    # velocity estimate, then the same for phi. In the paper scenario the received position
-    # moves at most 0.96 m/s per step (its 0.2 mm sensor noise through the peer's observer;
-    # the arm itself at 0.2 m/s) and the velocity estimate changes at 68 m/s^2 at most. A
-    # step beyond the speed in the time since the previous sample is counted as "implausible".
     max_speed_mps: float = 3.0
     max_accel_mps2: float = 300.0
     max_rate_radps: float = 3.0
@@ -214,15 +251,34 @@ class LinkConfig:
 
 
 class Reference:
-    """What the controller tracks at one step. Arrays are read-only; they may be shared
-    between calls while the underlying sample does not change.
+    """What the controller tracks at one step (``Link.reference``).
 
-    x_d: X_d(j), (chi, chi_dot); x_d_next: X_d(j+1), see next_source; sample_time_ns:
-    the sender's clock; age_ns = now - sample_time_ns (== D in steady playout); valid:
-    False until a first sample is available (playout: released); stale: watchdog expired
-    (or nothing received yet): the side should enter its safe state; peer_safe_state: the
-    peer reports it is in its safe state. The arrays are built on first access;
-    ``x_d_tuple`` / ``x_d_next_tuple`` give the same 6 floats without building them."""
+    The arrays ``x_d`` and ``x_d_next`` are read-only, built on first access, and may be
+    shared between calls while the sample does not change; ``x_d_tuple`` and
+    ``x_d_next_tuple`` hold the same 6 floats.
+
+    Parameters
+    ----------
+    x_d, x_d_next : tuple of 6 float or ndarray
+        X_d(j) and X_d(j+1) = (chi, chi_dot): m, m, rad, m/s, m/s, rad/s.
+    next_source : {"buffer", "interpolated", "extrapolated", "none"}
+        Where X_d(j+1) comes from (module docstring).
+    sample_index : int
+        The peer's index j of the sample.
+    sample_time_ns : int
+        Its time on the sender's clock, ns.
+    age_ns : int
+        now - sample_time_ns, ns (D in steady playout).
+    valid : bool
+        False until a first sample is available (playout: released).
+    stale : bool
+        The watchdog expired (or nothing was received yet): the side should enter its
+        safe state.
+    peer_safe_state : bool
+        The peer reports it is in its safe state.
+    peer_restarts : int
+        The peer restarts the link has seen.
+    """
 
     __slots__ = ("x_d_tuple", "x_d_next_tuple", "_a", "_an", "next_source", "sample_index",
                  "sample_time_ns", "age_ns", "valid", "stale", "peer_safe_state", "peer_restarts")
@@ -252,6 +308,7 @@ class Reference:
 
     @property
     def x_d(self) -> np.ndarray:
+        """X_d(j), 6 floats (read-only)."""
         a = self._a
         if a is None:
             a = self._a = _frozen(self.x_d_tuple)
@@ -259,6 +316,7 @@ class Reference:
 
     @property
     def x_d_next(self) -> np.ndarray:
+        """X_d(j+1), 6 floats (read-only)."""
         a = self._an
         if a is None:
             a = self._an = _frozen(self.x_d_next_tuple)
@@ -266,6 +324,7 @@ class Reference:
 
     @property
     def usable(self) -> bool:
+        """Valid and not stale: the reference can be tracked."""
         return self.valid and not self.stale
 
     def __repr__(self) -> str:
@@ -290,9 +349,50 @@ _NONCES_KEPT = 8  # session nonces a link remembers for a reset (Link.reset)
 # epoch counts the peer sessions seen by this link (not the wire nonce)
 _T, _J, _X, _F, _S = range(5)
 
+# where receive() finds the fields in Codec.decode_fields' tuple (StatePacket's order)
+_ADMIT = slice(0, FIELD_NAMES.index("session") + 1)  # _admit_fields' arguments
+_CHANNEL = slice(FIELD_NAMES.index("force"), FIELD_NAMES.index("energy_j") + 1)
+_J_FIELD = FIELD_NAMES.index("sample_index")
+assert FIELD_NAMES[_ADMIT] == ("side", "seq", "sample_index", "sample_time_ns", "x", "flags", "session")
+assert FIELD_NAMES[_CHANNEL] == ("force", "wave", "energy_j")
+
 
 class Link:
-    """Receiver of the peer's state packets (see the module docstring)."""
+    """Receiver of the peer's state packets (see the module docstring).
+
+    Parameters
+    ----------
+    config : LinkConfig
+        Mode, delays, limits and windows.
+    h_s : float
+        The control period, s (extrapolation, the limiter, sequence plausibility).
+    peer : Side
+        The side whose packets are taken; the other one's are ``wrong_side``.
+    key : bytes or None
+        The shared HMAC key: only packets with a valid tag are taken. None: tags refused.
+
+    Attributes
+    ----------
+    received, accepted : int
+        Packets received; packets taken.
+    dropped : dict of str to int
+        Packets dropped, by reason (every reason of ``common.wire.packet.REASONS``).
+    lost, reordered, peer_restarts, safe_state_entries, conflicts, resets : int
+        Event counters (module docstring).
+    peer_force : tuple of 3 float
+        The newest sample's force channel: interaction force, N, N, N m.
+    peer_wave : tuple of 2 float
+        Its wave variable.
+    peer_energy_j : float
+        Its cumulative energy input at the peer's port, J.
+    limiter : ReferenceLimiter
+        The speed and acceleration limits on the reference.
+
+    Raises
+    ------
+    ConfigError
+        ``h_s`` is not a finite number > 0.
+    """
 
     def __init__(self, config: LinkConfig, h_s: float, peer: Side, key: bytes | None = None):
         if isinstance(h_s, bool) or not isinstance(h_s, (int, float)) or not math.isfinite(h_s) or h_s <= 0:
@@ -363,8 +463,9 @@ class Link:
         self._stale = True
         self._last_fresh_ns = 0
 
-        # delay window (ns), ring
-        # int64 ring: numpy reads it in place for the quantiles (a list cost 3x: 130 us)
+        # delay window (ns), ring: an int64 array that numpy reads in place for the quantiles,
+        # where a list would be converted at each call (timings: common/tools/bench/
+        # BENCHMARKS.md, "Wire: link, packets, sender, limiter")
         self._delays = array("q", bytes(8 * config.delay_window))
         self._delay_i = 0
         self._delay_n = 0
@@ -395,11 +496,25 @@ class Link:
 
     @property
     def duplicates(self) -> int:
+        """Packets dropped as ``duplicate``."""
         return self.dropped["duplicate"]
 
     # ------------------------------------------------------------------ receive
     def receive(self, data: bytes, now_ns: int) -> bool:
-        """Decode, validate and store one packet; True if accepted. Never raises."""
+        """Decode, validate and store one packet. Never raises.
+
+        Parameters
+        ----------
+        data : bytes-like
+            The payload as received (anything: not bytes is ``not_bytes``).
+        now_ns : int
+            Arrival time, ns on the clock the peer stamps its samples with.
+
+        Returns
+        -------
+        bool
+            True if accepted; else it is counted in ``dropped`` under its reason.
+        """
         self.received += 1
         try:
             fields = self._decode(data)
@@ -407,18 +522,18 @@ class Link:
             self.dropped[exc.reason] += 1
             return False
         try:
-            force, wave, energy = fields[7:]
+            force, wave, energy = fields[_CHANNEL]
             m = self._max_abs
             if not (-m <= force[0] <= m and -m <= force[1] <= m and -m <= force[2] <= m
                     and -m <= wave[0] <= m and -m <= wave[1] <= m and 0.0 <= energy <= m):
                 reason = "out_of_range"
             else:
-                reason = self._admit_fields(now_ns, *fields[:7])
+                reason = self._admit_fields(now_ns, *fields[_ADMIT])
         except Exception:  # a bug must not stop a control loop; tests assert this stays 0
             reason = "internal_error"
         if reason is None:
             self.accepted += 1
-            if fields[2] == self._newest_j:  # the newest sample: its force channel wins
+            if fields[_J_FIELD] == self._newest_j:  # the newest sample: its force channel wins
                 self.peer_force, self.peer_wave, self.peer_energy_j = force, wave, energy
             return True
         self.dropped[reason] += 1
@@ -594,14 +709,21 @@ class Link:
             self._cur = entry
 
     def reset(self, now_ns: int) -> None:
-        """A run-level reset at ``now_ns`` (both sides get the command): the link starts over
-        as a new one (counters included) but drops the peer's packets sent before the reset,
-        by nonce: the nonces it had take the drop reason ``pre_reset`` for packets stamped up
-        to ``now_ns + reset_grace_ms + max_clock_skew_ms``. Not for the current nonce if its
-        first packet is stamped within that margin before ``now_ns``: the peer's own
-        post-reset stream (its reset came first) or a new process. Entries whose bound is
-        older than ``max_age_ms`` are given up: their packets are ``too_old`` anyway. See
-        "Resets" in the module docstring."""
+        """A run-level reset (both sides get the command).
+
+        The link starts over as a new one (counters included) but drops the peer's packets
+        sent before the reset, by nonce: the nonces it had take the drop reason
+        ``pre_reset`` for packets stamped up to ``now_ns + reset_grace_ms +
+        max_clock_skew_ms``. Not for the current nonce if its first packet is stamped within
+        that margin before ``now_ns``: the peer's own post-reset stream (its reset came
+        first) or a new process. Entries whose bound is older than ``max_age_ms`` are given
+        up: their packets are ``too_old`` anyway. See "Resets" in the module docstring.
+
+        Parameters
+        ----------
+        now_ns : int
+            Time of the reset, ns on the receiver's clock.
+        """
         c = self.config
         margin = round((c.reset_grace_ms + c.max_clock_skew_ms) * 1e6)
         until = now_ns + margin
@@ -720,30 +842,37 @@ class Link:
         return stale, cur
 
     def receiver_stalled(self, from_ns: int, to_ns: int) -> None:
-        """The receiver itself did not run from ``from_ns`` to ``to_ns`` (its loop missed
-        deadlines). Packets that reached it meanwhile may be stamped when it runs again, the
-        backlog within a few ms of ``to_ns`` (a 300 ms SIGSTOP on loopback: all of it within
-        5 ms), so their measured delay is the stall, not the network's: packets stamped up to
-        ``stall_guard_ms`` after ``to_ns`` are used but do not move playout D (one stall would
-        otherwise raise D for the whole delay window and the slew after it).
+        """Tell the link that its receiver did not run from ``from_ns`` to ``to_ns``.
+
+        The receiver's loop missed deadlines. The packets that reached it meanwhile are
+        stamped when it runs again, the backlog within a few ms of ``to_ns``, so their
+        measured delay is the stall, not the network's: packets stamped up to
+        ``stall_guard_ms`` after ``to_ns`` are used but do not move playout D (one stall
+        would otherwise raise D for the whole delay window and the slew after it).
 
         A stall no longer than ``stall_guard_ms`` opens no window: it delays at most as many
         packets as it lasted periods (20 at 1 kHz), by at most its own length, fewer than the
-        1 % tail of the delay window (4,096) that D's p99 reads. With a window for each short
-        miss, a receiver that missed every other deadline merged them into one that never
-        closed: nothing was measured and D stayed where it was while the network's delay rose.
+        1 % tail of the delay window (4,096) that D's p99 reads. A window per short miss
+        would not do: for a receiver that misses every other deadline the windows would
+        merge into one that never closes, nothing would be measured, and D would stay put
+        while the network's delay rose.
 
-        A long stall's backlog takes longer than the guard to reach the link (a 3 s SIGSTOP:
-        3,000 packets, stamped over 21 ms on a quiet host, more on a loaded one), so a sample
-        sent before ``to_ns`` whose delay exceeds the last one measured before the stall by
-        more than ``stall_guard_ms`` is backlog too, whenever it is stamped, and extends the
-        window to a guard past its stamp (samples sent after the stall that queued behind the
-        backlog; before this, a 3 s stall raised D to ~2 s). Samples in flight over a network
-        delay that did not change keep measuring it.
-        Before any delay is measured (a link just started or reset) the reference is D's start
-        value (``playout_delay_ms``) and the window alone makes no sample backlog: with 0 there
-        and the window, every packet in flight after a stall was backlog (a side reset after a
-        divergence, in CI)."""
+        A long stall's backlog takes longer than the guard to reach the link, so a sample sent
+        before ``to_ns`` whose delay exceeds the last one measured before the stall by more
+        than ``stall_guard_ms`` is backlog too, whenever it is stamped, and extends the window
+        to a guard past its stamp (this covers the samples sent after the stall that queued
+        behind the backlog). Samples in flight over a network delay that did not change keep
+        measuring it. Before any delay is measured (a link just started or reset) the
+        reference is D's start value (``playout_delay_ms``) and the window alone makes no
+        sample backlog; otherwise, after a stall, every packet in flight would be backlog.
+        Measured backlogs: common/tools/bench/BENCHMARKS.md, "Wire: link, packets, sender,
+        limiter".
+
+        Parameters
+        ----------
+        from_ns, to_ns : int
+            Start and end of the stall, ns on the receiver's clock.
+        """
         if to_ns - from_ns <= self._stall_guard_ns:
             return
         merged = self._stall_to_ns >= from_ns
@@ -756,18 +885,38 @@ class Link:
         self._stall_sent_before_ns = to_ns
 
     def inherit_stall(self, old: "Link") -> None:
-        """Take ``old``'s receiver-stall window (a side that resets its link after a
-        divergence, typically right after the long stall that made it diverge): the stall's
-        backlog still arriving is then backlog here too. Without it a fresh link took a
-        backlog packet delayed 297 ms for its first measurement, and a receiver that kept
-        missing deadlines (every later sample in a stall window) kept D at 301 ms (CI)."""
+        """Take ``old``'s receiver-stall window (``receiver_stalled``).
+
+        For a side that replaces its link after a divergence, typically right after the
+        long stall that made it diverge: the stall's backlog still arriving is then backlog
+        here too. Otherwise the fresh link would take a backlog packet's delay for its first
+        measurement and, while the receiver kept missing deadlines (every later sample in a
+        stall window), keep D there (common/tools/bench/BENCHMARKS.md, "Wire: link, packets,
+        sender, limiter").
+
+        Parameters
+        ----------
+        old : Link
+            The link being replaced.
+        """
         self._stall_from_ns = old._stall_from_ns
         self._stall_to_ns = old._stall_to_ns
         self._stall_sent_before_ns = old._stall_sent_before_ns
         self._stall_delay_ns = old._stall_delay_ns
 
     def reference(self, now_ns: int) -> Reference:
-        """X_d(j), X_d(j+1) and link health at ``now_ns``."""
+        """X_d(j), X_d(j+1) and link health now.
+
+        Parameters
+        ----------
+        now_ns : int
+            The controller's step time, ns on the shared clock.
+
+        Returns
+        -------
+        Reference
+            The limited reference (``limiter``) and the link's health.
+        """
         stale, cur = self._advance(now_ns)
         if cur is None:
             return Reference(_ZEROS, _ZEROS, "none", 0, 0, 0, False, stale, False, self.peer_restarts)
@@ -778,9 +927,23 @@ class Link:
                          bool(cur[_F] & FLAG_SAFE_STATE), self.peer_restarts)
 
     def hold(self, x0: tuple, now_ns: int) -> tuple:
-        """``common.wire.link.hold_reference`` on tuples, without a Reference: (x_d, x_d_next,
-        safe) at ``now_ns``; the start pose ``x0`` until the first sample. Same counters
-        and state changes as ``reference``."""
+        """``hold_reference`` on tuples, without a ``Reference``; the same counters and
+        state changes as ``reference``.
+
+        Parameters
+        ----------
+        x0 : tuple of 6 float
+            The start pose (chi, chi_dot), returned until the first sample.
+        now_ns : int
+            The controller's step time, ns on the shared clock.
+
+        Returns
+        -------
+        x_d, x_d_next : tuple of 6 float
+            X_d(j) and X_d(j+1): m, m, rad, m/s, m/s, rad/s.
+        safe : bool
+            The link is stale: the side should enter its safe state.
+        """
         stale, cur = self._advance(now_ns)
         if cur is None:
             return x0, x0, False
@@ -821,12 +984,23 @@ class Link:
 
     @property
     def playout_delay_ns(self) -> int:
-        """D in force now (playout mode)."""
+        """D in force now, ns (playout mode)."""
         return self._d_ns
 
     # -------------------------------------------------------------------- stats
     def delay_quantile_ns(self, q: float) -> int | None:
-        """Quantile q in [0, 1] of the measured one-way delay over the window (None if empty)."""
+        """A quantile of the measured one-way delay over the delay window.
+
+        Parameters
+        ----------
+        q : float
+            The quantile, in [0, 1].
+
+        Returns
+        -------
+        int or None
+            The delay, ns; None before the first measurement.
+        """
         n = self._delay_n
         if n == 0:
             return None
@@ -840,7 +1014,15 @@ class Link:
         return int(p50), int(p99)
 
     def stats(self) -> dict:
-        """Plain-data counters and health for telemetry."""
+        """Counters and health for telemetry.
+
+        Returns
+        -------
+        dict
+            Plain data: the counters, ``dropped`` by reason, the delay's p50 and p99
+            (``delay_p50_ms``, ``delay_p99_ms``, ms), playout D (``playout_delay_ms``, ms, or
+            None in latest mode), the buffer's fill, the limiter's counts.
+        """
         p50, p99 = self._delay_p50_p99_ns()
         return {
             "received": self.received,
@@ -870,8 +1052,24 @@ class Link:
 
 
 def hold_reference(link: Link, x0: np.ndarray, now_ns: int):
-    """(x_d, x_d_next, safe) at ``now_ns``: the start pose ``x0`` until the first sample
-    (not safe: nothing was lost yet); then the link's reference, safe when it is stale."""
+    """What a side tracks: the start pose until the first sample, then the link's reference.
+
+    Parameters
+    ----------
+    link : Link
+        The side's link.
+    x0 : ndarray of 6 float
+        The start pose (chi, chi_dot): m, m, rad, m/s, m/s, rad/s.
+    now_ns : int
+        The controller's step time, ns on the shared clock.
+
+    Returns
+    -------
+    x_d, x_d_next : ndarray of 6 float
+        X_d(j) and X_d(j+1); ``x0`` twice before the first sample.
+    safe : bool
+        The link is stale (never before the first sample: nothing was lost yet).
+    """
     ref = link.reference(now_ns)
     if not ref.valid:
         return x0, x0, False
