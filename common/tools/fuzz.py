@@ -41,6 +41,8 @@ from common.wire.packet import (
     CRC_OFFSET,
     PACKET_SIZE,
     REASONS,
+    TAGGED_PACKET_SIZE,
+    VERSION,
     Codec,
     Side,
     StatePacket,
@@ -70,6 +72,9 @@ del _acc, _w
 HOSTILE_KINDS = tuple(k for k in _NAMES if k not in ("valid", "restart", "reorder"))
 
 _NONFINITE = (math.nan, math.inf, -math.inf)
+# random_bytes lengths at the edges of the packet's sizes
+_EDGE_SIZES = (0, 1, 4, PACKET_SIZE - 1, PACKET_SIZE, PACKET_SIZE + 1,
+               TAGGED_PACKET_SIZE - 1, TAGGED_PACKET_SIZE, TAGGED_PACKET_SIZE + 1)
 
 
 def _recrc(body: bytes | bytearray) -> bytes:
@@ -163,7 +168,7 @@ class Peer:
             r = rnd.random()
             if r < 0.02:  # not even bytes
                 return rnd.choice((None, 0, 1.5, "BLT1" + "x" * 80, [1, 2, 3], object()))
-            n = rnd.choice((0, 1, 4, 83, 84, 85, 99, 100, 101)) if r < 0.3 else rnd.randint(0, 200)
+            n = rnd.choice(_EDGE_SIZES) if r < 0.3 else rnd.randint(0, 200)
             return rnd.randbytes(n)
         base = self.history[-1] if self.history else self._advance()
         if kind == "truncate":
@@ -184,7 +189,7 @@ class Peer:
         if kind == "bad_magic":
             return _recrc(rnd.randbytes(4) + base[4:PACKET_SIZE])
         if kind == "bad_version":
-            v = rnd.choice([x for x in range(256) if x != 1])
+            v = rnd.choice([x for x in range(256) if x != VERSION])
             return _recrc(base[:4] + bytes([v]) + base[5:PACKET_SIZE]) + base[PACKET_SIZE:]
         if kind == "non_finite":
             x = list(self._pkt().x)
