@@ -28,6 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: dotted names of the modules whose public API must carry numpydoc sections
 CORE_MODULES = [
+    "common.wire.packet",
+    "common.wire.link",
+    "common.wire.sender",
+    "common.wire.limiter",
     "common.control.architecture",
     "common.control.law",
     "common.control.observer",
