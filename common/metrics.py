@@ -173,6 +173,12 @@ STEADY_SPEED_MPS = 0.01    # ... and the master slower than 1 cm/s
 HOLD_MIN_S = 1.0           # a hold: a run of steady-contact samples at least this long
 PUSHING_N = 0.5            # the operator still pushes: F_h . n above this
 SPEED_WINDOW_S = 0.1       # the master's speed: mean over this window
+ENTRY_DEPTH_M = 0.002      # an entry made at speed: the master goes at least 2 mm in
+ENTRY_SPEED_WINDOW_S = 0.02  # the entry speed: mean normal speed over the entry's first 20 ms
+RATE_WINDOW_S = 0.01       # the felt force's rate: differences over 10 ms
+HOLD_SETTLE_S = 1.0        # hold motion: from 1 s after the operator's input stops changing ...
+HOLD_WINDOW_MIN_S = 2.0    # ... in stretches at least this long
+HOLD_MOTION_LIMIT_M = 0.005  # more master motion than this while the hand holds still: a limit cycle
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -190,13 +196,17 @@ def contact_metrics(trace: dict, h_s: float, normal, point, release_s: float) ->
     the slave, pointing out of the wall); optional channel energies ``energy_*_j`` (J).
     Steady contact: the slave in contact for the last STEADY_CONTACT_S, the master slower than
     STEADY_SPEED_MPS (mean over SPEED_WINDOW_S), the operator pushing.
-    - felt stiffness: median(F_h . n) / median(master depth) over steady contact (N/m; inf
-      when the master stays outside while pushing);
+    - static stiffness: median(F_h . n) / median(master depth) over steady contact (N/m; inf
+      when the master stays outside while pushing): a ratio at rest, not what pressing in
+      feels like (that is ``hand_metrics``' loading stiffness);
     - force tracking error: median |F_h.n + F_e.n| / |F_e.n| over steady contact;
     - ripple: std(F_e.n) / |mean(F_e.n)| per hold, the worst hold;
     - contact losses: the slave leaving the wall after a hold (STEADY_CONTACT_S in contact)
       while the operator still pushes (F_h . n > PUSHING_N) with the master still inside (a
-      withdrawal is not a loss); impact bounces: contacts shorter than STEADY_CONTACT_S;
+      withdrawal is not a loss), and the master leaving it after a hold while the operator
+      still pushes; impact bounces: contacts shorter than STEADY_CONTACT_S;
+    - what the hand feels (``hand_metrics``): operator-port energy, loading stiffness,
+      rate-hardness, force onset latency, overshoot, hold motion;
     - slave penetration: max depth; drift after release: max master-slave offset (x, y)
       over the last RELEASE_WINDOW_S after release_s;
     - channel energy: the minimum over the run of each ``energy_*`` trace (J).
@@ -218,11 +228,12 @@ def contact_metrics(trace: dict, h_s: float, normal, point, release_s: float) ->
     Returns
     -------
     dict
-        Metric name -> value: ``steady_contact_s``, ``felt_stiffness_npm`` (N/m),
+        Metric name -> value: ``steady_contact_s``, ``static_stiffness_npm`` (N/m),
         ``force_tracking_error``, ``operator_force_n``, ``master_depth_m``, ``ripple``,
         ``holds``, ``contact_losses``, ``impact_bounces``, ``contacts``,
         ``slave_penetration_max_m``, ``master_penetration_max_m``,
-        ``drift_after_release_m`` and ``<energy key>_min`` (J). NaN where undefined.
+        ``drift_after_release_m``, ``<energy key>_min`` (J) and ``hand_metrics``'. NaN where
+        undefined.
     """
     n = np.asarray(normal, dtype=float)[:2]
     p0 = np.asarray(point, dtype=float)[:2]
@@ -246,14 +257,14 @@ def contact_metrics(trace: dict, h_s: float, normal, point, release_s: float) ->
     out: dict = {"steady_contact_s": float(steady.sum() * h_s)}
     if steady.any():
         depth_m, f_op = float(np.median(dm[steady])), float(np.median(fh[steady]))
-        out["felt_stiffness_npm"] = f_op / depth_m if depth_m > 0 else math.inf
+        out["static_stiffness_npm"] = f_op / depth_m if depth_m > 0 else math.inf
         with np.errstate(divide="ignore", invalid="ignore"):
             err = np.abs(fh[steady] + fe[steady]) / np.abs(fe[steady])
         out["force_tracking_error"] = float(np.median(err))
         out["operator_force_n"] = f_op
         out["master_depth_m"] = depth_m
     else:
-        out.update(felt_stiffness_npm=math.nan, force_tracking_error=math.nan, operator_force_n=math.nan,
+        out.update(static_stiffness_npm=math.nan, force_tracking_error=math.nan, operator_force_n=math.nan,
                    master_depth_m=math.nan)
     ripples = [float(np.std(fe[a:b]) / abs(np.mean(fe[a:b]))) for a, b in _runs(steady)
                if (b - a) * h_s >= HOLD_MIN_S and np.mean(fe[a:b]) != 0]
@@ -269,7 +280,7 @@ def contact_metrics(trace: dict, h_s: float, normal, point, release_s: float) ->
             bounces += 1
         elif fh[b] > PUSHING_N and dm[b] > 0:
             losses += 1
-    out["contact_losses"] = losses
+    out["slave_contact_losses"] = out["contact_losses"] = losses
     out["impact_bounces"] = bounces
     out["contacts"] = len(_runs(inside))
     out["slave_penetration_max_m"] = float(ds.max()) if ds.size else math.nan
@@ -282,6 +293,127 @@ def contact_metrics(trace: dict, h_s: float, normal, point, release_s: float) ->
         e = trace[key]
         ok = np.isfinite(e)
         out[f"{key}_min"] = float(np.min(e[ok])) if ok.any() else math.nan
+    out.update(hand_metrics(trace, h_s, n, p0, steady, k))
+    out["contact_losses"] += out["master_contact_losses"]
+    return out
+
+
+def operator_energy(trace: dict, h_s: float) -> np.ndarray:
+    """E_op(t) = integral of F_h . v_m dt (J): the energy the operator put into the master (> 0)
+    or took out of it (< 0). A passive teleoperator with a passive environment never gives the
+    hand more than it stored at the start: min E_op >= -E(0).
+
+    Parameters
+    ----------
+    trace : dict of ndarray
+        ``f_h_m`` (N, N, N m) and ``chi_dot_m`` (m/s, m/s, rad/s), each (N, 3).
+    h_s : float
+        Sampling period h (s).
+
+    Returns
+    -------
+    ndarray, shape (N,)
+        E_op after each step (J).
+    """
+    return np.cumsum(np.sum(trace["f_h_m"] * trace["chi_dot_m"], axis=1)) * h_s
+
+
+def hand_metrics(trace: dict, h_s: float, normal, point, steady=None, k_steady: int | None = None) -> dict:
+    """What the operator's hand feels of a wall (CONTACT.md's metrics), per entry of the master.
+
+    An entry is a run of the master inside the wall plane (master depth d_m = n . (x_m - p0) > 0)
+    that goes at least ENTRY_DEPTH_M in. Per entry: the loading stiffness (least-squares slope of
+    F_h . n against d_m from the entry to its deepest point); the force onset latency (from the
+    crossing to F_h . n reaching half its hold value: the median over the entry's steady contact,
+    else its largest); the rate-hardness (the largest rate of F_h . n over RATE_WINDOW_S up to the
+    onset, over the entry speed; a spring wall of stiffness K gives K); the overshoot (the deepest
+    d_m before the first steady contact of the entry, all of it without one).
+
+    Parameters
+    ----------
+    trace : dict of ndarray
+        ``t_s``, ``chi_m`` (m), ``chi_dot_m`` (m/s), ``f_h_m`` (N), each (N, 3) but ``t_s`` (N,);
+        optional ``operator_holding_m`` (N,) bool: the operator's own input is still (the hand
+        holds its position, the push its force); without it hold motion is NaN.
+    h_s : float
+        Sampling period h (s).
+    normal, point : sequence of float
+        The wall's unit normal n (into the wall) and a point p0 of it (x, y; m).
+    steady : ndarray of bool, optional
+        Steady contact per step (``contact_metrics``); none without it.
+    k_steady : int, optional
+        Steps in contact before a hold counts (losses of the master after it).
+
+    Returns
+    -------
+    dict
+        ``operator_energy_min_j`` (the minimum of E_op including its start, 0), ``operator_energy_end_j``
+        (J); ``loading_stiffness_npm`` (median over entries), ``rate_hardness_npm`` (the
+        smallest), ``force_onset_latency_s`` (the longest), ``overshoot_m`` (the largest), each
+        also per entry as ``*_per_entry``; ``entries``; ``hold_motion_pp_m`` (the largest
+        peak-to-peak d_m over the stretches where the operator holds still, from HOLD_SETTLE_S
+        into each, stretches of at least HOLD_WINDOW_MIN_S; m); ``limit_cycle`` (hold motion
+        above HOLD_MOTION_LIMIT_M); ``master_contact_losses`` (the master leaving the wall after
+        a hold while the operator still pushes).
+    """
+    n = np.asarray(normal, dtype=float)[:2]
+    p0 = np.asarray(point, dtype=float)[:2]
+    N = len(trace["t_s"])
+    dm = (trace["chi_m"][:, :2] - p0) @ n
+    vn = trace["chi_dot_m"][:, :2] @ n
+    fh = trace["f_h_m"][:, :2] @ n
+    steady = np.zeros(N, dtype=bool) if steady is None else steady
+    e_op = operator_energy(trace, h_s)
+    out: dict = {"operator_energy_min_j": float(min(0.0, e_op.min())) if N else math.nan,
+                 "operator_energy_end_j": float(e_op[-1]) if N else math.nan}
+    w_speed = max(int(round(ENTRY_SPEED_WINDOW_S / h_s)), 1)
+    w_rate = max(int(round(RATE_WINDOW_S / h_s)), 1)
+    k_load, hardness, onset, overshoot = [], [], [], []
+    losses = 0
+    k_steady = k_steady or max(int(round(STEADY_CONTACT_S / h_s)), 1)
+    for a, b in _runs(dm > 0):
+        if b < N and b - a >= k_steady and fh[b] > PUSHING_N:
+            losses += 1  # pushed out of the wall while the hand still pushes in
+        deep = a + int(np.argmax(dm[a:b]))
+        if dm[deep] < ENTRY_DEPTH_M:
+            continue
+        first_steady = np.flatnonzero(steady[a:b])
+        settle = a + int(first_steady[0]) if first_steady.size else b
+        overshoot.append(float(dm[a:max(settle, a + 1)].max()))
+        if deep - a >= 3:
+            k_load.append(float(np.polyfit(dm[a:deep + 1], fh[a:deep + 1], 1)[0]))
+        hold = float(np.median(fh[a:b][first_steady])) if first_steady.size else float(fh[a:b].max())
+        reached = np.flatnonzero(fh[a:b] >= 0.5 * hold) if hold > PUSHING_N else np.array([], dtype=int)
+        if reached.size:
+            i = a + int(reached[0])
+            onset.append((i - a) * h_s)
+            v_in = float(np.mean(vn[a:a + w_speed]))
+            j = min(i + 1, N - w_rate)
+            if v_in > 0 and j > a:
+                rate = (fh[a + w_rate:j + w_rate] - fh[a:j]) / (w_rate * h_s)
+                hardness.append(float(rate.max()) / v_in)
+        else:
+            onset.append(math.inf)
+    out["entries"] = len(overshoot)
+    out["loading_stiffness_npm"] = float(np.median(k_load)) if k_load else math.nan
+    out["rate_hardness_npm"] = min(hardness) if hardness else math.nan
+    out["force_onset_latency_s"] = max(onset) if onset else math.nan
+    out["overshoot_m"] = max(overshoot) if overshoot else math.nan
+    out["loading_stiffness_per_entry_npm"] = k_load
+    out["rate_hardness_per_entry_npm"] = hardness
+    out["force_onset_latency_per_entry_s"] = onset
+    out["overshoot_per_entry_m"] = overshoot
+    out["master_contact_losses"] = losses
+    holding = trace.get("operator_holding_m")
+    pp = []
+    if holding is not None:
+        settle_n = int(round(HOLD_SETTLE_S / h_s))
+        for a, b in _runs(np.asarray(holding, dtype=bool)[:N]):
+            if (b - a) * h_s >= HOLD_WINDOW_MIN_S:
+                seg = dm[a + settle_n:b]
+                pp.append(float(seg.max() - seg.min()))
+    out["hold_motion_pp_m"] = max(pp) if pp else math.nan
+    out["limit_cycle"] = bool(pp) and max(pp) > HOLD_MOTION_LIMIT_M
     return out
 
 

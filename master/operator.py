@@ -86,6 +86,28 @@ def scripted_force(cfg, t_s: float) -> np.ndarray:
     return np.array([a[0] * math.sin(w[0] * t_s), a[1] * math.sin(w[1] * t_s), a[2] * math.sin(w[2] * t_s)])
 
 
+def operator_holding(cfg, t_s: float) -> bool:
+    """Whether the scripted operator's own input is still at t: the hand path or the push
+    profile between two equal waypoints (or after the last), before release_s; a sine never is.
+
+    Parameters
+    ----------
+    cfg : OperatorConfig
+        The ``[operator]`` section.
+    t_s : float
+        The script's time (s).
+
+    Returns
+    -------
+    bool
+        True while the hand holds its position (``hand``) or the push its force (``push``).
+    """
+    if t_s >= cfg.release_s or cfg.profile in ("sine", "none"):
+        return False
+    points = cfg.hand_path_m if cfg.profile == "hand" else cfg.push_profile_n
+    return eased(points, t_s)[1] == 0.0 and t_s > points[0][0]
+
+
 class OperatorSource:
     """The master's F_h: the scripted profile, paused, or a drag spring."""
 
@@ -106,6 +128,11 @@ class OperatorSource:
     @property
     def script_time_s(self) -> float:
         return self.script_steps * self.h_s
+
+    def holding(self, t_s: float) -> bool:
+        """Whether the script's operator holds still at t (``operator_holding``): the hold
+        motion metric's windows."""
+        return operator_holding(self.cfg, t_s)
 
     def reset(self) -> None:
         self.mode = "script"

@@ -151,7 +151,7 @@ def test_contact_metrics_of_a_synthetic_hold():
     cs[:500, 0] = 0.99   # not in contact for the first 0.5 s
     m = contact_metrics({"t_s": t, "chi_m": cm, "chi_s": cs, "f_h_m": fh, "force_ext_s": fe}, h,
                         (1.0, 0.0), (1.0, 0.0), 10.0)
-    assert m["felt_stiffness_npm"] == pytest.approx(10000.0, rel=1e-6)
+    assert m["static_stiffness_npm"] == pytest.approx(10000.0, rel=1e-6)
     assert m["force_tracking_error"] == pytest.approx(1.0 / 19.0)
     assert m["contact_losses"] == 0 and m["holds"] == 1 and m["ripple"] == 0.0
     # a bounce at the impact, then a loss in the hold while still pushed in
@@ -173,7 +173,7 @@ def test_contact_position_force_tdpa_feels_the_wall_and_keeps_energy():
 
     m = simulate(load_scenario("contact", ["sim.duration_s=12"])).metrics
     assert m["status"] == "ok"
-    assert m["felt_stiffness_npm"] >= 2000.0
+    assert m["static_stiffness_npm"] >= 2000.0
     assert m["force_tracking_error"] <= 0.10
     assert m["slave_penetration_max_m"] <= 0.005
     assert m["contact_losses"] == 0
@@ -181,7 +181,7 @@ def test_contact_position_force_tdpa_feels_the_wall_and_keeps_energy():
     pp = simulate(load_scenario("contact", ["sim.duration_s=12", "architecture.kind=position-position",
                                             "architecture.passivity=off",
                                             "architecture.slave_force_input=measured"])).metrics
-    assert pp["felt_stiffness_npm"] < 100.0   # the finding: a wall feels like free space
+    assert pp["static_stiffness_npm"] < 100.0   # the finding: a wall feels like free space
 
 
 def test_real_time_side_loops_carry_and_render_the_force_channel():
@@ -234,7 +234,7 @@ def test_real_time_traces_give_the_lockstep_contact_metrics():
     tr = combined_trace(sides["master"].trace.arrays(), sides["slave"].trace.arrays(), sc.h_s)
     m = contact_metrics(tr, sc.h_s, (1.0, 0.0), (2.8, 0.0), 25.0)
     assert m["contacts"] >= 1 and m["steady_contact_s"] > 0.5
-    assert m["felt_stiffness_npm"] >= 2000.0   # position-force renders the wall (P-P: about 16 N/m)
+    assert m["static_stiffness_npm"] >= 2000.0   # position-force renders the wall (P-P: about 16 N/m)
     assert m["energy_left_j_min"] >= 0.0 and m["energy_right_j_min"] >= 0.0
 
 
@@ -260,7 +260,7 @@ def test_sensorless_contact_feels_the_wall():
     from common.tools.sim import simulate
 
     m = simulate(load_scenario("contact", ["sim.duration_s=12", "architecture.force_source=observer"])).metrics
-    assert m["status"] == "ok" and m["felt_stiffness_npm"] >= 2000.0 and m["force_tracking_error"] <= 0.10
+    assert m["status"] == "ok" and m["static_stiffness_npm"] >= 2000.0 and m["force_tracking_error"] <= 0.10
     with pytest.raises(ConfigError, match="force_source"):
         load_scenario("contact", ["architecture.force_source=observer", "architecture.slave_force_input=measured"])
 
@@ -280,5 +280,5 @@ def test_contact_stable_for_120_s_with_jitter_and_loss():
         "sim.duration_s=120", "operator.release_s=117", f"operator.hand_path_m={json.dumps(path)}",
         'network.m2s="delay 300ms 30ms loss 5%"', 'network.s2m="delay 300ms 30ms loss 5%"'])).metrics
     assert m["status"] == "ok" and m["holds"] == 10 and m["contact_losses"] == 0
-    assert m["felt_stiffness_npm"] >= 2000.0
+    assert m["static_stiffness_npm"] >= 2000.0
     assert m["energy_left_j_min"] >= 0.0 and m["energy_right_j_min"] >= 0.0

@@ -185,9 +185,10 @@ def kind_branches(tree: ast.AST, names: set[str]) -> list[tuple[int, str]]:
             continue
         for side in (node.left, *node.comparators):
             items = side.elts if isinstance(side, (ast.Tuple, ast.List, ast.Set)) else [side]
-            for item in items:
-                if isinstance(item, ast.Constant) and isinstance(item.value, str) and item.value in names:
-                    found.append((node.lineno, item.value))
+            strings = [i.value for i in items if isinstance(i, ast.Constant) and isinstance(i.value, str)]
+            # a set of names to branch on is all kinds (a tuple of field names that holds one is not)
+            if strings and all(v in names for v in strings):
+                found += [(node.lineno, v) for v in strings]
     return found
 
 
@@ -203,5 +204,6 @@ def test_no_module_branches_on_a_kind_name_but_its_own():
 
 
 def test_kind_branches_are_found():
-    tree = ast.parse("if a.kind == 'wave': pass\nb = x in ('pd', 'q')\nc = y == 'other'\n")
-    assert kind_branches(tree, {"wave", "pd"}) == [(1, "wave"), (2, "pd")]
+    tree = ast.parse("if a.kind == 'wave': pass\nb = x in ('pd', 'wave')\nc = y == 'other'\n"
+                     "d = names == ('force', 'wave')\n")
+    assert kind_branches(tree, {"wave", "pd"}) == [(1, "wave"), (2, "pd"), (2, "wave")]

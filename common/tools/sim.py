@@ -162,7 +162,12 @@ class Lockstep:
             trace = {k: v[:stopped] for k, v in trace.items()}
         release = sc.operator.release_s if sc.operator.profile != "none" else 0.0
         metrics = compute(trace, sc.h_s, sc.network.m2s.delay_ms / 1e3, release, bound)
+        holding = getattr(self.master_force, "holding", None)  # the operator's still stretches
+        if holding is not None:
+            trace["operator_holding_m"] = np.array([holding(t) for t in trace["t_s"].tolist()], dtype=bool)
         metrics.update(surface_metrics(trace, sc.h_s, sc.environment, release))
+        if metrics.get("limit_cycle") and metrics["status"] == "ok":
+            metrics["status"] = "limit cycle"  # the master moves while the hand holds still
         metrics["wall_time_s"] = wall
         metrics["realtime_factor"] = metrics["sim_time_s"] / wall if wall > 0 else float("nan")
         kind = CONTROLLERS.get(sc.controller.kind)

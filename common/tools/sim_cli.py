@@ -31,17 +31,19 @@ def compare_variants(contact: bool, keys: list[str] | None = None) -> list:
 CONTACT_KEYS = [
     ("status", "status", "{}"),
     ("diverged_at_s", "diverged at (s)", "{:.3f}"),
-    ("felt_stiffness_npm", "felt stiffness (N/m)", "{:.4g}"),
+    ("operator_energy_min_j", "min E_op (J)", "{:.3g}"),
+    ("loading_stiffness_npm", "loading stiffness (N/m)", "{:.4g}"),
+    ("rate_hardness_npm", "rate-hardness (N/m)", "{:.4g}"),
+    ("force_onset_latency_s", "force onset (s)", "{:.3g}"),
+    ("overshoot_m", "overshoot (mm)", "mm"),
+    ("hold_motion_pp_m", "hold motion p-p (mm)", "mm"),
+    ("static_stiffness_npm", "static ratio (N/m)", "{:.4g}"),
     ("force_tracking_error", "force error", "{:.1%}"),
-    ("ripple", "ripple", "{:.1%}"),
-    ("contact_losses", "contact losses in holds", "{}"),
-    ("impact_bounces", "impact bounces", "{}"),
+    ("contact_losses", "contact losses", "{}"),
     ("slave_penetration_max_m", "slave penetration (mm)", "mm"),
-    ("master_penetration_max_m", "master penetration (mm)", "mm"),
     ("drift_after_release_m", "drift after release (mm)", "mm"),
     ("energy_left_j_min", "min W left (J)", "{:.3g}"),
     ("energy_right_j_min", "min W right (J)", "{:.3g}"),
-    ("chattering_index", "chattering (N/step)", "{:.3g}"),
 ]
 
 SUMMARY_KEYS = [
@@ -133,7 +135,7 @@ def print_summary(m: dict, sc: Scenario, file=None) -> None:
     print(f"scenario {sc.name}: {sc.controller.kind} + AESO[{sc.observer.form}], "
           f"delay {sc.network.m2s.delay_ms:g}/{sc.network.s2m.delay_ms:g} ms, noise "
           f"{sc.sim.noise_std_m * 1e3:g} mm, {sc.sim.duration_s:g} s, seed {sc.sim.seed}", file=file)
-    for key, label, fmt in SUMMARY_KEYS + (CONTACT_KEYS[2:] if "felt_stiffness_npm" in m else []):
+    for key, label, fmt in SUMMARY_KEYS + (CONTACT_KEYS[2:] if "static_stiffness_npm" in m else []):
         print(f"  {label:34s} {_fmt(m.get(key), fmt)}", file=file)
     print(f"  {'simulated / wall':34s} {m['sim_time_s']:.1f} s / {m['wall_time_s']:.1f} s "
           f"({m['realtime_factor']:.1f}x real time)", file=file)
