@@ -32,14 +32,14 @@ DELAY_MS = 100.0
 RUN_S = 17.0
 FORGE_FROM_S, VARIANT_S = 4.0, 1.5
 VARIANTS = ("new_nonce", "own_nonce_next_seq", "fake_tag", "replay", "nonce_every_100ms", "edge_of_range")
-# README, version 2: magic, version, side, flags, seq, nonce, j, t_ns, X, force, wave, energy
-BODY = struct.Struct("<4sBBHIIQq6d3d2dd")
+# README, version 3: magic, version, side, flags, seq, nonce, j, t_ns, X, force, wave, energy, model
+BODY = struct.Struct("<4sBBHIIQq6d3d2dd5d")
 HEAD = struct.Struct("<4sBBHIIQq6d")  # the first 80 bytes: up to X
 
 
 def _packet(seq, nonce, j, t_ns, x, flags=0, tag=b""):
-    body = BODY.pack(b"BLT1", 2, 1, flags, seq & 0xFFFFFFFF, nonce & 0xFFFFFFFF, j, t_ns, *x, 0.0, 0.0, 0.0,
-                     0.0, 0.0, 0.0)
+    body = BODY.pack(b"BLT1", 3, 1, flags, seq & 0xFFFFFFFF, nonce & 0xFFFFFFFF, j, t_ns, *x, 0.0, 0.0, 0.0,
+                     0.0, 0.0, 0.0, *(0.0,) * 5)
     return body + struct.pack("<I", zlib.crc32(body)) + tag
 
 

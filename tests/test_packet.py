@@ -48,10 +48,11 @@ WAVE = (3.5, -0.75)
 
 
 def hand_built(side=2, flags=0, seq=7, session=0, j=1234, t_ns=1_234_000_000, x=X, magic=b"BLT1",
-               version=2, key=None, crc_delta=0, force=(0.0, 0.0, 0.0), wave=(0.0, 0.0), energy_j=0.0,
-               v1=False) -> bytes:
+               version=3, key=None, crc_delta=0, force=(0.0, 0.0, 0.0), wave=(0.0, 0.0), energy_j=0.0,
+               model=(0.0,) * 5, v1=False, v2=False) -> bytes:
     """Bytes per the docstring table, independent of the codec (``v1``: the 84-byte
-    version-1 layout, without the force channel)."""
+    version-1 layout, without the force channel; ``v2``: the 132-byte version-2 one, without
+    the model)."""
     if key is not None:
         flags |= 1
     body = (magic + struct.pack("<B", version) + struct.pack("<B", side) + struct.pack("<H", flags)
@@ -59,7 +60,9 @@ def hand_built(side=2, flags=0, seq=7, session=0, j=1234, t_ns=1_234_000_000, x=
             + struct.pack("<q", t_ns) + struct.pack("<6d", *x))
     if not v1:
         body += struct.pack("<3d", *force) + struct.pack("<2d", *wave) + struct.pack("<d", energy_j)
-    assert len(body) == (80 if v1 else 128)
+    if not (v1 or v2):
+        body += struct.pack("<5d", *model)
+    assert len(body) == (80 if v1 else 128 if v2 else 168)
     data = body + struct.pack("<I", (zlib.crc32(body) + crc_delta) & 0xFFFFFFFF)
     if key is not None:
         data += hmac.new(key, data, hashlib.sha256).digest()[:16]
@@ -86,23 +89,26 @@ def test_hand_built_bytes_decode_per_documented_table():
     assert (q.side, q.flags, q.seq, q.session, q.sample_index, q.sample_time_ns, q.x) == \
         (Side.MASTER, FLAG_SAFE_STATE, 0xFFFFFFFF, 42, 2**64 - 1, -(2**63), X)
     assert decode(hand_built(key=KEY), KEY).x == X
-    q = decode(hand_built(force=F, wave=WAVE, energy_j=2.5))
-    assert (q.force, q.wave, q.energy_j) == (F, WAVE, 2.5)
+    q = decode(hand_built(force=F, wave=WAVE, energy_j=2.5, model=(0.6, 0.8, 2.8, 1e4, 50.0)))
+    assert (q.force, q.wave, q.energy_j, q.model) == (F, WAVE, 2.5, (0.6, 0.8, 2.8, 1e4, 50.0))
 
 
 @pytest.mark.parametrize("key", [None, KEY])
-def test_version_1_packet_is_bad_version(key):
-    """A version-1 sender (84 bytes, no force channel) is rejected by its version, not its length."""
-    with pytest.raises(PacketError) as info:
-        decode(hand_built(version=1, v1=True, key=key), key)
-    assert info.value.reason == "bad_version"
+def test_older_versions_are_bad_version(key):
+    """A version-1 sender (84 bytes, no force channel) or a version-2 one (132 bytes, no model)
+    is rejected by its version, not its length."""
+    for old in (hand_built(version=1, v1=True, key=key), hand_built(version=2, v2=True, key=key)):
+        with pytest.raises(PacketError) as info:
+            decode(old, key)
+        assert info.value.reason == "bad_version"
 
 
 def test_force_channel_round_trip_and_non_finite():
     p = pkt(force=F, wave=WAVE, energy_j=0.75)
     assert decode(encode(p)) == p
     assert encode(p) == hand_built(force=F, wave=WAVE, energy_j=0.75)
-    for bad in (dict(force=(0.0, math.inf, 0.0)), dict(wave=(math.nan, 0.0)), dict(energy_j=math.nan)):
+    for bad in (dict(force=(0.0, math.inf, 0.0)), dict(wave=(math.nan, 0.0)), dict(energy_j=math.nan),
+                dict(model=(1.0, 0.0, 2.8, math.inf, 0.0))):
         with pytest.raises(PacketError) as info:
             decode(hand_built(**bad))
         assert info.value.reason == "non_finite"
@@ -131,7 +137,7 @@ def test_docstring_table_offsets_are_those_of_the_field_declaration():
     assert [int(s) for _, s, _ in rows[2:-2]] == [struct.calcsize("<" + f) for _, f, _ in P.FIELDS]
 
 
-ORDER = ("side", "seq", "sample_index", "sample_time_ns", "x", "flags", "session", "force", "wave", "energy_j")
+ORDER = ("side", "seq", "sample_index", "sample_time_ns", "x", "flags", "session", "force", "wave", "energy_j", "model")
 
 
 def test_one_field_order_everywhere():
@@ -161,7 +167,7 @@ def test_encode_error_names_the_packet_in_field_order():
 def test_magic_is_the_protocol_not_a_version():
     """The same magic in every version: a version-1 packet is another version of this protocol
     (bad_version), not foreign traffic (bad_magic)."""
-    assert P.MAGIC == b"BLT1" and P.VERSION == 2
+    assert P.MAGIC == b"BLT1" and P.VERSION == 3
     assert hand_built(version=1, v1=True)[:4] == encode(pkt())[:4] == P.MAGIC
 
 
@@ -192,7 +198,7 @@ REASON_CASES = {
     "short": lambda: (encode(pkt())[:-1], None),
     "long": lambda: (encode(pkt()) + b"\0", None),
     "bad_magic": lambda: (hand_built(magic=b"BLT2"), None),
-    "bad_version": lambda: (hand_built(version=3), None),
+    "bad_version": lambda: (hand_built(version=4), None),
     "bad_crc": lambda: (hand_built(crc_delta=1), None),
     "bad_side": lambda: (hand_built(side=3), None),
     "missing_tag": lambda: (encode(pkt()), KEY),

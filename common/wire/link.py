@@ -18,10 +18,12 @@ interpolation towards the next buffered sample over a gap of lost indices
 (``interpolated``), else the one-step extrapolation [chi + h chi_dot, chi_dot]
 (``extrapolated``).
 
-Force channel (packet version 2): ``peer_force``, ``peer_wave``, ``peer_energy_j`` are
-those of the newest accepted sample (by index), without playout: the lowest delay, and
-for the cumulative energy the largest total (a lost packet loses nothing). |force|,
-|wave| > max_abs_state or an energy outside [0, max_abs_state] is ``out_of_range``.
+Force channel (packet version 3): ``peer_force``, ``peer_wave``, ``peer_energy_j`` and
+``peer_model`` are those of the newest accepted sample (by index), without playout: the
+lowest delay, and for the cumulative energy the largest total (a lost packet loses nothing).
+|force|, |wave| > max_abs_state, an energy outside [0, max_abs_state], or a model whose normal,
+stiffness or damping is outside [-1, 1], [0, MAX_MODEL_STIFFNESS_NPM], [0,
+MAX_MODEL_DAMPING_NSPM] is ``out_of_range``.
 
 Each received packet ends up in exactly one of ``accepted`` or ``dropped[reason]``
 (so ``received == accepted + sum(dropped.values())``). Event counters on top:
@@ -351,10 +353,13 @@ _T, _J, _X, _F, _S = range(5)
 
 # where receive() finds the fields in Codec.decode_fields' tuple (StatePacket's order)
 _ADMIT = slice(0, FIELD_NAMES.index("session") + 1)  # _admit_fields' arguments
-_CHANNEL = slice(FIELD_NAMES.index("force"), FIELD_NAMES.index("energy_j") + 1)
+_CHANNEL = slice(FIELD_NAMES.index("force"), FIELD_NAMES.index("model") + 1)
 _J_FIELD = FIELD_NAMES.index("sample_index")
 assert FIELD_NAMES[_ADMIT] == ("side", "seq", "sample_index", "sample_time_ns", "x", "flags", "session")
-assert FIELD_NAMES[_CHANNEL] == ("force", "wave", "energy_j")
+assert FIELD_NAMES[_CHANNEL] == ("force", "wave", "energy_j", "model")
+# the largest surface stiffness (N/m) and damping (N s/m) a model may carry
+MAX_MODEL_STIFFNESS_NPM = 1e6
+MAX_MODEL_DAMPING_NSPM = 1e4
 
 
 class Link:
@@ -385,6 +390,8 @@ class Link:
         Its wave variable.
     peer_energy_j : float
         Its cumulative energy input at the peer's port, J.
+    peer_model : tuple of 5 float
+        Its surface model (``StatePacket.model``): n_x, n_y, offset (m), N/m, N s/m.
     limiter : ReferenceLimiter
         The speed and acceleration limits on the reference.
 
@@ -430,6 +437,7 @@ class Link:
         self.peer_force: tuple = (0.0, 0.0, 0.0)
         self.peer_wave: tuple = (0.0, 0.0)
         self.peer_energy_j = 0.0
+        self.peer_model: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
 
         # Resets: nonce -> sample time up to which its packets are "pre_reset" (Link.reset),
         # and the nonces this link took since its start or reset, with their first sample time
@@ -522,10 +530,12 @@ class Link:
             self.dropped[exc.reason] += 1
             return False
         try:
-            force, wave, energy = fields[_CHANNEL]
+            force, wave, energy, model = fields[_CHANNEL]
             m = self._max_abs
             if not (-m <= force[0] <= m and -m <= force[1] <= m and -m <= force[2] <= m
-                    and -m <= wave[0] <= m and -m <= wave[1] <= m and 0.0 <= energy <= m):
+                    and -m <= wave[0] <= m and -m <= wave[1] <= m and 0.0 <= energy <= m
+                    and -1.0 <= model[0] <= 1.0 and -1.0 <= model[1] <= 1.0 and -m <= model[2] <= m
+                    and 0.0 <= model[3] <= MAX_MODEL_STIFFNESS_NPM and 0.0 <= model[4] <= MAX_MODEL_DAMPING_NSPM):
                 reason = "out_of_range"
             else:
                 reason = self._admit_fields(now_ns, *fields[_ADMIT])
@@ -534,7 +544,7 @@ class Link:
         if reason is None:
             self.accepted += 1
             if fields[_J_FIELD] == self._newest_j:  # the newest sample: its force channel wins
-                self.peer_force, self.peer_wave, self.peer_energy_j = force, wave, energy
+                self.peer_force, self.peer_wave, self.peer_energy_j, self.peer_model = force, wave, energy, model
             return True
         self.dropped[reason] += 1
         return False

@@ -1,14 +1,15 @@
 """Wire format of the state packet: one per control step per side.
 
-All fields little-endian, no padding. 132 bytes, or 148 with the auth tag (version 2;
-version 1 was bytes 0..79 of this table with the CRC at 80: 84 bytes, no force channel).
+All fields little-endian, no padding. 172 bytes, or 188 with the auth tag (version 3;
+version 2 was bytes 0..127 of this table with the CRC at 128: 132 bytes, no model; version 1
+was bytes 0..79 with the CRC at 80: 84 bytes, no force channel).
 
 ======  ====  =======  ==========================================================
 offset  size  type     field
 ======  ====  =======  ==========================================================
 0       4     bytes    magic ``b"BLT1"`` (0x42 0x4C 0x54 0x31): the protocol
                        identifier, the same in every version; it carries no version
-4       1     u8       version = 2, the packet's only version field
+4       1     u8       version = 3, the packet's only version field
 5       1     u8       side: 1 master, 2 slave
 6       2     u16      flags: bit 0 TAG (tag appended), bit 1 SAFE_STATE (sender
                        is in its safe state); other bits reserved, sent as 0,
@@ -26,15 +27,20 @@ offset  size  type     field
                        the master, w from the slave; 0 unless architecture wave)
 120     8     f64      energy_j: the sender's cumulative energy input at its port
                        (J, time-domain passivity; non-decreasing within a session)
-128     4     u32      CRC-32 (zlib / IEEE 802.3, as ``zlib.crc32``) of bytes 0..127
-132     16    bytes    only if flags bit 0: HMAC-SHA256(key, bytes 0..131)
+128     40    5 x f64  model: the slave's estimate of what it touches (model-mediated
+                       architecture): the surface's unit normal n (x, y, into it),
+                       its offset c = n . p on it (m), stiffness (N/m), damping
+                       (N s/m); all 0 with no model (stiffness 0) and from the master
+168     4     u32      CRC-32 (zlib / IEEE 802.3, as ``zlib.crc32``) of bytes 0..167
+172     16    bytes    only if flags bit 0: HMAC-SHA256(key, bytes 0..171)
                        truncated to its first 16 bytes
 ======  ====  =======  ==========================================================
 
 Header: the magic names the protocol, not a version, and stays the same when the layout
 changes; the version byte alone says which layout follows. So a receiver tells a packet of
 another version of this protocol (``bad_version``) from foreign traffic (``bad_magic``): a
-version-1 packet has this magic and version 1 and is counted as ``bad_version``. (The magic's
+version-1 or version-2 packet has this magic and its own version and is counted as
+``bad_version``. (The magic's
 ASCII "1" is part of the identifier, not a version number: changing the identifier with each
 version would make the packets of the previous version look foreign.)
 
@@ -42,7 +48,7 @@ A receiver checks, in this order, and rejects with the first failing reason:
 length >= 8 (``short``), magic (``bad_magic``), version (``bad_version``),
 exact length for the TAG flag (``short``/``long``), CRC (``bad_crc``), side
 (``bad_side``), tag (``missing_tag`` with a key and no tag, ``unexpected_tag``
-with a tag and no key, ``bad_tag``), all twelve values finite (``non_finite``).
+with a tag and no key, ``bad_tag``), all seventeen values finite (``non_finite``).
 The CRC catches every single-bit error; the HMAC guards against forgery
 (the CRC alone does not). Replays are the link layer's job (``common.wire.link``).
 
@@ -64,13 +70,14 @@ from collections.abc import Mapping
 from common.errors import ConfigError
 
 MAGIC = b"BLT1"  # the protocol identifier, not a version (module docstring, "Header")
-VERSION = 2
+VERSION = 3
 FLAG_TAG = 0x0001
 FLAG_SAFE_STATE = 0x0002
 TAG_SIZE = 16  # bytes of HMAC-SHA256 kept
 MIN_KEY_SIZE = 16  # bytes
 _ZERO3 = (0.0, 0.0, 0.0)
 _ZERO2 = (0.0, 0.0)
+_ZERO5 = (0.0, 0.0, 0.0, 0.0, 0.0)
 REQUIRED = dataclasses.MISSING  # a field without a default
 
 # The fields after the magic and the version, in wire order: (name, struct format, default).
@@ -90,6 +97,7 @@ FIELDS = (
     ("force", "3d", _ZERO3),  # interaction force: N, N, N m
     ("wave", "2d", _ZERO2),  # wave variable (x, y)
     ("energy_j", "d", 0.0),  # cumulative energy input at the sender's port, J
+    ("model", "5d", _ZERO5),  # the slave's surface model: n_x, n_y, offset m, N/m, N s/m
 )
 
 
@@ -106,9 +114,9 @@ _HEAD = struct.Struct("<4sB")  # magic and version: checked before the length
 _CRC = struct.Struct("<I")
 # byte offset of each field
 OFFSETS = {n: struct.calcsize("<4sB" + "".join(f for _, f, _ in FIELDS[:i])) for i, (n, _, _) in enumerate(FIELDS)}
-CRC_OFFSET = _BODY.size  # 128
-PACKET_SIZE = _LAYOUT.size  # 132
-TAGGED_PACKET_SIZE = PACKET_SIZE + TAG_SIZE  # 148
+CRC_OFFSET = _BODY.size  # 168
+PACKET_SIZE = _LAYOUT.size  # 172
+TAGGED_PACKET_SIZE = PACKET_SIZE + TAG_SIZE  # 188
 HEADER_SIZE = 8  # magic, version, side, flags: anything shorter is "short"
 assert CRC_OFFSET == PACKET_SIZE - 4 and {"side", "flags"} <= set(OFFSETS)
 
@@ -148,7 +156,7 @@ def _annotation(name: str, fmt: str) -> str:
 
 class _StatePacketBase:
     """One state packet, decoded: ``StatePacket(side, seq, sample_index, sample_time_ns, x,
-    flags=0, session=0, force=(0.0, 0.0, 0.0), wave=(0.0, 0.0), energy_j=0.0)``, a frozen
+    flags=0, session=0, force=(0.0, 0.0, 0.0), wave=(0.0, 0.0), energy_j=0.0, model=(0.0,) * 5)``, a frozen
     dataclass whose fields are made from ``FIELDS`` (order: ``FIELD_NAMES``).
 
     Parameters
@@ -173,6 +181,9 @@ class _StatePacketBase:
         The wave variable (x, y) the sender transmits (0 unless the architecture is wave).
     energy_j : float
         The sender's cumulative energy input at its port, J.
+    model : tuple of 5 float
+        The slave's surface model (n_x, n_y, offset m, stiffness N/m, damping N s/m); zeros
+        without one (model-mediated architecture only).
     """
 
     __slots__ = ()
@@ -342,7 +353,7 @@ class Codec:
         Returns
         -------
         bytes
-            ``PACKET_SIZE`` (132) bytes, ``TAGGED_PACKET_SIZE`` (148) with a key.
+            ``PACKET_SIZE`` (172) bytes, ``TAGGED_PACKET_SIZE`` (188) with a key.
 
         Raises
         ------
@@ -430,7 +441,7 @@ def encode(pkt: StatePacket, key: bytes | None = None) -> bytes:
     Returns
     -------
     bytes
-        132 bytes, 148 with a key.
+        172 bytes, 188 with a key.
     """
     return (_PLAIN if key is None else Codec(key)).encode(pkt)
 

@@ -5,7 +5,7 @@ reset (``new_session``), with the sequence numbers from 0 again, as after a rest
 peer's link tells the packets sent before the reset by their nonce (``common.wire.link``)."""
 from __future__ import annotations
 
-from common.wire.packet import _ZERO2, _ZERO3, FLAG_SAFE_STATE, Codec, Side, StatePacket
+from common.wire.packet import _ZERO2, _ZERO3, _ZERO5, FLAG_SAFE_STATE, Codec, Side, StatePacket
 
 
 class StateSender:
@@ -49,7 +49,7 @@ class StateSender:
         self.seq = 0
 
     def packet(self, j: int, sample_time_ns: int, x_hat, safe: bool, force=_ZERO3, wave=_ZERO2,
-               energy_j: float = 0.0) -> StatePacket:
+               energy_j: float = 0.0, model=_ZERO5) -> StatePacket:
         """The next packet of the stream (its sequence number is used up).
 
         Parameters
@@ -68,6 +68,8 @@ class StateSender:
             The wave variable it transmits.
         energy_j : float
             Its cumulative energy input at its port, J.
+        model : sequence of 5 float
+            The slave's surface model (``StatePacket.model``); zeros without one.
 
         Returns
         -------
@@ -75,25 +77,26 @@ class StateSender:
             The packet, with this sender's side, sequence number and nonce.
         """
         pkt = StatePacket(self.side, self.seq, j, sample_time_ns, tuple(x_hat),
-                          FLAG_SAFE_STATE if safe else 0, self.nonce, tuple(force), tuple(wave), float(energy_j))
+                          FLAG_SAFE_STATE if safe else 0, self.nonce, tuple(force), tuple(wave), float(energy_j),
+                          tuple(model))
         self.seq = (self.seq + 1) & 0xFFFFFFFF
         return pkt
 
     def encode(self, j: int, sample_time_ns: int, x_hat, safe: bool, force=_ZERO3, wave=_ZERO2,
-               energy_j: float = 0.0) -> bytes:
+               energy_j: float = 0.0, model=_ZERO5) -> bytes:
         """``codec.encode(self.packet(...))`` without the packet object.
 
         Parameters
         ----------
-        j, sample_time_ns, x_hat, safe, force, wave, energy_j
+        j, sample_time_ns, x_hat, safe, force, wave, energy_j, model
             As ``packet``.
 
         Returns
         -------
         bytes
-            The same bytes, 132 (148 with the codec's key).
+            The same bytes, 172 (188 with the codec's key).
         """
         seq = self.seq
         self.seq = (seq + 1) & 0xFFFFFFFF
         return self.codec.encode_fields(self.side, seq, j, sample_time_ns, tuple(x_hat),
-                                        FLAG_SAFE_STATE if safe else 0, self.nonce, force, wave, energy_j)
+                                        FLAG_SAFE_STATE if safe else 0, self.nonce, force, wave, energy_j, model)
