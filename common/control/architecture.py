@@ -68,6 +68,15 @@ class ArchitectureConfig:
     refill_from_damping: bool = True
     # slave drift compensation towards the master's received position (1/s)
     drift_gain_per_s: float = 2.0
+    # model-mediated: the slave's surface estimate forgets with this time constant (s), takes
+    # contact above this force (N), and bounds its own push on the modelled surface (N); the
+    # master's model updates draw on a tank (J) refilled by its damping's dissipation
+    model_memory_s: float = 0.2
+    model_contact_force_n: float = 0.5
+    model_max_force_n: float = 60.0
+    model_tank_j: float = 0.02
+    # model-mediated: the slave's reference advances by this per newton of force still missing (m/s/N)
+    model_admittance_mpns: float = 0.002
     # wave variables: impedance b (N s/m). The b v_m part of the master's wave force is its
     # own damping injection (controller.master.damping, 40: keep them equal); rendered
     # explicitly through the velocity estimate it drove the master's light x-phi mode
@@ -92,6 +101,11 @@ class ArchitectureConfig:
         positive("wave_impedance_nspm", self.wave_impedance_nspm)
         positive("wave_force_cutoff_hz", self.wave_force_cutoff_hz, allow_zero=True)
         positive("port_velocity_cutoff_hz", self.port_velocity_cutoff_hz, allow_zero=True)
+        positive("model_memory_s", self.model_memory_s)
+        positive("model_contact_force_n", self.model_contact_force_n)
+        positive("model_max_force_n", self.model_max_force_n)
+        positive("model_tank_j", self.model_tank_j, allow_zero=True)
+        positive("model_admittance_mpns", self.model_admittance_mpns, allow_zero=True)
         if self.force_source == "observer" and self.slave_force_input != "lumped":
             raise ConfigError("force_source", "observer needs slave_force_input = 'lumped' (F_e must be in "
                               "the slave's Theta to be estimated from it)")
@@ -143,6 +157,10 @@ def reaction_force(M, g, dq, J, theta_hat, tau_prev, k: float, joint_damping: fl
     return (float(f[0]), float(f[1]), 0.0)
 
 
+# the packet's model field without a model (``common.wire.packet``: stiffness 0)
+NO_MODEL = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+
 def _clip(x: float, m: float) -> float:
     return -m if x < -m else m if x > m else x
 
@@ -179,7 +197,8 @@ class MasterCoupling:
         self.energy_j = cfg.energy_reserve_j  # W of the left flow (at the master)
         self.alpha = 0.0
 
-    def step(self, x_hat, x_peer, peer_force, peer_wave, peer_energy_j: float, safe: bool):
+    def step(self, x_hat, x_peer, peer_force, peer_wave, peer_energy_j: float, safe: bool, peer_model=None,
+             operator_force=None):
         """-> (x_d, rendered force F_r (3)). x_hat: own (chi^, chi_dot^); x_peer: the slave's
         state from the link (its phi stays position-coupled); the rest from the link.
 
@@ -278,11 +297,12 @@ class SlaveCoupling:
         fc = cfg.port_velocity_cutoff_hz
         self._v_a = 1.0 - math.exp(-2.0 * math.pi * fc * h_s) if fc > 0 else 1.0
         self.w = (0.0, 0.0)
+        self.model = NO_MODEL  # the surface model the slave sends (model-mediated only)
         self.v_sd = (0.0, 0.0)
         self.energy_j = cfg.energy_reserve_j  # W of the right flow (at the slave)
         self.beta = 0.0
 
-    def step(self, x_d, peer_wave, peer_energy_j: float, force_e, safe: bool):
+    def step(self, x_d, peer_wave, peer_energy_j: float, force_e, safe: bool, own=None, peer_model=None):
         """-> (x_d, x_d_next) for the slave's controller. x_d: the master's state from the
         link; force_e: the slave's (sensed) F_e.
 
@@ -396,7 +416,7 @@ class ForceChannel:
         elif side == "slave" and kind.slave_coupling is not None:
             self.coupling = kind.slave_coupling(arch, scenario.h_s, x0)
         self.coupled = self.coupling is not None
-        self.extra: tuple = ((0.0, 0.0, 0.0), (0.0, 0.0), 0.0)
+        self.extra: tuple = ((0.0, 0.0, 0.0), (0.0, 0.0), 0.0, NO_MODEL)
         self.record: tuple = ((0.0, 0.0, 0.0), math.nan)
         self.sent_force: tuple = (0.0, 0.0, 0.0)
 
@@ -468,18 +488,20 @@ class ForceChannel:
             f_h = (float(f_ext[0]), float(f_ext[1]), float(f_ext[2]))
             self.sent_force = f_h
             if c is None:
-                self.extra = (f_h, (0.0, 0.0), 0.0)
+                self.extra = (f_h, (0.0, 0.0), 0.0, NO_MODEL)
                 return x_d, x_d_next, f_ext
-            xd, f_r = c.step(own_x_hat, x_d, link.peer_force, link.peer_wave, link.peer_energy_j, safe)
-            self.extra = (f_h, c.u, c.send_energy_j)
+            xd, f_r = c.step(own_x_hat, x_d, link.peer_force, link.peer_wave, link.peer_energy_j, safe,
+                             peer_model=link.peer_model, operator_force=f_h)
+            self.extra = (f_h, c.u, c.send_energy_j, getattr(c, "rendered", NO_MODEL))
             self.record = (f_r, c.energy_j)
             return xd, xd, np.array((f_h[0] + f_r[0], f_h[1] + f_r[1], f_h[2] + f_r[2]))
         f_sent = self.estimate if self._observer else self.sensed(f_ext)
         self.sent_force = f_sent
         if c is None:
-            self.extra = (f_sent, (0.0, 0.0), 0.0)
+            self.extra = (f_sent, (0.0, 0.0), 0.0, NO_MODEL)
             return x_d, x_d_next, f_ext
-        xd, xdn = c.step(x_d, link.peer_wave, link.peer_energy_j, f_sent, safe)
-        self.extra = (f_sent, c.w, c.send_energy_j)
+        xd, xdn = c.step(x_d, link.peer_wave, link.peer_energy_j, f_sent, safe, own=own_x_hat,
+                         peer_model=link.peer_model)
+        self.extra = (f_sent, c.w, c.send_energy_j, c.model)
         self.record = ((0.0, 0.0, 0.0), c.energy_j)
         return xd, xdn, f_ext

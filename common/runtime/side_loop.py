@@ -270,7 +270,7 @@ class SideLoop:
     def _publish(self, j: int, now: int, x_hat, safe: bool) -> None:
         sender = self.sender
         pkt = None
-        extra = self.channel.extra  # force, wave, energy_j of this step
+        extra = self.channel.extra  # force, wave, energy_j, model of this step
         if self.on_state_packet is None:
             data = sender.encode(j, now, x_hat, safe, *extra)
         else:

@@ -90,8 +90,8 @@ class Lockstep:
         return hold_reference(link, self.initial[own], now_ns)  # start pose until the first packet
 
     def _send(self, side: Side, em: Emulator, x_hat, safe: bool, now_ns: int) -> None:
-        force, wave, energy = self._channels[side].extra  # the force channel of this step
-        em.send(self._senders[side].encode(self.j, now_ns, x_hat, safe, force, wave, energy), now_ns)
+        extra = self._channels[side].extra  # the force channel of this step: force, wave, energy, model
+        em.send(self._senders[side].encode(self.j, now_ns, x_hat, safe, *extra), now_ns)
 
     def step(self):
         j = self.j
@@ -108,7 +108,8 @@ class Lockstep:
         cm, cs = self.channel_m, self.channel_s
         xd_m, xdn_m, f_m = cm.step(self.master.own_state_estimate_tuple(), xd_m, xdn_m, link_m, f_h, safe_m)
         cs.observe(self.slave, self._tau_s)
-        xd_s, xdn_s, _ = cs.step(None, xd_s, xdn_s, link_s, f_e, safe_s)
+        own_s = self.slave.own_state_estimate_tuple() if cs.coupled else None
+        xd_s, xdn_s, _ = cs.step(own_s, xd_s, xdn_s, link_s, f_e, safe_s)
         self.last_extra = (f_h, cm.record[0], cs.sent_force, cs.record[1], cm.record[1])
         rec_m = self.master.step(xd_m, xdn_m, f_m, safe_m)
         rec_s = self.slave.step(xd_s, xdn_s, f_e, safe_s)
