@@ -138,6 +138,40 @@ def test_link_keeps_the_newest_force_channel_and_counts_v1():
 
 
 # -- metrics and the closed loop --------------------------------------------------------------
+def test_hand_metrics_of_a_spring_entered_at_constant_speed():
+    """Closed forms: the master enters a 5 kN/m wall at 0.1 m/s to 4 mm and holds, the hand
+    feeling the wall's K d: loading stiffness and rate-hardness K, overshoot 4 mm, the force at
+    half its hold value 20 ms in, E_op = K d^2 / 2 at the deepest point (then held), no motion
+    in the hold."""
+    from common.metrics import hand_metrics
+
+    h, k, v = 1e-3, 5000.0, 0.1
+    n_in, n = 40, 3000
+    t = np.arange(n) * h
+    depth = np.concatenate([[0.0], np.arange(1, n_in + 1) * v * h, np.full(n - n_in - 1, n_in * v * h)])
+    cm = np.zeros((n, 3)); cm[:, 0] = 1.0 + depth - 1e-9
+    vel = np.zeros((n, 3)); vel[1:n_in + 1, 0] = v
+    fh = np.zeros((n, 3)); fh[:, 0] = k * np.maximum(depth, 0.0)
+    holding = t > 0.5
+    m = hand_metrics({"t_s": t, "chi_m": cm, "chi_dot_m": vel, "f_h_m": fh, "operator_holding_m": holding}, h,
+                     (1.0, 0.0), (1.0, 0.0))
+    assert m["entries"] == 1
+    assert m["loading_stiffness_npm"] == pytest.approx(k, rel=1e-6)
+    assert m["rate_hardness_npm"] == pytest.approx(k, rel=1e-6)
+    assert m["overshoot_m"] == pytest.approx(0.004, rel=1e-6)
+    assert m["force_onset_latency_s"] == pytest.approx(0.020, abs=1.5 * h)
+    # E_op = h sum of F v over the entry: K v^2 h^2 (1 + ... + 40), the trapezoid of K d^2 / 2
+    assert m["operator_energy_end_j"] == pytest.approx(k * v * v * h * h * n_in * (n_in + 1) / 2, rel=1e-9)
+    assert m["operator_energy_min_j"] == 0.0
+    assert m["hold_motion_pp_m"] == pytest.approx(0.0, abs=1e-12) and not m["limit_cycle"]
+    # the same master pushed back out by 6 mm while the hand holds: a limit cycle
+    cm2 = cm.copy(); cm2[2000:, 0] -= 0.006
+    m = hand_metrics({"t_s": t, "chi_m": cm2, "chi_dot_m": vel, "f_h_m": fh, "operator_holding_m": holding}, h,
+                     (1.0, 0.0), (1.0, 0.0))
+    assert m["hold_motion_pp_m"] == pytest.approx(0.006, rel=1e-6) and m["limit_cycle"]
+    assert m["master_contact_losses"] == 1  # out of the wall while the hand pushes
+
+
 def test_contact_metrics_of_a_synthetic_hold():
     """Master 2 mm in, operator 20 N, wall -19 N for 2 s: felt 10 kN/m, 5 % error."""
     h = 1e-3
@@ -149,7 +183,7 @@ def test_contact_metrics_of_a_synthetic_hold():
     fh = z.copy(); fh[:, 0] = 20.0
     fe = z.copy(); fe[:, 0] = -19.0
     cs[:500, 0] = 0.99   # not in contact for the first 0.5 s
-    m = contact_metrics({"t_s": t, "chi_m": cm, "chi_s": cs, "f_h_m": fh, "force_ext_s": fe}, h,
+    m = contact_metrics({"t_s": t, "chi_m": cm, "chi_s": cs, "chi_dot_m": z, "f_h_m": fh, "force_ext_s": fe}, h,
                         (1.0, 0.0), (1.0, 0.0), 10.0)
     assert m["static_stiffness_npm"] == pytest.approx(10000.0, rel=1e-6)
     assert m["force_tracking_error"] == pytest.approx(1.0 / 19.0)
@@ -159,25 +193,30 @@ def test_contact_metrics_of_a_synthetic_hold():
     cs2[500:520, 0] = 1.0005
     cs2[520:530, 0] = 0.99
     cs2[2500:, 0] = 0.99
-    m = contact_metrics({"t_s": t, "chi_m": cm, "chi_s": cs2, "f_h_m": fh, "force_ext_s": fe}, h,
+    m = contact_metrics({"t_s": t, "chi_m": cm, "chi_s": cs2, "chi_dot_m": z, "f_h_m": fh, "force_ext_s": fe}, h,
                         (1.0, 0.0), (1.0, 0.0), 10.0)
     assert (m["impact_bounces"], m["contact_losses"]) == (1, 1)
     assert m["slave_penetration_max_m"] == pytest.approx(0.0019)
 
 
-def test_contact_position_force_tdpa_feels_the_wall_and_keeps_energy():
-    """The built-in contact scenario (12 s: approach, 6 s hold, withdraw): the operator
-    feels a stiff wall (>= 2 kN/m against 10 kN/m, vs about 20 N/m position-position) and
-    the passivity layer keeps both flows' channel energy >= 0."""
+def test_contact_position_force_tdpa_keeps_its_channel_passive_but_not_the_hand():
+    """The built-in contact scenario (12 s: approach, 6 s hold, withdraw), position-force + TDPA:
+    the static ratio reads a stiff wall (>= 2 kN/m against 10 kN/m, vs about 20 N/m
+    position-position) and the passivity observers keep both flows' W >= 0; yet what reaches the
+    hand says otherwise (issue 27): the arms give it over 1 J, pressing in feels like nothing
+    (loading stiffness under 100 N/m), the master creeps while the hand holds (a limit cycle, not
+    ok) and is pushed out of the wall while the hand pushes. The slave's disturbance-observer
+    servo is not a passive termination of the observed channel."""
     from common.tools.sim import simulate
 
     m = simulate(load_scenario("contact", ["sim.duration_s=12"])).metrics
-    assert m["status"] == "ok"
     assert m["static_stiffness_npm"] >= 2000.0
     assert m["force_tracking_error"] <= 0.10
     assert m["slave_penetration_max_m"] <= 0.005
-    assert m["contact_losses"] == 0
     assert m["energy_left_j_min"] >= 0.0 and m["energy_right_j_min"] >= 0.0
+    assert m["operator_energy_min_j"] < -1.0 and m["loading_stiffness_npm"] < 100.0
+    assert m["status"] == "limit cycle" and m["hold_motion_pp_m"] > 0.005
+    assert m["master_contact_losses"] == 1 and m["slave_contact_losses"] == 0
     pp = simulate(load_scenario("contact", ["sim.duration_s=12", "architecture.kind=position-position",
                                             "architecture.passivity=off",
                                             "architecture.slave_force_input=measured"])).metrics
@@ -260,7 +299,7 @@ def test_sensorless_contact_feels_the_wall():
     from common.tools.sim import simulate
 
     m = simulate(load_scenario("contact", ["sim.duration_s=12", "architecture.force_source=observer"])).metrics
-    assert m["status"] == "ok" and m["static_stiffness_npm"] >= 2000.0 and m["force_tracking_error"] <= 0.10
+    assert m["status"] != "diverged" and m["static_stiffness_npm"] >= 2000.0 and m["force_tracking_error"] <= 0.10
     with pytest.raises(ConfigError, match="force_source"):
         load_scenario("contact", ["architecture.force_source=observer", "architecture.slave_force_input=measured"])
 
