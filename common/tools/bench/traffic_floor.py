@@ -1,7 +1,7 @@
 """The CPU floor of the demo's traffic: the same processes and messages, no work.
 
 Three bare zenoh-python processes on loopback, wired as the demo is: two 1 kHz sides,
-each publishing a 148-byte payload (a keyed state packet's size) every period and taking
+each publishing a keyed state packet's size of payload (``TAGGED_PACKET_SIZE``) every period and taking
 what arrived from a subscriber callback, and a relay that holds each payload for the
 configured delay and publishes it on to the other side. The sides pace with the sides'
 ``RateLoop`` and settings; the relay sleeps to each due time (no spin). No physics, no
@@ -23,8 +23,9 @@ from common.runtime.transport import free_port_block
 from common.tools.bench.machine import ROOT, _child_env, log
 from common.tools.bench.packet_path import _cpu_s
 from common.tools.bench.report import _fmt
+from common.wire.packet import TAGGED_PACKET_SIZE
 
-PAYLOAD_B = 148
+PAYLOAD_B = TAGGED_PACKET_SIZE
 _ROLES = ("relay", "master", "slave")
 
 
