@@ -14,6 +14,7 @@ import time
 
 import pytest
 
+from common.runtime.commands import CommandSigner, put_command
 from common.runtime.transport import Keys, ZenohConfig, free_tcp_port
 from tests.proc_util import Procs, endpoints
 from tests.test_faults import Watch
@@ -68,7 +69,9 @@ def test_reset_mid_motion_through_300ms_delay_no_jump_to_pre_reset_position(tmp_
         hit = watch.wait_for("master", lambda m: _dist(m["chi"], start_m) > MOVED_M, 20)
         assert hit is not None, "the master never moved away from its start"
         t_reset = time.monotonic()
-        watch.session.put(Keys().control, json.dumps({"command": "reset"}).encode())
+        # tagged with the run's key, as the dashboard does (keyless: untagged)
+        put_command(watch.session, Keys().control, json.dumps({"command": "reset"}).encode(),
+                    CommandSigner(KEY.encode() if keyed else None))
         # both sides reset and run the new session for a while
         for s in ("master", "slave"):
             assert watch.wait_for(s, lambda m: m["resets"] >= 1 and m["j"] > PATH_STEPS + 100, 15, t0=t_reset), \

@@ -280,8 +280,10 @@ class Dashboard:
         return on_sample
 
     def _post(self, what: str, key: str, payload: bytes) -> None:
+        from common.runtime.commands import put_command   # tagged with $BILATERAL_KEY, as every command
+
         try:
-            self.session.put(key, payload)
+            put_command(self.session, key, payload)
             self.posted[what] += 1
         except Exception:  # a closed session while shutting down: count, never raise into viser
             self.post_errors += 1

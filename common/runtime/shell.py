@@ -197,13 +197,17 @@ def run_side(args: argparse.Namespace, parts: SideParts) -> int:
         def on_state(sample) -> None:  # zenoh thread: append only
             inbox.append((mono(), _payload(sample)))
 
+        from common.runtime.commands import attachment_of
+
         commands = node.commands
+        node.command_key_exprs = {"control": keys.control, "force": getattr(keys, parts.command_key)
+                                  if parts.command_key is not None else ""}
         subs = [session.declare_subscriber(peer_key, on_state),
                 session.declare_subscriber(keys.control,
-                                           lambda s: commands.append(("control", _payload(s))))]
+                                           lambda s: commands.append(("control", _payload(s), attachment_of(s))))]
         if parts.command_key is not None:  # the side's own commands, for its force source
             subs.append(session.declare_subscriber(getattr(keys, parts.command_key),
-                                                   lambda s: commands.append(("force", _payload(s)))))
+                                                   lambda s: commands.append(("force", _payload(s), attachment_of(s)))))
         alive: set[str] = set()
 
         def on_alive(sample) -> None:

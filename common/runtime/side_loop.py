@@ -95,7 +95,17 @@ class SideLoop:
         self.on_state_packet = on_state_packet   # recording hook: (StatePacket) -> None
         self.on_telemetry = on_telemetry         # recording hook: (encoded JSON bytes) -> None
         self.inbox: deque = deque()
+        # (kind, payload[, attachment]) from the transport: kind "control" or "force" (the
+        # side's own command key); the tag in the attachment is checked here, on the loop thread
         self.commands: deque = deque()
+        from common.runtime.commands import CommandVerifier
+        from common.runtime.transport import Keys
+
+        self.command_auth = CommandVerifier(self.key)
+        keys = Keys(sc.zenoh.session)
+        # the key expression each kind arrives on (in the tag's MAC); the shell sets its own
+        self.command_key_exprs = {"control": keys.control,
+                                  "force": getattr(keys, parts.command_key) if parts.command_key else ""}
         self.trace = TraceBuffer() if record_trace else None
         self.steps = 0
         self.telemetry_sent = 0
@@ -191,7 +201,11 @@ class SideLoop:
             receive(data, arrival_ns)
         cmds = self.commands
         while cmds:
-            kind, data = cmds.popleft()
+            item = cmds.popleft()
+            kind, data = item[0], item[1]
+            if self.command_auth.check(self.command_key_exprs.get(kind, kind), data,
+                                       item[2] if len(item) > 2 else None) is not None:
+                continue   # untagged, forged or replayed: counted in command_auth, never applied
             if kind == "control":
                 self.handle_control(data)
             else:  # the side's own command key (SideParts.command_key)
@@ -311,6 +325,7 @@ class SideLoop:
         msg["resets"] = self.resets
         msg["divergences"] = self.divergences
         msg["invalid_control"] = self.invalid_control
+        msg["commands_dropped"] = dict(self.command_auth.dropped)   # by reason (common.runtime.commands)
         msg.update(self.force_source.telemetry())
         ch = self.channel
         arch = self.scenario.architecture
@@ -387,6 +402,7 @@ class SideLoop:
             "telemetry_deferred_steps": self.telemetry_deferred,
             "publish_errors": self.publish_errors, "resets": self.resets, "divergences": self.divergences,
             "invalid_control": self.invalid_control, "last_control_error": self.last_control_error,
+            "commands": self.command_auth.stats(),
             "safe_at_exit": bool(self.safe),
             **self.time_keeping(),
             **self.force_source.telemetry(),
