@@ -16,8 +16,18 @@ the thread's timed sleeps wake (``common.runtime.loop.AdaptiveSpin``: the p99 la
 
 Live reconfiguration on ``netem/config``: JSON ``{"m2s": "delay 100ms 10ms" | {"delay_ms":
 120, ...}, "s2m": ...}``; text replaces a direction's impairment, a table is merged onto the
-current one. An invalid message changes nothing, is counted (``config_errors``) and reported
-(``last_config_error``) in the stats; it never stops the relay.
+current one. A config message is tagged with the shared key as every command is
+(``common.runtime.commands``): an untagged, forged or replayed one changes nothing and is
+counted by reason (``commands.dropped``). An invalid one, or one beyond ``RelayBounds``,
+changes nothing, is counted (``config_errors``) and reported (``last_config_error``) in the
+stats; it never stops the relay.
+
+Arrivals are checked before they are queued (``Relay.arrive`` with a ``codec``): at most
+``RelayBounds.max_payload_bytes`` long (``long``), a valid state packet for the relay's key
+(``Codec.decode_fields``: CRC, tag ...), of the direction's side (``wrong_side``), and newer
+than the last packet of its sender session (``replayed``: a replay of a captured packet). What
+fails is dropped and counted by reason (``refused`` per direction) and never takes a place in
+the emulator's queue, so a flood of forged or replayed packets cannot push the real ones out.
 """
 from __future__ import annotations
 
@@ -28,12 +38,15 @@ import threading
 import time
 from array import array
 
+from dataclasses import dataclass
+
 from common.dataclass_io import from_dict, json_safe, merge, to_dict
 from common.errors import ConfigError, UserError
 from common.quantiles import ring_quantiles
 from common.runtime.endpoints import zenoh_config_for
 from common.runtime.shell import add_common_arguments, close_quietly, load_from_args
 from common.seeds import derive_seeds
+from common.wire.packet import FIELD_NAMES, TAGGED_PACKET_SIZE, PacketError, Side
 from netem.core import Emulator, Impairment, delay_percentiles_ms
 from netem.network import NetworkFlags, add_network_arguments
 
@@ -42,6 +55,56 @@ STATS_RATE_HZ = 10.0
 PERCENTILE_RATE_HZ = 1.0   # the stats' delay and release-error percentiles (Relay.stats)
 # the release error a wake-up may keep at its p99 (AdaptiveSpin), of the 250 us target
 SPIN_ALLOWANCE_US = 150.0
+_SIDE, _SEQ, _SESSION = (FIELD_NAMES.index(n) for n in ("side", "seq", "session"))
+SIDE_OF = {"m2s": Side.MASTER, "s2m": Side.SLAVE}
+SESSIONS_KEPT = 64   # sender sessions (nonces) per direction whose last seq the relay remembers
+
+
+@dataclass(frozen=True)
+class RelayBounds:
+    """What the relay accepts of an emulator setting and of an arrival, so that its memory
+    stays bounded whatever a command asks for: a direction queues at most
+    ``max_limit_packets`` payloads of at most ``max_payload_bytes`` (100,000 x 296 B of
+    payload, about 60 MB with the queue's per-packet bookkeeping, two directions).
+
+    Parameters
+    ----------
+    max_delay_ms : float
+        The most ``delay_ms + jitter_ms`` and ``slot_max_delay_ms`` may be, ms. 10 s: twenty
+        times the sides' 500 ms watchdog, far beyond any delay a bilateral controller is run
+        through; at 1 kHz it keeps 10,000 packets in flight per direction.
+    max_limit_packets : int
+        The most ``limit_packets`` may be, packets: 10x the packets in flight at
+        ``max_delay_ms`` and 1 kHz (room for duplication and a rate's queue).
+    max_payload_bytes : int
+        The longest arrival queued, bytes: twice a tagged state packet (148 B), room for one
+        more packet version. Every valid packet today is 132 or 148 bytes.
+    """
+
+    max_delay_ms: float = 10_000.0
+    max_limit_packets: int = 100_000
+    max_payload_bytes: int = 2 * TAGGED_PACKET_SIZE
+
+    def check(self, imp: Impairment, where: str = "netem") -> None:
+        """Raise ConfigError naming the field of ``imp`` beyond these bounds, and why."""
+        if imp.delay_ms + imp.jitter_ms > self.max_delay_ms:
+            field = "delay_ms" if imp.jitter_ms == 0 else "delay_ms + jitter_ms"
+            raise ConfigError(f"{where}.{field}", f"{imp.delay_ms + imp.jitter_ms:g} ms is beyond the relay's "
+                              f"max_delay_ms {self.max_delay_ms:g} ms (a delay that long only holds the "
+                              f"slave in its safe state, and fills the relay's memory)")
+        slot = max(imp.slot_min_delay_ms or 0.0, imp.slot_max_delay_ms or 0.0)
+        if slot > self.max_delay_ms:
+            raise ConfigError(f"{where}.slot_max_delay_ms", f"{slot:g} ms is beyond the relay's max_delay_ms "
+                              f"{self.max_delay_ms:g} ms")
+        if imp.limit_packets > self.max_limit_packets:
+            raise ConfigError(f"{where}.limit_packets", f"{imp.limit_packets} packets is beyond the relay's "
+                              f"max_limit_packets {self.max_limit_packets} (each queued packet holds memory; "
+                              f"{self.max_delay_ms:g} ms at 1 kHz queues {int(self.max_delay_ms)})")
+
+
+def _seq_newer(seq: int, last: int) -> bool:
+    """``seq`` after ``last`` in u32 serial arithmetic (wraps at 2^32)."""
+    return 0 < (seq - last) & 0xFFFFFFFF < 0x80000000
 
 
 def apply_config(current: Impairment, value) -> Impairment:
@@ -54,8 +117,11 @@ def apply_config(current: Impairment, value) -> Impairment:
     raise ConfigError("netem", f"must be tc-netem text or a table of Impairment fields, got {type(value).__name__}")
 
 
-def parse_config_message(data: bytes, current: dict[str, Impairment]) -> dict[str, Impairment]:
-    """New impairments per direction from one ``netem/config`` message (all or nothing)."""
+def parse_config_message(data: bytes, current: dict[str, Impairment],
+                         bounds: RelayBounds | None = None) -> dict[str, Impairment]:
+    """New impairments per direction from one ``netem/config`` message (all or nothing);
+    beyond ``bounds`` (default ``RelayBounds()``) is a ConfigError that says which bound."""
+    bounds = bounds or RelayBounds()
     try:
         msg = json.loads(bytes(data))
     except (ValueError, TypeError, UnicodeDecodeError) as exc:
@@ -73,6 +139,7 @@ def parse_config_message(data: bytes, current: dict[str, Impairment]) -> dict[st
             raise ConfigError(f"{d}.{exc.field}", exc.reason) from None
         except (ValueError, TypeError) as exc:
             raise ConfigError(d, str(exc)) from None
+        bounds.check(out[d], d)
     return out
 
 
@@ -117,7 +184,23 @@ class Relay:
 
     def __init__(self, network, publish, spin_us: float = 200.0, clock_ns=time.monotonic_ns,
                  on_release=None, realtime: bool = False,
-                 spin_allowance_us: float | None = SPIN_ALLOWANCE_US):
+                 spin_allowance_us: float | None = SPIN_ALLOWANCE_US, *, codec=None,
+                 commands=None, config_key: str = "bilateral/default/netem/config",
+                 bounds: RelayBounds | None = None):
+        """``codec``: a ``common.wire.packet.Codec`` with the sides' key: arrivals are checked
+        before they are queued (module docstring); None queues any payload up to
+        ``bounds.max_payload_bytes`` (unit tests). ``commands``: the ``CommandVerifier`` of
+        ``netem/config`` messages (``config_key``); None accepts untagged ones only (no key)."""
+        from common.runtime.commands import CommandVerifier
+
+        self.bounds = bounds = bounds or RelayBounds()
+        for d in DIRECTIONS:   # the scenario's own settings are held to the same bounds
+            bounds.check(getattr(network, d), f"network.{d}")
+        self.codec = codec
+        self.commands = commands if commands is not None else CommandVerifier(None)
+        self.config_key = config_key
+        self.refused = {d: {} for d in DIRECTIONS}   # arrivals dropped before the queue, by reason
+        self._sessions = {d: {} for d in DIRECTIONS}   # sender nonce -> its last seq queued
         seed_m2s, seed_s2m = derive_seeds(network.seed, 2)   # as the lockstep
         self.emulators = {"m2s": Emulator(network.m2s, seed_m2s), "s2m": Emulator(network.s2m, seed_s2m)}
         self.publish = publish
@@ -145,8 +228,41 @@ class Relay:
         self.realtime_message = "not requested"
 
     # -- arrivals (zenoh threads) ----------------------------------------------------
-    def arrive(self, direction: str, payload: bytes) -> None:
+    def _refuse(self, direction: str, reason: str) -> None:
+        r = self.refused[direction]
+        r[reason] = r.get(reason, 0) + 1
+
+    def arrive(self, direction: str, payload: bytes) -> bool:
+        """Queue one arrival in ``direction``'s emulator; False if refused (counted by reason)."""
+        if len(payload) > self.bounds.max_payload_bytes:
+            with self.cond:
+                self._refuse(direction, "long")
+            return False
+        codec = self.codec
+        if codec is not None:
+            try:   # outside the lock: the tag's HMAC holds up neither arrivals nor releases
+                fields = codec.decode_fields(payload)
+            except PacketError as exc:
+                with self.cond:
+                    self._refuse(direction, exc.reason)
+                return False
+            side, seq, nonce = fields[_SIDE], fields[_SEQ], fields[_SESSION]
         with self.cond:
+            if codec is not None:
+                if side is not SIDE_OF[direction]:
+                    self._refuse(direction, "wrong_side")
+                    return False
+                # a replayed packet (one already queued, or older than the last of its session)
+                # is refused here: a flood of the sender's own captured packets would otherwise
+                # pass the tag check and fill the queue
+                sessions = self._sessions[direction]
+                last = sessions.get(nonce)
+                if last is not None and not _seq_newer(seq, last):
+                    self._refuse(direction, "replayed")
+                    return False
+                if last is None and len(sessions) >= SESSIONS_KEPT:
+                    del sessions[next(iter(sessions))]   # the oldest session
+                sessions[nonce] = seq
             em = self.emulators[direction]
             em.send(payload, self.clock_ns())
             self.received[direction] += 1
@@ -154,12 +270,17 @@ class Relay:
             w = self._waiting_until
             if due is not None and (w is None or due < w):
                 self.cond.notify()
+        return True
 
-    def configure(self, data: bytes) -> bool:
+    def configure(self, data: bytes, attachment: bytes | None = None) -> bool:
+        """Apply one ``netem/config`` message; False if its tag (``commands``, counted there)
+        or its settings (``config_errors``) refuse it."""
+        if self.commands.check(self.config_key, data, attachment) is not None:
+            return False
         with self.cond:
             current = {d: em.impairment for d, em in self.emulators.items()}
         try:
-            new = parse_config_message(data, current)
+            new = parse_config_message(data, current, self.bounds)
         except ConfigError as exc:
             with self.cond:
                 self.config_errors += 1
@@ -262,13 +383,15 @@ class Relay:
             for d, em in self.emulators.items():
                 imp = em.impairment
                 out[d] = {**em.stats(percentiles=False), "netem": imp.to_netem(), "impairment": to_dict(imp),
-                          "received": self.received[d], "published": self.published[d]}
+                          "received": self.received[d], "published": self.published[d],
+                          "refused": dict(self.refused[d])}
                 if percentiles:
                     rings[d] = em.delay_samples()
             out["config_errors"] = self.config_errors
             out["config_applied"] = self.config_applied
             out["last_config_error"] = self.last_config_error
             out["publish_errors"] = self.publish_errors
+            out["commands"] = self.commands.stats()
             errors = self.errors.snapshot() if percentiles else None
             max_ns, n_errors = self.errors.max_ns, self.errors.count
         if percentiles:
@@ -313,17 +436,28 @@ def run(args: argparse.Namespace) -> int:
     from common.runtime.recording import STATE_JSON_SCHEMA
     from common.runtime.shell import StopFlag, log
     from common.runtime.transport import Keys, declare_alive, open_session
-    from common.runtime.auth import resolve_key
+    from common.runtime.auth import key_policy, resolve_key
     from common.wire.packet import Codec, PacketError
 
     sc = load_from_args(args)
     network = NetworkFlags.from_args(args).apply(sc.network)
+    for d in DIRECTIONS:   # before anything opens (Relay checks them again)
+        RelayBounds().check(getattr(network, d), f"network.{d}")
     if not args.spin_us >= 0:
         raise UserError("--spin-us must be >= 0")
     if args.spin_allowance_us is not None and not args.spin_allowance_us >= 0:
         raise UserError("--spin-allowance-us must be >= 0 or 'off'")
     zcfg = zenoh_config_for("netem", args, sc.zenoh)
     keys = Keys.for_config(zcfg)
+    # as master and slave (common.runtime.shell): keyless beyond loopback only with --insecure,
+    # refused here, before any session or socket is opened
+    key = resolve_key(sc.realtime)
+    no_key = key_policy("netem", key, zcfg, bool(getattr(args, "insecure", False)))
+    if no_key:
+        log("netem", no_key, err=True)
+    from common.runtime.commands import CommandVerifier, attachment_of
+    verifier = CommandVerifier(key)
+    arrival_codec = Codec(key)
     out_keys = {"m2s": keys.net_master_state, "s2m": keys.net_slave_state}
     recorder = None
     if args.record:
@@ -350,7 +484,7 @@ def run(args: argparse.Namespace) -> int:
         on_release = None
         ch_stats = None
         if recorder is not None:
-            codec = Codec(resolve_key(sc.realtime))
+            codec = Codec(key)
             chans = {d: recorder.channel(k, "bilateral.StatePacket", STATE_JSON_SCHEMA) for d, k in out_keys.items()}
             ch_stats = recorder.channel(keys.netem_stats, "bilateral.NetemStats", {"type": "object"})
 
@@ -361,10 +495,12 @@ def run(args: argparse.Namespace) -> int:
                     recorder.write(chans[d], {"error": exc.reason})
 
         relay = Relay(network, lambda d, b: pubs[d].put(b), spin_us=args.spin_us, on_release=on_release,
-                      spin_allowance_us=args.spin_allowance_us)
+                      spin_allowance_us=args.spin_allowance_us, codec=arrival_codec, commands=verifier,
+                      config_key=keys.netem_config)
         subs = [session.declare_subscriber(keys.master_state, lambda s: relay.arrive("m2s", s.payload.to_bytes())),
                 session.declare_subscriber(keys.slave_state, lambda s: relay.arrive("s2m", s.payload.to_bytes())),
-                session.declare_subscriber(keys.netem_config, lambda s: relay.configure(s.payload.to_bytes()))]
+                session.declare_subscriber(keys.netem_config,
+                                           lambda s: relay.configure(s.payload.to_bytes(), attachment_of(s)))]
         gc.collect()   # start-up's objects out of the collector's sight (see common.runtime.shell)
         gc.freeze()
         relay.start()
