@@ -23,7 +23,7 @@ from common.runtime.transport import Keys
 from common.scenario import load_scenario
 from common.wire.packet import Codec, Side
 from common.wire.sender import StateSender
-from netem.relay import RelayBounds, Relay, parse_config_message
+import netem.relay as nr
 
 KEY = b"command-key-for-the-tests-0123456789"
 OTHER = b"not-the-key-of-this-run-9876543210"
@@ -100,7 +100,7 @@ def test_put_command_tags_the_put():
 
 def _relay(key=KEY, overrides=(), **kw):
     sc = load_scenario("paper", ['network.m2s="delay 100ms"', 'network.s2m="delay 100ms"', *overrides])
-    return Relay(sc.network, lambda d, b: None, codec=Codec(key), commands=CommandVerifier(key),
+    return nr.Relay(sc.network, lambda d, b: None, codec=Codec(key), commands=CommandVerifier(key),
                  config_key=KEYS.netem_config, **kw)
 
 
@@ -226,14 +226,14 @@ def test_an_untagged_or_forged_flood_never_pushes_a_real_packet_out_of_the_queue
                              "replayed": 500, "wrong_side": 500}, st["refused"]
 
     sc = load_scenario("paper", lim)
-    blind = Relay(sc.network, lambda d, b: None, clock_ns=lambda: clock[0])   # codec=None: no check
+    blind = nr.Relay(sc.network, lambda d, b: None, clock_ns=lambda: clock[0])   # codec=None: no check
     _flood(blind, _master_packets(KEY, 1234, 50), 60)
     bst = blind.stats(percentiles=False)["m2s"]
     assert bst["dropped_limit"] > 0 and bst["refused"] == {"long": 500}
 
 
 def test_a_restarted_sender_is_queued_and_the_sequence_wraps():
-    from netem.relay import _seq_newer
+    _seq_newer = nr._seq_newer
 
     relay = _relay()
     assert all(relay.arrive("m2s", p) for p in _master_packets(KEY, 1, 3))
@@ -257,7 +257,7 @@ def test_netem_settings_beyond_the_bounds_are_refused_with_the_reason(msg, field
 
     cur = {"m2s": Impairment(delay_ms=100.0), "s2m": Impairment(delay_ms=100.0)}
     with pytest.raises(ConfigError) as exc:
-        parse_config_message(json.dumps(msg).encode(), cur)
+        nr.parse_config_message(json.dumps(msg).encode(), cur)
     assert exc.value.field == field and bound in exc.value.reason
     relay = _relay()
     att = CommandSigner(KEY).attachment(KEYS.netem_config, json.dumps(msg).encode())
@@ -268,7 +268,7 @@ def test_netem_settings_beyond_the_bounds_are_refused_with_the_reason(msg, field
 
 
 def test_the_bounds_themselves_are_accepted_and_a_scenario_beyond_them_is_refused():
-    b = RelayBounds()
+    b = nr.RelayBounds()
     assert (b.max_delay_ms, b.max_limit_packets, b.max_payload_bytes) == (10_000.0, 100_000, 296)
     relay = _relay()
     ok = b'{"m2s": "delay 9s 1s limit 100000"}'
