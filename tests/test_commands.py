@@ -139,10 +139,12 @@ def test_side_control_untagged_forged_or_replayed_has_no_effect_and_is_counted()
     signer = CommandSigner(KEY)
     att = signer.attachment(KEYS.control, msg)
     node.commands.append(("control", msg))                                              # untagged
+    node.step()
+    assert node.resets == 0 and node.core.j == 21
     node.commands.append(("control", msg, CommandSigner(OTHER).attachment(KEYS.control, msg)))  # forged
     node.commands.append(("control", msg, signer.attachment(KEYS.master_operator, msg)))  # another key's tag
     node.step()
-    assert node.resets == 0 and node.core.j == 21
+    assert node.resets == 0 and node.core.j == 22
     node.commands.append(("control", msg, att))                                         # genuine
     node.step()
     assert node.resets == 1
@@ -160,10 +162,12 @@ def test_master_operator_untagged_or_replayed_drag_has_no_effect_and_is_counted(
     pause = json.dumps({"mode": "pause"}).encode()
     signer = CommandSigner(KEY)
     att = signer.attachment(KEYS.master_operator, drag)
-    node.commands.append(("force", drag))
+    op = node.force_source
+    node.commands.append(("force", drag))                                                # untagged
+    node.step()
+    assert op.mode == "script" and op.target is None and op.accepted == 0
     node.commands.append(("force", drag, CommandSigner(OTHER).attachment(KEYS.master_operator, drag)))
     node.step()
-    op = node.force_source
     assert op.mode == "script" and op.target is None and op.stiffness_npm == 200 and op.accepted == 0
     node.commands.append(("force", drag, att))
     node.commands.append(("force", pause, signer.attachment(KEYS.master_operator, pause)))
