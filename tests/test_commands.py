@@ -328,3 +328,145 @@ def test_bilateral_netem_process_refuses_a_non_loopback_listen_without_a_key():
                         "--duration-s", "2"], env=env, cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode != 0 and "no key" in p.stderr and "--insecure" in p.stderr, (p.returncode, p.stderr)
     assert set(COMMAND_REASONS) == {"missing_tag", "unexpected_tag", "bad_tag", "replayed"}
+
+
+# ------------------------------------------------------------------ real processes
+
+def _zenoh_peer(port_self, *ports):
+    from common.runtime.transport import ZenohConfig, open_session
+    return open_session(ZenohConfig(listen=(f"tcp/127.0.0.1:{port_self}",),
+                                    connect=tuple(f"tcp/127.0.0.1:{p}" for p in ports)))
+
+
+def _latest(lock, box, pred, timeout_s):
+    import time
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        with lock:
+            m = box[-1] if box else None
+        if m is not None and pred(m):
+            return m
+        time.sleep(0.05)
+    with lock:
+        return box[-1] if box else None
+
+
+@pytest.mark.integration
+def test_relay_process_untagged_flood_drops_no_real_packet_and_config_needs_the_tag(tmp_path):
+    """A keyed ``bilateral netem`` (delay 300 ms, the default queue limit of 1000 packets) gets
+    600 genuine master packets (200 a second, BLOCK: none lost on the way) while a stranger
+    floods ``master/state`` with untagged packets as fast as it can. Counters only: every
+    genuine packet queued, none dropped by the limit (600 < 1000 whatever the scheduling),
+    the flood refused as ``missing_tag``. Then an untagged and a forged ``netem/config`` change
+    nothing and are counted; the tagged one applies."""
+    import threading
+    import time
+
+    import zenoh
+
+    from common.runtime.transport import free_tcp_port, wait_for_peer
+    from tests.proc_util import Procs, endpoints
+
+    ports = {n: free_tcp_port() for n in ("netem", "test")}
+    procs = Procs(tmp_path)
+    key_text = KEY.decode()
+    session = None
+    try:
+        procs.start("netem", ["-m", "netem", *endpoints(ports, "netem"), "--duration-s", "60",
+                              "--set", f'realtime.key="{key_text}"',
+                              "--set", 'network.m2s="delay 300ms"', "--spin-us", "0"])
+        session = _zenoh_peer(ports["test"], ports["netem"])
+        assert wait_for_peer(session, KEYS, "netem", 20), procs.log("netem")
+        lock, stats = threading.Lock(), []
+
+        def on_stats(s):
+            with lock:
+                stats.append(json.loads(s.payload.to_bytes()))
+
+        sub = session.declare_subscriber(KEYS.netem_stats, on_stats)  # noqa: F841
+        assert _latest(lock, stats, lambda m: True, 10) is not None
+        real = session.declare_publisher(KEYS.master_state, congestion_control=zenoh.CongestionControl.BLOCK)
+        flood = session.declare_publisher(KEYS.master_state)
+        genuine = _master_packets(KEY, 4242, 600)
+        junk = _master_packets(None, 99, 64)
+        stop = threading.Event()
+        flooded = [0]
+
+        def flooder():
+            while not stop.is_set():
+                for p in junk:
+                    flood.put(p)
+                flooded[0] += len(junk)
+
+        t = threading.Thread(target=flooder, daemon=True)
+        t.start()
+        t_next = time.monotonic()
+        for p in genuine:
+            real.put(p)
+            t_next += 0.005
+            time.sleep(max(0.0, t_next - time.monotonic()))
+        stop.set()
+        t.join(5)
+        m = _latest(lock, stats, lambda m: m["m2s"]["received"] >= 600
+                    and m["m2s"].get("refused", {}).get("missing_tag", 0) > 0, 20)
+        m2s = m["m2s"]
+        m2s.setdefault("refused", {})   # (a relay without the check has no such counter)
+        print("FLOOD", json.dumps({"flooded_puts": flooded[0], "refused": m2s["refused"],
+                                   "received": m2s["received"], "dropped_limit": m2s["dropped_limit"]}))
+        assert m2s["received"] == 600 and m2s["dropped_limit"] == 0, m2s
+        assert m2s["refused"].get("missing_tag", 0) > 1000 and set(m2s["refused"]) == {"missing_tag"}, m2s
+
+        evil = b'{"m2s": "delay 9000ms"}'
+        session.put(KEYS.netem_config, evil)
+        session.put(KEYS.netem_config, evil, attachment=CommandSigner(OTHER).attachment(KEYS.netem_config, evil))
+        m = _latest(lock, stats, lambda m: sum(m["commands"]["dropped"].values()) >= 2, 10)
+        assert m["commands"]["dropped"] == {"missing_tag": 1, "unexpected_tag": 0, "bad_tag": 1, "replayed": 0}, m
+        assert m["m2s"]["impairment"]["delay_ms"] == 300 and m["config_applied"] == 0
+        put_command(session, KEYS.netem_config, b'{"m2s": "delay 50ms"}', CommandSigner(KEY))
+        m = _latest(lock, stats, lambda m: m["config_applied"] == 1, 10)
+        assert m["m2s"]["impairment"]["delay_ms"] == 50, m
+    finally:
+        if session is not None:
+            session.close()
+        procs.stop_all()
+
+
+@pytest.mark.integration
+def test_side_process_drops_an_untagged_reset_and_takes_the_tagged_one(tmp_path):
+    """A keyed slave alone (no master: it steps in its safe state and sends telemetry). An
+    untagged and a forged reset on ``control`` are counted in its telemetry and reset nothing;
+    the tagged one resets it once."""
+    import threading
+
+    from common.runtime.transport import free_tcp_port, wait_for_peer
+    from tests.proc_util import Procs, endpoints
+
+    ports = {n: free_tcp_port() for n in ("slave", "test")}
+    procs = Procs(tmp_path)
+    session = None
+    try:
+        procs.start("slave", ["-m", "slave", *endpoints(ports, "slave"), "--duration-s", "60",
+                              "--set", f'realtime.key="{KEY.decode()}"', "--set", "realtime.use_netem=false"])
+        session = _zenoh_peer(ports["test"], ports["slave"])
+        assert wait_for_peer(session, KEYS, "slave", 30), procs.log("slave")
+        lock, tel = threading.Lock(), []
+
+        def on_tel(s):
+            with lock:
+                tel.append(json.loads(s.payload.to_bytes()))
+
+        sub = session.declare_subscriber(KEYS.slave_telemetry, on_tel)  # noqa: F841
+        assert _latest(lock, tel, lambda m: True, 30) is not None, procs.log("slave")
+        reset = json.dumps({"command": "reset"}).encode()
+        session.put(KEYS.control, reset)
+        session.put(KEYS.control, reset, attachment=CommandSigner(OTHER).attachment(KEYS.control, reset))
+        m = _latest(lock, tel, lambda m: sum(m["commands_dropped"].values()) >= 2, 10)
+        assert m["commands_dropped"] == {"missing_tag": 1, "unexpected_tag": 0, "bad_tag": 1, "replayed": 0}, m
+        assert m["resets"] == 0
+        put_command(session, KEYS.control, reset, CommandSigner(KEY))
+        m = _latest(lock, tel, lambda m: m["resets"] >= 1, 10)
+        assert m["resets"] == 1, m
+    finally:
+        if session is not None:
+            session.close()
+        procs.stop_all()
