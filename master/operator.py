@@ -13,7 +13,9 @@
 Live commands arrive on ``bilateral/<session>/master/operator`` as JSON
 ``{"mode": "script"|"pause"|"drag", "target": [x, y, phi], "stiffness_npm": 200,
 "damping_nspm": 20}``; ``target`` is required for drag, the gains are optional and
-persist. An invalid message is counted (``invalid``) and ignored.
+persist. An invalid message is counted (``invalid``) and ignored. With a key, a message whose
+tag (``common.runtime.commands``) is missing, wrong or replayed never reaches ``handle``: the
+side's loop drops it first and counts it (telemetry ``commands_dropped``).
 """
 from __future__ import annotations
 

@@ -233,3 +233,66 @@ def test_router_acl_each_arm_publishes_only_its_own_keys(tmp_path):
         assert min(counts.values()) >= 50, counts  # the own samples after the forged ones arrived
     finally:
         _teardown(sessions, procs)
+
+
+def test_router_acl_each_process_declares_only_its_own_liveliness_token(tmp_path):
+    """A `viewer` (or the slave) declaring the master's liveliness token is refused at the
+    router: the monitor never sees `alive/master` until the `master` user declares it (the
+    reference, same run: the path works)."""
+    port = free_tcp_port()
+    procs = Procs(tmp_path)
+    users = _write_users(tmp_path)
+    ep = f"tcp/127.0.0.1:{port}"
+    keys = Keys()
+    sessions = []
+
+    def client(user):
+        deadline = time.monotonic() + 15
+        while True:  # until the router listens
+            try:
+                s = open_session(ZenohConfig(mode="client", connect=(ep,), user=user, password=f"pw-{user}"))
+                sessions.append(s)
+                return s
+            except UserError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+
+    try:
+        procs.start("router", ["-m", "common.cli", "router", "--listen", ep, "--users-file", str(users),
+                               "--user", "master", "--password", "pw-master",
+                               "--acl", str(ROOT / "common" / "runtime" / "acl_example.json5"), "--duration-s", "40"])
+        seen, lock = [], threading.Lock()
+
+        def on_alive(sample):
+            with lock:
+                seen.append((str(sample.key_expr), str(sample.kind)))
+
+        monitor = client("viewer")
+        sub = monitor.liveliness().declare_subscriber(keys.alive_all, on_alive, history=True)  # noqa: F841
+        fake = [client("viewer").liveliness().declare_token(keys.alive("master")),
+                client("slave").liveliness().declare_token(keys.alive("master"))]
+        own_slave = client("slave").liveliness().declare_token(keys.alive("slave"))
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:   # the slave's own token: the monitor is subscribed
+            with lock:
+                if any(k == keys.alive("slave") for k, _ in seen):
+                    break
+            time.sleep(0.05)
+        time.sleep(1.0)
+        with lock:
+            before = list(seen)
+        assert (keys.alive("slave"), "SampleKind.PUT") in before, before
+        assert not any(k == keys.alive("master") for k, _ in before), before
+        real = client("master").liveliness().declare_token(keys.alive("master"))
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            with lock:
+                if any(k == keys.alive("master") for k, _ in seen):
+                    break
+            time.sleep(0.05)
+        with lock:
+            assert any(k == keys.alive("master") for k, _ in seen), seen
+        del fake, own_slave, real
+    finally:
+        _teardown(sessions, procs)

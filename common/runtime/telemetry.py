@@ -27,6 +27,8 @@ Added by the real-time sides (common.runtime.side_loop.SideLoop), beyond ``build
   sample_time_ns     monotonic sample time of step j (what the state packet carries)
   peer_alive         the peer's liveliness token is visible
   resets, divergences, invalid_control   run-level counters
+  commands_dropped   commands refused for their tag, by reason: missing_tag, unexpected_tag,
+                     bad_tag, replayed (common.runtime.commands)
   sim_time_s, wall_time_s   simulated and wall time at the end of the last step done
                      (equal to within a step: late steps integrate the periods they missed)
   late_steps, caught_up_steps, max_late_ms   steps that started after their deadline, the
