@@ -24,10 +24,11 @@ stats; it never stops the relay.
 
 Arrivals are checked before they are queued (``Relay.arrive`` with a ``codec``): at most
 ``RelayBounds.max_payload_bytes`` long (``long``), a valid state packet for the relay's key
-(``Codec.decode_fields``: CRC, tag ...), of the direction's side (``wrong_side``), and newer
-than the last packet of its sender session (``replayed``: a replay of a captured packet). What
-fails is dropped and counted by reason (``refused`` per direction) and never takes a place in
-the emulator's queue, so a flood of forged or replayed packets cannot push the real ones out.
+(``Codec.decode_fields``: CRC, tag ...), of the direction's side (``wrong_side``), and, with a
+key, newer than the last packet of its sender session (``replayed``: a replay of a captured
+packet). What fails is dropped and counted by reason (``refused`` per direction) and never takes
+a place in the emulator's queue, so a flood of forged or replayed packets cannot push the real
+ones out.
 """
 from __future__ import annotations
 
@@ -64,8 +65,7 @@ SESSIONS_KEPT = 64   # sender sessions (nonces) per direction whose last seq the
 class RelayBounds:
     """What the relay accepts of an emulator setting and of an arrival, so that its memory
     stays bounded whatever a command asks for: a direction queues at most
-    ``max_limit_packets`` payloads of at most ``max_payload_bytes`` (100,000 x 296 B of
-    payload, about 60 MB with the queue's per-packet bookkeeping, two directions).
+    ``max_limit_packets`` payloads of at most ``max_payload_bytes``.
 
     Parameters
     ----------
@@ -77,8 +77,9 @@ class RelayBounds:
         The most ``limit_packets`` may be, packets: 10x the packets in flight at
         ``max_delay_ms`` and 1 kHz (room for duplication and a rate's queue).
     max_payload_bytes : int
-        The longest arrival queued, bytes: twice a tagged state packet (148 B), room for one
-        more packet version. Every valid packet today is 132 or 148 bytes.
+        The longest arrival queued, bytes: twice a tagged state packet
+        (``TAGGED_PACKET_SIZE``), room for one more packet version; a valid packet is
+        ``PACKET_SIZE`` or ``TAGGED_PACKET_SIZE`` long.
     """
 
     max_delay_ms: float = 10_000.0
@@ -252,9 +253,13 @@ class Relay:
                 if side is not SIDE_OF[direction]:
                     self._refuse(direction, "wrong_side")
                     return False
+            if codec is not None and codec.key is not None:
                 # a replayed packet (one already queued, or older than the last of its session)
                 # is refused here: a flood of the sender's own captured packets would otherwise
-                # pass the tag check and fill the queue
+                # pass the tag check and fill the queue. Only with a key: without one anybody
+                # can make a packet with the sender's nonce and a far-ahead seq, and the filter
+                # would then refuse the sender's own next packets (the side's link, which
+                # looks at more than the seq, judges keyless streams)
                 sessions = self._sessions[direction]
                 last = sessions.get(nonce)
                 if last is not None and not _seq_newer(seq, last):

@@ -273,7 +273,8 @@ def test_netem_settings_beyond_the_bounds_are_refused_with_the_reason(msg, field
 
 def test_the_bounds_themselves_are_accepted_and_a_scenario_beyond_them_is_refused():
     b = nr.RelayBounds()
-    assert (b.max_delay_ms, b.max_limit_packets, b.max_payload_bytes) == (10_000.0, 100_000, 296)
+    from common.wire.packet import TAGGED_PACKET_SIZE
+    assert (b.max_delay_ms, b.max_limit_packets, b.max_payload_bytes) == (10_000.0, 100_000, 2 * TAGGED_PACKET_SIZE)
     relay = _relay()
     ok = b'{"m2s": "delay 9s 1s limit 100000"}'
     assert relay.configure(ok, CommandSigner(KEY).attachment(KEYS.netem_config, ok))
@@ -470,3 +471,17 @@ def test_side_process_drops_an_untagged_reset_and_takes_the_tagged_one(tmp_path)
         if session is not None:
             session.close()
         procs.stop_all()
+
+
+def test_keyless_relay_checks_the_format_but_keeps_no_sequence_filter():
+    """Without a key anybody can make a packet with the master's nonce and a far-ahead seq: a
+    keyless relay must not let one refuse the master's own next packets (the link judges)."""
+    relay = _relay(key=None)
+    real = _master_packets(None, 9, 5)
+    forged_ahead = StateSender(Side.MASTER, Codec(None), 9)
+    forged_ahead.seq = 10**6
+    assert relay.arrive("m2s", forged_ahead.encode(0, 0, (0.0,) * 6, False))
+    assert all(relay.arrive("m2s", p) for p in real)
+    assert not relay.arrive("m2s", _master_packets(KEY, 9, 1)[0])       # tagged, and no key: refused
+    assert not relay.arrive("m2s", b"\xff" * 132)
+    assert relay.stats(percentiles=False)["m2s"]["refused"] == {"unexpected_tag": 1, "bad_magic": 1}
