@@ -249,10 +249,9 @@ class Relay:
                 return False
             side, seq, nonce = fields[_SIDE], fields[_SEQ], fields[_SESSION]
         with self.cond:
-            if codec is not None:
-                if side is not SIDE_OF[direction]:
-                    self._refuse(direction, "wrong_side")
-                    return False
+            if codec is not None and side is not SIDE_OF[direction]:
+                self._refuse(direction, "wrong_side")
+                return False
             if codec is not None and codec.key is not None:
                 # a replayed packet (one already queued, or older than the last of its session)
                 # is refused here: a flood of the sender's own captured packets would otherwise
