@@ -24,9 +24,9 @@ A receiver (``CommandVerifier``) drops, counts by reason (``COMMAND_REASONS``) a
 - ``missing_tag``: it has a key and the command has no attachment;
 - ``unexpected_tag``: it has no key and the command is tagged (a keyed sender: mismatched setup);
 - ``bad_tag``: an attachment of the wrong size or magic, or a MAC that does not verify;
-- ``replayed``: a valid tag whose counter is not above the last one accepted from that sender,
-  or older than ``MAX_AGE_S`` by the receiver's wall clock (a capture replayed to a receiver
-  started after it: it cannot know the sender's last counter).
+- ``replayed``: a valid tag whose counter is not above the last one accepted from that sender
+  on that key expression, or older than ``MAX_AGE_S`` by the receiver's wall clock (a capture
+  replayed to a receiver started after it: it cannot know the sender's last counter).
 Without a key (``--insecure``, or loopback with no key) commands go untagged and are accepted,
 as the state packets are.
 """
