@@ -42,6 +42,7 @@ CORE_MODULES = [
     "common.control.side",
     "common.control.sliding_mode",
     "common.control.wave",
+    "common.control.model_mediated",
     "common.kinds",
     "common.metrics",
     "netem.core",

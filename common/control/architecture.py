@@ -216,6 +216,10 @@ class MasterCoupling:
             The slave's E_in of the left flow so far (J).
         safe : bool
             The master is in its safe state: nothing is rendered.
+        peer_model : tuple of 5 float, optional
+            The slave's surface model from the link; read by the model-mediated master only.
+        operator_force : sequence of float, optional
+            F_h from the master's force sensor (N); read by the model-mediated master only.
 
         Returns
         -------
@@ -318,6 +322,10 @@ class SlaveCoupling:
             The slave's sensed F_e (N, N, N m).
         safe : bool
             The slave is in its safe state: the commanded velocity is 0.
+        own : sequence of 6 float, optional
+            The slave's own estimate (chi^, chi_dot^); read by the model-mediated slave only.
+        peer_model : tuple of 5 float, optional
+            The model the master renders, from the link; read by the model-mediated slave only.
 
         Returns
         -------

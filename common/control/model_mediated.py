@@ -147,7 +147,20 @@ class ModelMaster(MasterCoupling):
 
     @staticmethod
     def stored_j(model, x) -> float:
-        """1/2 K d^2 of ``model`` at position ``x`` (J): the energy its spring holds."""
+        """The energy a model's spring holds at a position.
+
+        Parameters
+        ----------
+        model : tuple of 5 float
+            (n_x, n_y, c, K, B): unit normal, offset (m), stiffness (N/m), damping (N s/m).
+        x : sequence of float
+            The master's position (x, y; m).
+
+        Returns
+        -------
+        float
+            1/2 K d^2 at depth d = n . x - c > 0 (J); 0 outside or without a model.
+        """
         d = model[0] * x[0] + model[1] * x[1] - model[2]
         return 0.5 * model[3] * d * d if d > 0.0 and model[3] > 0.0 else 0.0
 
@@ -214,6 +227,18 @@ class ModelMaster(MasterCoupling):
         return (x_hat[0], x_hat[1], x_peer[2], x_hat[3], x_hat[4], x_peer[5]), (f[0], f[1], 0.0)
 
     def render(self, v, peer_force, peer_wave) -> tuple:
+        """Not used: the model master renders its model in ``step``, from its own position.
+
+        Parameters
+        ----------
+        v, peer_force, peer_wave
+            As ``MasterCoupling.render``.
+
+        Returns
+        -------
+        tuple
+            Never: it raises ``NotImplementedError``.
+        """
         raise NotImplementedError("ModelMaster renders its model in step")
 
 
@@ -237,10 +262,31 @@ class ModelSlave(VelocityCommandSlave):
         self._press = None  # the reference's depth while the master presses into its model (m)
 
     def step(self, x_d, peer_wave, peer_energy_j: float, force_e, safe: bool, own=None, peer_model=None):
-        """``VelocityCommandSlave.step``, then the estimate from ``own`` (the slave's estimate,
-        chi^ first) and ``force_e``; while the master is inside the model it renders
-        (``peer_model``) at depth d_r, the reference along n is the estimated surface plus d_r;
-        its depth is bounded to ``model_max_force_n`` / K (``x_sd`` moved with it)."""
+        """``VelocityCommandSlave.step``, then the estimate from ``own`` and ``force_e``; while the
+        master is inside the model it renders (``peer_model``) at depth d_r, the reference along n
+        is the estimated surface plus d_r (plus the admittance's push); its depth is bounded to
+        ``model_max_force_n`` / K (``x_sd`` moved with it).
+
+        Parameters
+        ----------
+        x_d : sequence of 6 float
+            The master's state from the link.
+        peer_wave, peer_energy_j
+            As ``SlaveCoupling.step`` (unused here).
+        force_e : sequence of 3 float
+            The slave's sensed (or estimated) F_e (N).
+        safe : bool
+            The slave is in its safe state.
+        own : sequence of 6 float, optional
+            The slave's own estimate (chi^, chi_dot^): the estimator's position.
+        peer_model : tuple of 5 float, optional
+            The model the master renders, from the link.
+
+        Returns
+        -------
+        x_d, x_d_next : tuple of 6 float
+            The slave controller's reference for j and j + 1.
+        """
         xd, xdn = super().step(x_d, peer_wave, peer_energy_j, force_e, safe)
         if own is not None:
             self.model = self.estimator.step((own[0], own[1]), (force_e[0], force_e[1]))
