@@ -13,16 +13,30 @@ Threads (the shape viser's and zenoh's docs suggest):
   thread reads; callbacks from server-side assignments (``event.client is None``)
   are ignored, so syncing a slider to the relay never echoes a config back.
 
-Control (netem settings, operator, reset) is for loopback: served on 127.0.0.1 (the
-default) every client may use it. Served beyond loopback the dashboard is view-only and
-says so, unless ``--allow-remote-control``: then a client controls only if it opened the
-printed URL, whose websocket path carries a fresh random token (``control_allowed``).
+Access (``origin_allowed``, ``control_allowed``, ``Dashboard._guard_connections``), the
+way Jupyter guards its server:
+- a websocket whose ``Origin`` is not this dashboard's own page (its host:port; on a loopback
+  bind any of 127.0.0.1, localhost, [::1]) is closed before it gets or sends anything, and
+  counted (``refused_origins``): a page of another site cannot drive or watch the arm;
+- only a client whose websocket path is ``/<token>`` controls. The token is random per start
+  (or handed down by ``bilateral demo`` in ``BILATERAL_DASHBOARD_TOKEN``), compared in
+  constant time and shown only in the printed URL, on loopback too: a local process of
+  another user, which can forge any Origin, gets a view. Served beyond loopback without
+  ``--allow-remote-control`` there is no token and every client views;
+- a client without control is view-only at viser's message layer: none of its messages
+  reaches the shared GUI or scene (counted in ``refused_controls``; its own copy of a
+  widget it moved is put back), so it cannot change a slider, an input or the gizmo that
+  others see, let alone post;
+- what is a viewer's own is per client (``Viewer``): its pause of the plots and its drag
+  target inputs.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+import os
 import signal
 import threading
 import time
@@ -60,6 +74,8 @@ SLIDER_SYNC_HOLD_S = 2.0    # a slider the user touched is not overwritten from 
 MODE_HOLD_S = 3.0           # nor the mode dropdown from the master's telemetry (it echoes within ~0.1 s)
 TARGET_HOLD_S = 10.0        # nor the target inputs while the user is typing them
 TARGET_UNITS = {"x": "m", "y": "m", "phi": "rad"}
+TOKEN_ENV = "BILATERAL_DASHBOARD_TOKEN"   # a token handed down by `bilateral demo` (environment only)
+REFUSALS_LOGGED = 10        # refused origins / controls printed one by one, then every 100th
 SCENE_KEY = ("3D view: **blue** master, **orange** slave; the key under the arms says what the "
              "spheres, the thin lines and grey arms mean.")
 # The key drawn in the scene under the arms (the grid ends at y = -6): (row, text); its glyphs
@@ -105,16 +121,95 @@ def is_loopback_host(host: str) -> bool:
         return False
 
 
-def control_allowed(loopback: bool, token: str | None, ws_path: str | None) -> bool:
-    """May a client use the controls? On loopback yes; beyond it only with remote control
-    allowed (a token) and the client's websocket path ``/<token>``."""
-    if loopback:
+def _local_names() -> set[str]:
+    """This machine's own names, as a browser on the LAN may type them."""
+    import socket
+
+    names = set()
+    for name in (socket.gethostname(), socket.getfqdn()):
+        if name:
+            names |= {name.lower(), name.lower().split(".")[0] + ".local"}
+    return names
+
+
+def _split_host_port(netloc: str | None, default_port: int | None) -> tuple[str, int | None] | None:
+    """("host", port) of a Host header or an origin's netloc (brackets of IPv6 stripped,
+    host lower case), None if it does not parse."""
+    from urllib.parse import urlsplit
+
+    if not netloc:
+        return None
+    try:
+        u = urlsplit("//" + netloc)
+        port = u.port if u.port is not None else default_port
+    except ValueError:
+        return None
+    return (u.hostname or "").lower(), port
+
+
+def origin_allowed(origin: str | None, host_header: str | None, bind_host: str, port: int) -> bool:
+    """May a websocket with this ``Origin`` header connect at all? Only this dashboard's own
+    page: http(s)://host:``port``, where host is a loopback name or address (127.0.0.1,
+    localhost, [::1]) on a loopback or wildcard bind; beyond loopback also the name or
+    address the websocket itself reached (``Host``), if that is an IP address or one of this
+    machine's names (a DNS-rebinding page names its own domain in both headers). No Origin
+    at all is not a browser (browsers always send one): such a client may connect, and the
+    token alone decides whether it controls."""
+    import ipaddress
+    from urllib.parse import urlsplit
+
+    if origin is None:
         return True
-    if not token or ws_path is None:
+    try:
+        u = urlsplit(origin.strip())
+    except ValueError:
         return False
+    if u.scheme not in ("http", "https") or u.path not in ("", "/") or u.query or u.username:
+        return False  # "null" (a sandboxed frame, a file), other schemes
+    got = _split_host_port(u.netloc, 443 if u.scheme == "https" else 80)
+    if got is None or got[1] != port or not got[0]:
+        return False
+    name = got[0]
+    wildcard = bind_host.strip("[]") in ("0.0.0.0", "::", "")
+    if is_loopback_host(name):
+        return is_loopback_host(bind_host) or wildcard
+    if is_loopback_host(bind_host):
+        return False
+    reached = _split_host_port(host_header, port)
+    if reached is None or reached != (name, port):
+        return False
+    try:
+        ipaddress.ip_address(name)
+        return True
+    except ValueError:
+        return name in _local_names() or name == bind_host.lower()
+
+
+def control_allowed(token: str | None, ws_path: str | None) -> bool:
+    """May a client use the controls? Only with a token (none: the dashboard is view-only)
+    and the client's websocket path ``/<token>``, compared in constant time."""
     import hmac
 
-    return hmac.compare_digest(ws_path.rstrip("/").encode(), f"/{token}".encode())
+    if not token or ws_path is None:
+        return False
+    return hmac.compare_digest(ws_path.split("?", 1)[0].rstrip("/").encode(), f"/{token}".encode())
+
+
+@dataclasses.dataclass
+class Viewer:
+    """One connected browser's own GUI state: whether it controls, its pause of the plots
+    (a frozen copy of them in its page, the shared ones hidden there) and its drag target
+    inputs (typed, prefilled and sent per browser)."""
+
+    client: Any
+    control: bool
+    targets: list
+    pause: Any
+    paused_text: Any
+    paused: bool = False
+    frozen: list = dataclasses.field(default_factory=list)
+    touched_target: float = -1e9
+    prefill_key: tuple | None = ()
 
 
 def light_color(rgb) -> tuple[int, int, int]:
@@ -169,7 +264,7 @@ class Dashboard:
 
     def __init__(self, session, keys: Keys, *, host: str = "127.0.0.1", port: int = 8080,
                  rate_hz: float = 30.0, plot_hz: float = 15.0, window_s: float = 10.0,
-                 verbose: bool = False, allow_remote_control: bool = False):
+                 verbose: bool = False, allow_remote_control: bool = False, token: str | None = None):
         import secrets
 
         import viser
@@ -197,24 +292,29 @@ class Dashboard:
         self._thread: threading.Thread | None = None
         self._last_status = -1.0
         self._lock = threading.Lock()          # guards the flags below (GUI thread pool vs render)
-        self.paused = False
+        self._pause_lock = threading.Lock()    # one browser's pause or resume at a time
         self._reset_pending = False
         self._gizmo_to_master = False
         self._gizmo_target: list[float] | None = None
         self._touched: dict[tuple[str, str], float] = {}
         self._master_mode: str | None = None          # the master's mode at the last tick
         self._mode_differs_since: float | None = None  # since when the dropdown shows another
-        self._pause_label: str | None = None
         self.loopback = is_loopback_host(host)
-        self.token = secrets.token_urlsafe(16) if allow_remote_control and not self.loopback else None
-        self.view_only = not self.loopback and self.token is None
-        self._ws_paths: dict[int, str] = {}  # client id -> its websocket path (remote control)
-        self.refused_controls = 0
+        self.view_only = not self.loopback and not allow_remote_control
+        if token is not None and (len(token) < 16 or not all(c.isalnum() or c in "-_" for c in token)):
+            raise UserError("the dashboard token must be at least 16 URL-safe characters")
+        self.token = None if self.view_only else (token or secrets.token_urlsafe(16))
+        self._bind_host = host
+        self._ws_paths: dict[int, str] = {}  # client id -> its websocket path (without the query)
+        self._controllers: set[int] = set()  # client ids whose path carried the token
+        self._conns: dict[int, Any] = {}      # client id -> viser's connection (per-client messages)
+        self._viewers: dict[int, Viewer] = {}
+        self.refused_controls = 0   # messages of clients without control that would have acted
+        self.refused_origins = 0    # websockets closed for a foreign Origin
         self._texts_sent: list[tuple[str, str]] = []   # netem text posted (direction, text)
         self.netem_feedback = dm.NetemTextFeedback()
         self._look: dict[str, tuple[str, str]] = {}   # the arms' drawn condition
         self._gizmo_target_from_master: list[float] | None = None
-        self._prefill_key: tuple | None = ()            # the master's (mode, target) the inputs show
 
         try:
             self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
@@ -222,8 +322,7 @@ class Dashboard:
             raise UserError(f"cannot serve the dashboard on {host}:{port}: {exc}") from None
         self.server.gui.configure_theme(control_width="large", show_share_button=False,
                                         titlebar_content=None)
-        if self.token is not None:
-            self._track_ws_paths()
+        self._guard_connections()
         # docked, the panel takes its own column and the scene the free area beside it (floating,
         # it covered the slave in windows narrower than ~1,200 px)
         self.server.gui.main_panel.dock_right()
@@ -234,6 +333,8 @@ class Dashboard:
                            ("netem", keys.netem_stats)):
             self._subs.append(session.declare_subscriber(key, self._store(topic)))
         self._alive = declare_alive(session, keys, "dashboard")
+        self.server.on_client_connect(self._on_viewer_connect)
+        self.server.on_client_disconnect(self._on_viewer_disconnect)
 
     @property
     def url(self) -> str:
@@ -244,27 +345,100 @@ class Dashboard:
             return f"{base}/?websocket=ws://{host}:{self.server.get_port()}/{self.token}"
         return base
 
-    def _track_ws_paths(self) -> None:
-        """Remember each client's websocket path (viser's connection layer; if it is not
-        there, no remote client may control: fail closed)."""
-        ws = getattr(self.server, "_websock_server", None)
-        if ws is None or not hasattr(ws, "on_client_connect"):
-            return
+    def _log_refusal(self, n: int, text: str) -> None:
+        if n <= REFUSALS_LOGGED or n % 100 == 0:
+            print(f"bilateral dashboard: {text} ({n} so far)", flush=True)
 
-        def on_connect(conn) -> None:
-            c = getattr(ws, "_live_connections", {}).get(conn.client_id)
-            path = getattr(getattr(c, "request", None), "path", None)
-            if path is not None:
-                self._ws_paths[conn.client_id] = path.split("?", 1)[0]
+    def _guard_connections(self) -> None:
+        """Check each websocket as it opens, at viser's connection layer (its ``process_request``
+        is its HTTP server, so the check is its connect callback, awaited before the
+        connection gets or sends a message): a foreign Origin is closed; a path with the token
+        makes the client a controller. And let only controllers' messages reach the shared
+        GUI and scene. Without these hooks (another viser) the dashboard refuses to start."""
+        ws = getattr(self.server, "_websock_server", None)
+        needed = ("on_client_connect", "on_client_disconnect", "_live_connections",
+                  "_handle_incoming_message", "_incoming_handlers")
+        if ws is None or not all(hasattr(ws, a) for a in needed):
+            self.server.stop()
+            raise UserError("this viser has no connection hooks the dashboard's access control needs")
+        port = self.server.get_port()
+
+        async def on_connect(conn) -> None:
+            c = ws._live_connections.get(conn.client_id)
+            request = getattr(c, "request", None)
+            headers = getattr(request, "headers", None)
+            origin = headers.get("Origin") if headers is not None else None
+            host = headers.get("Host") if headers is not None else None
+            if headers is None or not origin_allowed(origin, host, self._bind_host, port):
+                self.refused_origins += 1
+                self._log_refusal(self.refused_origins, f"refused a websocket from origin {origin!r} "
+                                  f"(not this dashboard's page)")
+                async def nothing(client_id, message) -> None:
+                    return None
+
+                # frames it sent before the close are still read: they reach nothing, not
+                # even its own camera handler (viser would make it a client)
+                conn._handle_incoming_message = nothing
+                if c is not None:
+                    await c.close(1008, "origin not allowed")
+                return
+            path = (getattr(request, "path", None) or "").split("?", 1)[0]
+            self._ws_paths[conn.client_id] = path
+            self._conns[conn.client_id] = conn
+            if control_allowed(self.token, path):
+                self._controllers.add(conn.client_id)
+
+        def on_disconnect(conn) -> None:
+            self._controllers.discard(conn.client_id)
+            self._conns.pop(conn.client_id, None)
+            self._ws_paths.pop(conn.client_id, None)
 
         ws.on_client_connect(on_connect)
+        ws.on_client_disconnect(on_disconnect)
+        deliver = ws._handle_incoming_message
+
+        async def guarded(client_id, message) -> None:
+            if client_id in self._controllers:
+                await deliver(client_id, message)
+            else:
+                self._drop(ws, client_id, message)
+
+        ws._handle_incoming_message = guarded
+
+    def _drop(self, ws, client_id: int, message) -> None:
+        """A message of a client without control, kept from the shared GUI and scene (its
+        own widgets, its camera, are handled per client and never come here). Counted when
+        it would have acted on something shared; a moved widget is put back in its page."""
+        from viser import _messages
+
+        if type(message) not in ws._incoming_handlers:
+            return
+        uuid = getattr(message, "uuid", None)
+        shared = self.server.gui._gui_input_handle_from_uuid
+        if uuid is not None and uuid not in shared:
+            return  # one of the client's own widgets: its own GuiApi handles it
+        if getattr(message, "owner", "") not in ("", None):
+            return  # one of the client's own scene nodes
+        self.refused_controls += 1
+        self._log_refusal(self.refused_controls, "ignored a control from a client without the token")
+        if isinstance(message, _messages.GuiUpdateMessage) and uuid in shared:
+            impl = shared[uuid]._impl
+            back = {k: getattr(impl, k) for k in message.updates if hasattr(impl, k)}
+            conn = self._conns.get(client_id)
+            if back and not impl.is_button and conn is not None:
+                conn.queue_message(_messages.GuiUpdateMessage(uuid, back))
+
+    def controls(self, client_id: int) -> bool:
+        """Does this client control (it opened the URL with the token)?"""
+        return client_id in self._controllers
 
     def _refuse(self, event) -> bool:
         """True for events this dashboard must not act on: its own server-side assignments,
-        and controls from a client that may not control (counted)."""
+        and controls from a client that may not control (counted). The message layer keeps
+        those from the callbacks already; this is the second lock."""
         if event.client is None:
             return True
-        if control_allowed(self.loopback, self.token, self._ws_paths.get(event.client.client_id)):
+        if self.controls(event.client.client_id):
             return False
         self.refused_controls += 1
         return True
@@ -412,24 +586,22 @@ class Dashboard:
         import viser.uplot as up
 
         gui = self.server.gui
-        gui.add_markdown("**bilateral** — master and slave over the emulated network")
+        # the elements each browser has of its own (``_on_viewer_connect``) go in at these
+        # elements' orders plus a fraction: after them, before the next shared one
+        self.gui_title = gui.add_markdown("**bilateral** — master and slave over the emulated network")
         if self.view_only:
             gui.add_markdown("**View only**: served beyond loopback. The controls do nothing here "
                              "(start with `--allow-remote-control` and open the URL it prints).")
-        elif self.token is not None:
-            gui.add_markdown("Remote control on: only a browser that opened the printed URL "
-                             "(with its token) controls; others view.")
         self.gui_status = gui.add_markdown("waiting for telemetry…")
         self.gui_script = gui.add_markdown(dm.script_status(None))
-        self.gui_pause = gui.add_button("Pause plots (every viewer)", icon=None)
-        self.gui_pause.on_click(self._on_pause)
         self.gui_reset = gui.add_button("Reset run", color="red")
         self.gui_reset.on_click(self._on_reset)
-        self.gui_paused = gui.add_markdown("plots: live")
         gui.add_markdown(SCENE_KEY)
         tabs = gui.add_tab_group()
+        self._plot_args: dict[str, dict] = {}
 
-        with tabs.add_tab("Plots"):
+        self.gui_plots_tab = tabs.add_tab("Plots")
+        with self.gui_plots_tab:
             self.gui_axis = gui.add_dropdown("task axis", options=dm.AXES, initial_value="x",
                                              hint="axis of the s, disturbance and force plots")
             gui.add_markdown(f"x axis: {dm.X_LABEL} (s); {dm.SHADE_NOTE}.")
@@ -453,10 +625,11 @@ class Dashboard:
                                             fill=SHADE_CSS, width=0, points={"show": False}))
                     scales["shade"] = up.Scale(auto=False, range=(0.0, 1.0))
                 empty = tuple(np.zeros(2) for _ in range(len(series)))
-                self.plots[spec.name] = gui.add_uplot(
-                    data=empty, series=tuple(series), title=spec.title.format(a="x"), height=190,
-                    scales=scales, axes=tuple(axes),
+                self._plot_args[spec.name] = dict(
+                    series=tuple(series), height=190, scales=scales, axes=tuple(axes),
                     legend=up.Legend(show=True, live=False), cursor=up.Cursor(show=False))
+                self.plots[spec.name] = gui.add_uplot(
+                    data=empty, title=spec.title.format(a="x"), **self._plot_args[spec.name])
 
         with tabs.add_tab("Link health"):
             self.gui_link = gui.add_markdown("waiting for telemetry…")
@@ -481,7 +654,8 @@ class Dashboard:
                     self.gui_netem_feedback[d] = gui.add_markdown(f"{d} netem text: nothing sent yet")
             self.gui_relay = gui.add_markdown("relay: waiting for stats…")
 
-        with tabs.add_tab("Operator"):
+        self.gui_operator_tab = tabs.add_tab("Operator")
+        with self.gui_operator_tab:
             gui.add_markdown("**script**: the master's scripted force profile; **pause**: no operator "
                              "force; **drag**: a virtual spring pulls the master's end effector toward "
                              "the gizmo (move it in the 3D view) or the target below.")
@@ -491,26 +665,83 @@ class Dashboard:
             self.gui_script_op = gui.add_markdown(dm.script_status(None))
             self.gui_stiffness = gui.add_number("stiffness N/m", initial_value=200.0, min=0.0, max=5000.0, step=10.0)
             self.gui_damping = gui.add_number("damping N s/m", initial_value=20.0, min=0.0, max=500.0, step=1.0)
-            gui.add_markdown("Drag target in the master's frame (its base at the origin, x right, y up; phi "
-                             "the end effector's angle from +x). Filled from the master's pose, it follows "
-                             "the gizmo in drag mode.")
-            self.gui_target = []
-            for a in dm.AXES:
-                h = gui.add_number(f"target {a} ({TARGET_UNITS[a]})", initial_value=0.0, step=0.001)
-                h.on_update(self._on_target_input)
-                self.gui_target.append(h)
+            # the target inputs are each browser's own (``_on_viewer_connect``), after this note
+            self.gui_target_note = gui.add_markdown(
+                "Drag target in the master's frame (its base at the origin, x right, y up; phi "
+                "the end effector's angle from +x), this browser's own. Filled from the master's "
+                "pose, it follows the gizmo in drag mode.")
             send = gui.add_button("send target (drag)")
             send.on_click(self._on_send_target)
             self.gui_operator = gui.add_markdown("operator: nothing sent yet")
 
     # ------------------------------------------------------------------ GUI callbacks (post only)
 
-    def _on_pause(self, event) -> None:
-        if event.client is None:
-            return
+    def _on_viewer_connect(self, client) -> None:
+        """A browser's own elements: a note if it may not control, its pause button and
+        text, its target inputs (prefilled by the render thread). Client-scoped in viser:
+        they exist in that page only, and what it does with them reaches no other."""
+        if client.client_id not in self._conns:
+            return  # refused at connect (or already gone)
+        gui = client.gui
+        control = self.controls(client.client_id)
+        if not control and not self.view_only:
+            gui.add_markdown("**View only in this browser**: it did not open the dashboard's URL with "
+                             "its token (the one `bilateral dashboard` or `bilateral demo` prints). "
+                             "The controls do nothing here.", order=self.gui_title.order + 0.5)
+        pause = gui.add_button("Pause plots (this browser)", order=self.gui_script.order + 0.5)
+        paused_text = gui.add_markdown("plots: live (Pause holds them in this browser only)",
+                                       order=self.gui_reset.order + 0.5)
+        targets = []
+        with self.gui_operator_tab:
+            for i, a in enumerate(dm.AXES):
+                targets.append(gui.add_number(f"target {a} ({TARGET_UNITS[a]})", initial_value=0.0, step=0.001,
+                                              order=self.gui_target_note.order + 0.1 * (i + 1)))
+        viewer = Viewer(client=client, control=control, targets=targets, pause=pause, paused_text=paused_text)
+        pause.on_click(lambda _event: self._toggle_pause(viewer))
+        for h in targets:
+            h.on_update(lambda _event: self._on_target_input(viewer))
         with self._lock:
-            self.paused = not self.paused
-            self._pause_label = "Resume plots (every viewer)" if self.paused else "Pause plots (every viewer)"
+            if client.client_id in self._conns:  # not gone while its elements were made
+                self._viewers[client.client_id] = viewer
+
+    def _on_viewer_disconnect(self, client) -> None:
+        with self._lock:
+            self._viewers.pop(client.client_id, None)
+
+    def viewer(self, client_id: int) -> Viewer | None:
+        with self._lock:
+            return self._viewers.get(client_id)
+
+    def _toggle_pause(self, viewer: Viewer) -> None:
+        """Pause or resume the plots in one browser: a frozen copy of each plot, in its page
+        only, where the shared plot is hidden (the shared ones keep moving for the others)."""
+        with self._pause_lock:  # two quick clicks (viser's thread pool): one after the other
+            self._toggle_pause_locked(viewer)
+
+    def _toggle_pause_locked(self, viewer: Viewer) -> None:
+        from viser import _messages
+
+        conn = viewer.client._websock_connection
+        with self._lock:
+            viewer.paused = not viewer.paused
+            paused = viewer.paused
+        if paused:
+            with self.gui_plots_tab:
+                for name, h in self.plots.items():
+                    viewer.frozen.append(viewer.client.gui.add_uplot(
+                        data=h.data, title=h.title, order=h.order + 0.5, **self._plot_args[name]))
+            for h in self.plots.values():
+                conn.queue_message(_messages.GuiUpdateMessage(h._impl.uuid, {"visible": False}))
+            viewer.pause.label = "Resume plots (this browser)"
+            viewer.paused_text.content = "plots: **paused in this browser** (other viewers' plots run on)"
+        else:
+            for h in self.plots.values():
+                conn.queue_message(_messages.GuiUpdateMessage(h._impl.uuid, {"visible": True}))
+            frozen, viewer.frozen = viewer.frozen, []
+            for h in frozen:
+                h.remove()
+            viewer.pause.label = "Pause plots (this browser)"
+            viewer.paused_text.content = "plots: live (Pause holds them in this browser only)"
 
     def _on_reset(self, event) -> None:
         if self._refuse(event):
@@ -549,24 +780,28 @@ class Dashboard:
             with self._lock:
                 self._gizmo_to_master = True  # the render thread puts the gizmo on the tip first
             m = self.model.arm("master")
-            target = [float(v) for v in m[1]] if m is not None else self._target_from_inputs()
+            target = [float(v) for v in m[1]] if m is not None else self._target_from_inputs(event.client.client_id)
+            if target is None:
+                return
             self.post_operator("drag", target)
         else:
             self.post_operator(mode)
 
-    def _on_target_input(self, event) -> None:
-        if event.client is None:
-            return
+    def _on_target_input(self, viewer: Viewer) -> None:
         with self._lock:
-            self._touched[("operator", "target")] = time.monotonic()
+            viewer.touched_target = time.monotonic()
 
-    def _target_from_inputs(self) -> list[float]:
-        return [float(h.value) for h in self.gui_target]
+    def _target_from_inputs(self, client_id: int) -> list[float] | None:
+        """The target in this browser's own inputs (None: no such browser)."""
+        viewer = self.viewer(client_id)
+        return None if viewer is None else [float(h.value) for h in viewer.targets]
 
     def _on_send_target(self, event) -> None:
         if self._refuse(event):
             return
-        target = self._target_from_inputs()
+        target = self._target_from_inputs(event.client.client_id)
+        if target is None:
+            return
         with self._lock:
             self._gizmo_target = target  # the render thread shows "drag" and moves the gizmo there
         self.post_operator("drag", target)
@@ -620,10 +855,8 @@ class Dashboard:
         self.netem_feedback.update(self.model.netem, now)
         with self._lock:
             reset, self._reset_pending = self._reset_pending, False
-            paused = self.paused
             to_master, self._gizmo_to_master = self._gizmo_to_master, False
             gizmo_target, self._gizmo_target = self._gizmo_target, None
-            pause_label, self._pause_label = self._pause_label, None
         if gizmo_target is not None and self.gui_mode.value != "drag":
             self.gui_mode.value = "drag"  # server-side: its callback sees client None and posts nothing
         if reset:
@@ -636,16 +869,13 @@ class Dashboard:
         if not watched:
             self.unwatched_ticks += 1
         with self.server.atomic():
-            if pause_label is not None:
-                self.gui_pause.label = pause_label
-            if watched:
+            if watched:  # a paused browser shows its frozen copy; the shared plots run on
                 self._update_scene(now, to_master, gizmo_target)
-                if not paused:
-                    self._update_plots(now)
+                self._update_plots(now)
             # the markdown blocks on ticks of their own: no tick does both
             if now - self._last_status >= STATUS_EVERY_S:
                 self._last_status = now
-                self._update_text(now, paused)
+                self._update_text(now)
             elif now - self._last_link >= LINK_EVERY_S:
                 self._last_link = now
                 self._update_link(now)
@@ -807,13 +1037,9 @@ class Dashboard:
             if h.title != title:
                 h.title = title
 
-    def _update_text(self, now: float, paused: bool) -> None:
+    def _update_text(self, now: float) -> None:
         st = self.tick_stats()
         self.gui_status.content = dm.status_markdown(self.model, now, st.get("p50_ms"))
-        paused_text = ("plots: **paused for every viewer** of this dashboard" if paused
-                       else "plots: live (Pause holds them for every viewer)")
-        if self.gui_paused.content != paused_text:
-            self.gui_paused.content = paused_text
         master = self.model.latest["master"]
         script = dm.script_status(master)
         for h in (self.gui_script, self.gui_script_op):
@@ -822,17 +1048,22 @@ class Dashboard:
         operator = f"operator: mode **{self.gui_mode.value}**, {self.posted['operator']} messages sent"
         if self.gui_operator.content != operator:
             self.gui_operator.content = operator
-        # written when the master's (mode, target) changes (the gizmo moves the target), not
-        # continuously: a user typing a target in script mode keeps what they type
+        # each browser's target inputs, written when the master's (mode, target) changes (the
+        # gizmo moves the target), not continuously: a user typing a target in script mode
+        # keeps what they type, and what one browser types is in that browser only
         op = dm.operator_of(master)
         key = None if op is None else (op["mode"], None if op["target"] is None else tuple(op["target"]))
-        target = dm.target_prefill(master) if key != self._prefill_key else None
-        if target is not None and not self._held("target", now, TARGET_HOLD_S):
-            self._prefill_key = key
-            for h, v in zip(self.gui_target, target):
-                v = round(float(v), 3)
-                if abs(h.value - v) > 5e-4:
-                    h.value = v  # server-side: no callback
+        with self._lock:
+            due = [v for v in self._viewers.values()
+                   if key != v.prefill_key and now - v.touched_target >= TARGET_HOLD_S]
+        target = dm.target_prefill(master) if due else None
+        if target is not None:
+            for viewer in due:
+                viewer.prefill_key = key
+                for h, v in zip(viewer.targets, target):
+                    v = round(float(v), 3)
+                    if abs(h.value - v) > 5e-4:
+                        h.value = v  # server-side: no callback
         for d, h in self.gui_netem_feedback.items():
             text = f"{d} netem text: " + self.netem_feedback.status.get(d, "nothing sent yet")
             if h.content != text:
@@ -888,14 +1119,21 @@ def run(args: argparse.Namespace) -> int:
     keys = Keys.for_config(cfg)
     session = open_session(cfg)
     try:
+        # a token `bilateral demo` chose (so it can print the URL), taken out of the
+        # environment so nothing this process starts inherits it
+        token = os.environ.pop(TOKEN_ENV, None) or None
         dash = Dashboard(session, keys, host=args.host, port=args.port, rate_hz=args.rate_hz,
                          plot_hz=args.plot_hz, window_s=args.window_s,
-                         allow_remote_control=args.allow_remote_control)
+                         allow_remote_control=args.allow_remote_control, token=token)
         dash.start()
+        # the one line that shows the token: whoever opens this URL controls
         print(f"bilateral dashboard: {dash.url}  (session {keys.session}; {cfg.describe()})", flush=True)
         if dash.view_only:
             print(f"bilateral dashboard: served on {args.host}, beyond loopback: view-only "
                   f"(--allow-remote-control to let the printed URL's holder control)", flush=True)
+        else:
+            print("bilateral dashboard: only a browser that opens the URL above (with its token) "
+                  "controls; others view", flush=True)
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
