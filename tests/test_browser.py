@@ -388,6 +388,38 @@ def test_reset_button_posts_reset(page, fake_system):
     assert _wait(lambda: fake.control_msgs == n + 1)
 
 
+def test_a_page_without_the_token_is_view_only(chromium, fake_system):
+    """Issue 28, 1: every loopback browser controlled. Opened without the printed URL's
+    token, the page says it is view-only; its Reset, its delay box and its target send reach
+    nothing (the fake relay and master see no message) and the box it typed into goes back
+    to the relay's value; the same server still obeys the page with the token."""
+    dash, fake, stats, _ = fake_system
+    base = dash.url.split("/?", 1)[0]
+    assert dash.token and base != dash.url
+    pg = _open(chromium, base)
+    try:
+        pg.get_by_text("View only in this browser").first.wait_for(timeout=10_000)
+        n_control, n_modes, refused = fake.control_msgs, len(fake.mode_log), dash.refused_controls
+        delay = lambda: ((stats.get() or {}).get("m2s") or {}).get("impairment", {}).get("delay_ms")
+        start_delay = delay()
+        pg.get_by_role("button", name="Reset run").click()
+        _open_tab(pg, "Network")
+        box = _row_input(pg, "m2s delay ms")
+        box.fill("333")
+        box.press("Enter")
+        _open_tab(pg, "Operator")
+        pg.get_by_role("button", name="send target (drag)").click()
+        assert _wait(lambda: dash.refused_controls >= refused + 3, 10.0), dash.refused_controls - refused
+        time.sleep(1.0)
+        assert fake.control_msgs == n_control and len(fake.mode_log) == n_modes
+        assert delay() == start_delay and dash.gui_netem[("m2s", "delay_ms")].value != 333.0
+        _open_tab(pg, "Network")
+        assert _wait(lambda: _same_text(box.input_value(), str(start_delay)), 5.0), box.input_value()
+    finally:
+        pg.close()
+    assert fake.control_msgs == n_control
+
+
 # ---------------------------------------------------------------------------- real processes
 
 

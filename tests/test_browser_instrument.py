@@ -3,10 +3,10 @@
 Each test is one defect found in use, and fails on the dashboard before the fix: plots stuck
 after another tab (2), the mode out of step after a reset (3), target inputs at 0, 0, 0 (4),
 no stale/safe cue (5), link health jargon and cumulative figures (6), netem text failing
-silently (7), a pause shared without saying so (8), nothing telling a newcomer the script
-has ended (9), unlabelled plot axes (10), the panel hiding the slave in a narrow window (11),
-a scene washed out for seconds after each load and no key for the 3D view (12), and the delay
-timeline. Pixel checks look at the 3D view only, never at the panel. Fixtures
+silently (7), a pause shared without saying so (8; since issue 28 each browser's own), nothing
+telling a newcomer the script has ended (9), unlabelled plot axes (10), the panel hiding the
+slave in a narrow window (11), a scene washed out for seconds after each load and no key for
+the 3D view (12), and the delay timeline. Pixel checks look at the 3D view only, never at the panel. Fixtures
 and helpers are those of tests/test_browser.py (fake peers in this process).
 """
 from __future__ import annotations
@@ -238,19 +238,30 @@ def test_netem_text_says_applied_or_rejected_where_typed(page, fake_system):
     page.get_by_text("m2s netem text: applied").first.wait_for(timeout=10_000)
 
 
-def test_pause_says_it_is_shared_by_every_viewer(page, chromium, fake_system):
-    """Issue 20, 8: a new tab opened paused, and nothing said the pause was shared."""
-    page.get_by_role("button", name="Pause plots").click()
+def test_pause_is_this_browsers_own(page, chromium, fake_system):
+    """Issue 20, 8 said a pause held every viewer's plots; issue 28, 6: so a viewer's pause
+    paused the others'. Now each browser has its own: one pauses, its plots hold while the
+    other's keep moving, and the other's page shows no pause; resumed, the first moves again."""
+    other = _open(chromium, fake_system[0].url)
     try:
-        page.get_by_text("paused for every viewer").first.wait_for(timeout=10_000)
-        other = _open(chromium, fake_system[0].url)
-        try:
-            other.get_by_text("paused for every viewer").first.wait_for(timeout=20_000)
-        finally:
-            other.close()
+        assert _wait(lambda: len(_charts(other)) == len(dm.PLOTS) and all(c["n"] > 5 for c in _charts(other)), 30.0)
+        page.get_by_role("button", name="Pause plots").click()
+        page.get_by_text("paused in this browser").first.wait_for(timeout=10_000)
+        page.wait_for_timeout(500)
+        frozen = _charts(page)
+        assert len(frozen) == len(dm.PLOTS), frozen      # the frozen copies only, not the hidden shared ones
+        moving = _charts(other)
+        page.wait_for_timeout(1500)
+        assert _charts(page) == frozen
+        assert _charts(other) != moving, "the other browser's plots stopped too"
+        other.get_by_text("plots: live").first.wait_for(timeout=5_000)
+        assert other.get_by_role("button", name="Pause plots").count() == 1
+        assert other.get_by_text("paused in this browser").count() == 0
     finally:
+        other.close()
         page.get_by_role("button", name="Resume plots").click()
     page.get_by_text("plots: live").first.wait_for(timeout=10_000)
+    assert _wait(lambda: _charts(page) != frozen and len(_charts(page)) == len(dm.PLOTS), 5.0)
 
 
 # ---------------------------------------------------------------------------- 11
