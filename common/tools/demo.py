@@ -263,6 +263,11 @@ def run(args: argparse.Namespace) -> int:
         env["BILATERAL_ZENOH_PASSWORD"] = sc.zenoh.password
     root = str(Path(__file__).resolve().parent.parent)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    # the dashboard's control token, chosen here so the URL printed below is the one click that
+    # controls; handed to the dashboard alone, in its environment (argv is world-readable)
+    import secrets
+
+    dash_token = secrets.token_urlsafe(16)
     procs: dict[str, subprocess.Popen] = {}
     cpu: CpuShare | None = None
     cpu_share = None
@@ -284,7 +289,8 @@ def run(args: argparse.Namespace) -> int:
                 if args.record:
                     Path(args.record).mkdir(parents=True, exist_ok=True)
                     cmd += ["--record", str(Path(args.record) / f"{name}.mcap")]
-            procs[name] = subprocess.Popen(cmd, env=env, cwd=root, preexec_fn=_pdeathsig)
+            child_env = dict(env, BILATERAL_DASHBOARD_TOKEN=dash_token) if name == "dashboard" else env
+            procs[name] = subprocess.Popen(cmd, env=child_env, cwd=root, preexec_fn=_pdeathsig)
             print(f"bilateral demo: {name:9s} pid {procs[name].pid:7d}  listens {listen[0]}", flush=True)
         print("bilateral demo: state packets " + (
             "NOT authenticated (--insecure)" if args.insecure else
@@ -293,7 +299,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"bilateral demo: scenario {sc.name} ({scenario_file}); m2s [{sc.network.m2s.to_netem()}], "
               f"s2m [{sc.network.s2m.to_netem()}]; session {sc.zenoh.session!r}", flush=True)
         if want_dashboard:
-            print(f"bilateral demo: dashboard at http://127.0.0.1:{args.dashboard_port}", flush=True)
+            port = args.dashboard_port
+            print(f"bilateral demo: dashboard at http://127.0.0.1:{port}/?websocket=ws://127.0.0.1:{port}/{dash_token}"
+                  " (the token in it lets this browser control; without it a browser only views)", flush=True)
         else:
             print("bilateral demo: no dashboard (" + ("--no-dashboard" if args.no_dashboard else
                   "common.dashboard.app is not installed") + ")", flush=True)
