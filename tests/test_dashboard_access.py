@@ -355,3 +355,28 @@ def test_each_viewer_has_its_own_pause_and_target_inputs(dashboard):
     assert second["mode"] == "drag" and second["target"] == [1.5, -2.0, 0.25], second
     assert seen["resumed"] == (False, 0)
     assert dash.refused_controls == 0   # the viewer's own widgets are its own: nothing refused
+
+
+def test_cli_prints_the_url_with_a_handed_down_token_once():
+    """`bilateral demo` hands the dashboard its token in the environment: the dashboard's URL
+    line carries it, and no other line of its output does."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("zenoh")
+    pytest.importorskip("viser")
+    from common.runtime.transport import free_tcp_port, loopback_endpoint
+
+    root = Path(__file__).resolve().parents[1]
+    port, token = free_tcp_port(), "T0ken-handed-down_by-demo"
+    env = dict(os.environ, PYTHONPATH=str(root), BILATERAL_DASHBOARD_TOKEN=token)
+    r = subprocess.run([sys.executable, "-m", "common.cli", "dashboard", "--port", str(port),
+                        "--listen", loopback_endpoint(), "--connect", loopback_endpoint(),
+                        "--session", "tokcli", "--duration-s", "1"],
+                       cwd=root, env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    with_token = [line for line in (r.stdout + r.stderr).splitlines() if token in line]
+    assert with_token == [line for line in r.stdout.splitlines() if line.startswith("bilateral dashboard: http")]
+    assert len(with_token) == 1 and f"ws://127.0.0.1:{port}/{token}" in with_token[0], with_token
