@@ -21,8 +21,9 @@ KEY = b"0123456789abcdef0123456789abcdef"
 
 
 def x_of(j: int) -> tuple[float, ...]:
-    """A distinct, smooth state per sample index."""
-    return (0.001 * j, 1.0, -0.5 * j * 1e-3, 1.0, 0.0, -0.5)
+    """A distinct, smooth state per sample index, moving within the limiter's sustained
+    speeds (link.max_mean_speed_mps, max_mean_rate_radps)."""
+    return (0.0004 * j, 1.0, -0.3 * j * 1e-3, 0.4, 0.0, -0.3)
 
 
 def raw(j: int, seq: int | None = None, t_ns: int | None = None, x=None, side=Side.MASTER,

@@ -610,7 +610,10 @@ def side_actuate(F, safe, t_s, obs_j, rec, ctx, disturbance_params, has_disturba
 @kernel
 def _in_workspace(x, l3, w_min, w_max):
     """X_d with its wrist point (chi minus the last link along phi) moved radially into
-    [w_min, w_max]; X_d itself inside."""
+    [w_min, w_max], and the part of its wrist velocity that points on out of [w_min, w_max]
+    taken off its velocity; X_d itself inside. A reference held at the boundary with a
+    velocity through it asked the arm to move on into the elbow's singularity: a stream that
+    walked the reference there at 0.5 m/s made the slave diverge."""
     c, s = l3 * np.cos(x[2]), l3 * np.sin(x[2])
     wx, wy = x[0] - c, x[1] - s
     r = np.sqrt(wx * wx + wy * wy)
@@ -618,10 +621,17 @@ def _in_workspace(x, l3, w_min, w_max):
         return x
     if r > w_max:
         k = w_max / r
+        nx, ny = wx / r, wy / r  # outwards
     elif r > 0.0:
         k = w_min / r
+        nx, ny = -wx / r, -wy / r  # inwards
     else:
         wx, wy, k = 1.0, 0.0, w_min
+        nx, ny = 0.0, 0.0
+    # the wrist's velocity: the hand's minus the last link's turn
+    out = (x[3] + s * x[5]) * nx + (x[4] - c * x[5]) * ny
+    if out > 0.0:
+        return (wx * k + c, wy * k + s, x[2], x[3] - out * nx, x[4] - out * ny, x[5])
     return (wx * k + c, wy * k + s, x[2], x[3], x[4], x[5])
 
 

@@ -205,6 +205,16 @@ class LinkConfig:
         ``implausible``.
     max_rate_radps, max_angular_accel_radps2 : float
         The same on phi, rad/s and rad/s^2.
+    max_mean_speed_mps, max_mean_rate_radps : float
+        The reference's sustained speed on x and y (m/s) and on phi (rad/s): its position
+        stays within the jitter band of an anchor that follows it at most this fast, and its
+        velocity is saturated to it (``common.wire.limiter``). What the arm can follow: with
+        only the per-step limits, a key holder's stream at their edge made the slave diverge.
+        The paper and contact scenarios' arms move at up to 0.2 m/s and 0.31 rad/s.
+    jitter_m, jitter_rad : float
+        How far the reference's position may be from its anchor (m on x and y, rad on phi):
+        the peer's sensor noise through its observer (the paper scenario's stays within
+        1.3 mm).
 
     Raises
     ------
@@ -230,6 +240,10 @@ class LinkConfig:
     max_accel_mps2: float = 300.0
     max_rate_radps: float = 3.0
     max_angular_accel_radps2: float = 300.0
+    max_mean_speed_mps: float = 0.5
+    max_mean_rate_radps: float = 0.4
+    jitter_m: float = 0.005
+    jitter_rad: float = 0.01
 
     def __post_init__(self):
         if self.mode not in ("latest", "playout"):
@@ -246,7 +260,8 @@ class LinkConfig:
         _check_count("playout_buffer_size", self.playout_buffer_size, 1)
         _check_count("seq_window", self.seq_window, 2)
         _check_count("delay_window", self.delay_window, 1)
-        for name in ("max_speed_mps", "max_accel_mps2", "max_rate_radps", "max_angular_accel_radps2"):
+        for name in ("max_speed_mps", "max_accel_mps2", "max_rate_radps", "max_angular_accel_radps2",
+                     "max_mean_speed_mps", "max_mean_rate_radps", "jitter_m", "jitter_rad"):
             _check_ms(name, getattr(self, name), allow_zero=False)
 
 
@@ -482,7 +497,10 @@ class Link:
         c = config
         self.limiter = ReferenceLimiter((c.max_speed_mps, c.max_speed_mps, c.max_rate_radps),
                                         (c.max_accel_mps2, c.max_accel_mps2, c.max_angular_accel_radps2),
-                                        self.h_s, ("link.max_speed_mps", "link.max_accel_mps2"))
+                                        self.h_s, ("link.max_speed_mps", "link.max_accel_mps2"),
+                                        (c.max_mean_speed_mps, c.max_mean_speed_mps, c.max_mean_rate_radps),
+                                        (c.jitter_m, c.jitter_m, c.jitter_rad),
+                                        ("link.max_mean_speed_mps", "link.jitter_m"))
 
         # reference() cache: arrays rebuilt only when (cur, next) change
         self._cache_cur: tuple | None = None
@@ -904,13 +922,16 @@ class Link:
         self._stall_sent_before_ns = old._stall_sent_before_ns
         self._stall_delay_ns = old._stall_delay_ns
 
-    def reference(self, now_ns: int) -> Reference:
+    def reference(self, now_ns: int, origin=None) -> Reference:
         """X_d(j), X_d(j+1) and link health now.
 
         Parameters
         ----------
         now_ns : int
             The controller's step time, ns on the shared clock.
+        origin : sequence of 6 float or None
+            What the receiver tracked before the first sample (its start pose): the
+            limiter approaches the first sample from it (``ReferenceLimiter.step``).
 
         Returns
         -------
@@ -921,7 +942,7 @@ class Link:
         if cur is None:
             return Reference(_ZEROS, _ZEROS, "none", 0, 0, 0, False, stale, False, self.peer_restarts)
         x_d, x_next, source = self._cache
-        x_d, x_next = self.limiter.step(x_d, x_next, now_ns)
+        x_d, x_next = self.limiter.step(x_d, x_next, now_ns, origin)
         t = cur[_T]
         return Reference(x_d, x_next, source, cur[_J], t, now_ns - t, True, stale,
                          bool(cur[_F] & FLAG_SAFE_STATE), self.peer_restarts)
@@ -933,7 +954,8 @@ class Link:
         Parameters
         ----------
         x0 : tuple of 6 float
-            The start pose (chi, chi_dot), returned until the first sample.
+            The start pose (chi, chi_dot), returned until the first sample; the limiter
+            approaches the first sample from it.
         now_ns : int
             The controller's step time, ns on the shared clock.
 
@@ -948,7 +970,7 @@ class Link:
         if cur is None:
             return x0, x0, False
         c = self._cache
-        x_d, x_next = self.limiter.step(c[0], c[1], now_ns)
+        x_d, x_next = self.limiter.step(c[0], c[1], now_ns, x0)
         return x_d, x_next, stale
 
     def _values(self, cur: tuple, nxt: tuple | None) -> tuple[tuple, tuple, str]:
@@ -1070,7 +1092,7 @@ def hold_reference(link: Link, x0: np.ndarray, now_ns: int):
     safe : bool
         The link is stale (never before the first sample: nothing was lost yet).
     """
-    ref = link.reference(now_ns)
+    ref = link.reference(now_ns, x0)
     if not ref.valid:
         return x0, x0, False
     return ref.x_d, ref.x_d_next, ref.stale
