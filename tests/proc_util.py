@@ -11,17 +11,35 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def key_home(where: Path) -> dict:
+    """The environment of a user whose config directory is ``where/xdg``, with a fresh default
+    key there (``bilateral keygen`` with no argument): the processes started in it find the
+    key as those started by hand do. ``BILATERAL_KEY`` of the test runner is left out."""
+    from common.runtime.auth import default_key_path, write_key_file
+
+    env = {k: v for k, v in os.environ.items() if k != "BILATERAL_KEY"}
+    env["XDG_CONFIG_HOME"] = str(Path(where).resolve() / "xdg")
+    path = default_key_path(env)
+    if not path.exists():
+        path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        write_key_file(path)
+    return env
+
+
 class Procs:
-    """Started processes; ``stop_all`` SIGINTs, waits, then SIGKILLs what is left."""
+    """Started processes; ``stop_all`` SIGINTs, waits, then SIGKILLs what is left. They share
+    one default key (``key_home``); ``env`` adds to their environment."""
 
     def __init__(self, log_dir: Path):
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
+        self.env = key_home(self.log_dir)
 
-    def start(self, name: str, args: list[str], prefix: list[str] | None = None) -> subprocess.Popen:
+    def start(self, name: str, args: list[str], prefix: list[str] | None = None,
+              env: dict | None = None) -> subprocess.Popen:
         log = open(self.log_dir / f"{name}.log", "ab")
-        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        env = dict(self.env, PYTHONPATH=str(ROOT), **(env or {}))
         p = subprocess.Popen((prefix or []) + [sys.executable, *args], cwd=ROOT, env=env,
                              stdout=log, stderr=subprocess.STDOUT)
         log.close()

@@ -42,12 +42,13 @@ def _rogue_packets(n: int, start_ns: int):
 def test_hmac_rogue_publisher_dropped_counted_arm_not_moved(tmp_path):
     ports = {n: free_tcp_port() for n in ("master", "slave", "rogue")}
     procs = Procs(tmp_path)
-    common = ["--duration-s", "25", "--set", "realtime.use_netem=false", "--set", f'realtime.key="{KEY}"']
+    common = ["--duration-s", "25", "--set", "realtime.use_netem=false"]
+    keyed = {"BILATERAL_KEY": KEY}  # never on a command line (refused there)
     watch = None
     rogue = None
     try:
-        procs.start("slave", ["-m", "slave", *endpoints(ports, "slave"), *common])
-        procs.start("master", ["-m", "master", *endpoints(ports, "master"), *common])
+        procs.start("slave", ["-m", "slave", *endpoints(ports, "slave"), *common], env=keyed)
+        procs.start("master", ["-m", "master", *endpoints(ports, "master"), *common], env=keyed)
         watch = Watch(ZenohConfig(listen=(f"tcp/127.0.0.1:{ports['rogue']}",),
                                   connect=(f"tcp/127.0.0.1:{ports['master']}", f"tcp/127.0.0.1:{ports['slave']}")))
         assert watch.wait_for("master", lambda m: m["link"].get("accepted", 0) > 500 and not m["safe"], 20), \

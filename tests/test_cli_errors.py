@@ -28,7 +28,6 @@ CASES = [
     (["--set", "link.seq_window=1.5"], "link.seq_window", "integer"),
     (["--set", "link.mode=3"], "link.mode", "must be one of"),
     (["--set", "link.watchdog_timeout_ms=-3"], "link.watchdog_timeout_ms", "> 0, got -3.0"),
-    (["--set", "realtime.key=short"], "realtime.key", "at least 16 bytes"),
     (["--set", "sim.h_s"], "sim.h_s", "section.key=value"),
     (["--set", 'network.m2s_timeline="[[step]]\nat_s=-1\n"'], "network.m2s_timeline.toml", "not valid TOML"),
     # TOML escapes in a basic string (a raw newline there is the syntax error above)
@@ -71,6 +70,21 @@ def test_invalid_fields_fail_at_start_with_name_and_reason(cmd):
             except AssertionError as exc:
                 errors.append(str(exc))
     assert not errors, "\n\n".join(errors)
+
+
+@pytest.mark.parametrize("cmd", COMMANDS)
+def test_a_key_on_the_command_line_is_refused(cmd):
+    """--set realtime.key=... would be readable in /proc/PID/cmdline by every user: master,
+    netem and demo refuse it, saying where a key goes instead (sim, which tags nothing that
+    leaves the process, only checks it)."""
+    for value in ("short", '"a-long-enough-key-0123456789"'):
+        if cmd == "sim":
+            if value == "short":
+                _check(cmd, ["--set", f"realtime.key={value}"], "realtime.key", "at least 16 bytes")
+            continue
+        _check(cmd, ["--set", f"realtime.key={value}"], "--set realtime.key", "key file")
+        _check(cmd, ["--set", f"realtime={{key={value}}}" if value != "short" else "realtime.key="],
+               "--set realtime.key", "BILATERAL_KEY")
 
 
 @pytest.mark.parametrize("cmd", COMMANDS)

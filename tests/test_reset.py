@@ -53,11 +53,12 @@ def _dist_to_path(a, path) -> float:
 def test_reset_mid_motion_through_300ms_delay_no_jump_to_pre_reset_position(tmp_path, keyed):
     ports = {n: free_tcp_port() for n in ("master", "slave", "netem", "watch")}
     procs = Procs(tmp_path)
-    common = ["--duration-s", "40", *DELAY] + (["--set", f'realtime.key="{KEY}"'] if keyed else [])
+    common = ["--duration-s", "40", *DELAY] + ([] if keyed else ["--insecure"])
+    env = {"BILATERAL_KEY": KEY} if keyed else None  # a key never on a command line (refused there)
     watch = None
     try:
         for name in ("netem", "slave", "master"):
-            procs.start(name, ["-m", name, *endpoints(ports, name), *common])
+            procs.start(name, ["-m", name, *endpoints(ports, name), *common], env=env)
         watch = Watch(ZenohConfig(listen=(f"tcp/127.0.0.1:{ports['watch']}",),
                                   connect=tuple(f"tcp/127.0.0.1:{ports[n]}" for n in ("master", "slave", "netem"))))
         first = watch.wait_for("master", lambda m: True, 30)

@@ -34,7 +34,9 @@ def test_scheduling_line_says_what_was_obtained():
 
 
 def _run(cmd: list[str], prefix: list[str] | None = None) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    from common.runtime.auth import generate_key
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT), BILATERAL_KEY=generate_key())
     port = free_tcp_port()
     argv = [sys.executable, "-m", *cmd, "--listen", f"tcp/127.0.0.1:{port}", "--duration-s", "1",
             "--set", "realtime.use_netem=false"]

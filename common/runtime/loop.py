@@ -56,8 +56,12 @@ class RealtimeConfig:
     use_netem: bool = True
     # shared HMAC key for state packets (or env BILATERAL_KEY); empty = no tag
     key: str = ""
-    # a file holding the key (`bilateral keygen`, mode 0600); takes precedence over key
+    # a file holding the key (`bilateral keygen`, mode 0600); takes precedence over key. A
+    # relative path is made absolute by the process the user started (common.runtime.auth)
     key_file: str = ""
+    # with no other key, read the user's default key file ($XDG_CONFIG_HOME/bilateral/key or
+    # ~/.config/bilateral/key, `bilateral keygen` with no argument); --insecure sets it false
+    default_key: bool = True
 
     def __post_init__(self):
         positive("telemetry_rate_hz", self.telemetry_rate_hz)

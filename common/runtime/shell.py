@@ -19,7 +19,7 @@ import time
 
 from common.errors import ConfigError, UserError
 from common.parts import SideParts
-from common.runtime.auth import add_key_arguments, key_policy, resolve_key
+from common.runtime.auth import add_key_arguments, find_key, key_policy, refuse_key_overrides, require_key
 from common.runtime.endpoints import add_endpoint_defaults_argument, zenoh_config_for
 from common.runtime.loop import lock_memory, scheduling_line
 from common.runtime.recording import STATE_JSON_SCHEMA
@@ -51,9 +51,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def load_from_args(args: argparse.Namespace):
-    """The scenario with the flags applied; checks the flags' values."""
+    """The scenario with the flags applied; checks the flags' values. The key is found here,
+    once (``common.runtime.auth.require_key``): refused on the command line, a relative key
+    file made absolute, the default key file pinned as ``key_file``, and no key at all
+    refused unless ``--insecure``."""
     from common.scenario import load_scenario
 
+    refuse_key_overrides(args.overrides)
     sc = load_scenario(args.scenario, args.overrides)
     rt = sc.realtime
     if args.duration_s is not None:
@@ -64,7 +68,8 @@ def load_from_args(args: argparse.Namespace):
         rt = dataclasses.replace(rt, realtime_priority=args.realtime_priority)
     if getattr(args, "key_file", None):
         rt = dataclasses.replace(rt, key_file=args.key_file)
-    resolve_key(rt)  # a bad key fails at start in every process (ConfigError)
+    # a bad key, or none, fails at start in every process (ConfigError, UserError)
+    rt, _, _ = require_key("", rt, bool(getattr(args, "insecure", False)))
     return dataclasses.replace(sc, realtime=rt)
 
 
@@ -149,9 +154,12 @@ def run_side(args: argparse.Namespace, parts: SideParts) -> int:
     zcfg = zenoh_config_for(side, args, sc.zenoh)
     keys = Keys.for_config(zcfg)
     rt = sc.realtime
-    no_key = key_policy(side, resolve_key(rt), zcfg, bool(getattr(args, "insecure", False)))
+    key, where = find_key(rt)
+    no_key = key_policy(side, key, zcfg, bool(getattr(args, "insecure", False)))
     if no_key:
         log(side, no_key, err=True)
+    else:
+        log(side, f"state packets authenticated with the key from {where}")
     state_key = keys.state(side)
     telem_key = keys.telemetry(side)
     peer_key = keys.net_state(peer) if rt.use_netem else keys.state(peer)

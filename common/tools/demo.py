@@ -8,9 +8,14 @@ PR_SET_PDEATHSIG), and are stopped on Ctrl-C/SIGTERM or after ``--duration-s``:
 SIGINT, wait, SIGTERM, wait, SIGKILL. The Zenoh password is passed to the children
 through the environment (``BILATERAL_ZENOH_PASSWORD``), never written to the file.
 Authenticated by default: unless a key is configured (``realtime.key_file``,
-``realtime.key``, ``BILATERAL_KEY``) or ``--insecure`` is given, the demo makes a fresh
-random key for the run and hands it to the children in their environment
-(``BILATERAL_KEY``; readable only by the same user, never on a command line or on disk).
+``realtime.key``, ``BILATERAL_KEY``; not the user's default key file, which is for processes
+started by hand) or ``--insecure`` is given, the demo makes a fresh random key for the run.
+Either key goes to the children in their environment (``BILATERAL_KEY``; readable only by
+the same user), never on a command line or on disk: the ``scenario.toml`` it writes (also
+under ``--out``) has ``realtime.key`` and ``realtime.key_file`` empty and
+``realtime.default_key = false``, so a child reads that key and no other. ``--set
+realtime.key=...`` is refused (``common.runtime.auth.refuse_key_overrides``); a relative
+``realtime.key_file`` is read here, from the directory the demo was started in.
 
 ``--out DIR``: each child writes its part (``master.json/.npz``, ``slave.json/.npz``,
 ``netem.json``) and the demo writes ``summary.json``: per side the loop stats and link
@@ -91,6 +96,7 @@ def write_scenario(sc, path: Path) -> None:
 
     data = to_dict(sc)
     data["zenoh"].pop("password", None)  # through the environment only
+    data["realtime"]["key"] = ""  # so is the key (the children's BILATERAL_KEY)
     path.write_text("# resolved by `bilateral demo`; every child process reads this file\n" + to_toml(data))
 
 
@@ -221,6 +227,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from common.scenario import load_scenario
 
+    from common.runtime.auth import KEY_ENV, generate_key, pin_key_file, refuse_key_overrides, resolve_key
+
+    refuse_key_overrides(args.overrides)
     flags = NetworkFlags.from_args(args)
     sc = load_scenario(args.scenario, args.overrides)
     sc = dataclasses.replace(sc, network=flags.apply(sc.network))
@@ -231,11 +240,13 @@ def run(args: argparse.Namespace) -> int:
         sc = dataclasses.replace(sc, zenoh=dataclasses.replace(sc.zenoh, session=args.session))
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise ConfigError("--duration-s", f"must be > 0, got {args.duration_s}")
-    from common.runtime.auth import KEY_ENV, generate_key, resolve_key
-    user_key = resolve_key(sc.realtime)  # fail here, not in the children (ConfigError)
+    # the key is read here, once (a relative key file from this directory), and handed on
+    user_key = resolve_key(pin_key_file(sc.realtime), default_file=False)  # fail here (ConfigError)
     if args.insecure and user_key is not None:
         raise UserError("--insecure with a key configured (realtime.key_file, realtime.key or "
                         f"${KEY_ENV}): leave one out")
+    sc = dataclasses.replace(sc, realtime=dataclasses.replace(sc.realtime, key="", key_file="",
+                                                              default_key=False))
     if sc.zenoh.mode != "peer":
         raise UserError("bilateral demo runs everything in peer mode on loopback; for a router setup start "
                         "the processes yourself (bilateral router/master/slave/netem)")
@@ -257,7 +268,10 @@ def run(args: argparse.Namespace) -> int:
     if want_dashboard:
         children["dashboard"] = [sys.executable, "-m", "common.cli", "dashboard"]
     env = dict(os.environ)
-    if not args.insecure and user_key is None:
+    env.pop(KEY_ENV, None)
+    if user_key is not None:
+        env[KEY_ENV] = "hex:" + user_key.hex()
+    elif not args.insecure:
         env[KEY_ENV] = generate_key()  # this run's key, for the children only
     if sc.zenoh.password:
         env["BILATERAL_ZENOH_PASSWORD"] = sc.zenoh.password
