@@ -294,6 +294,7 @@ class SideLoop:
         # one-sided: the peer's stream is still the stream (no pre-reset drops), same nonce
         fresh = Link(self.scenario.link, self.scenario.h_s, self.peer, self.key)
         fresh.inherit_stall(self.link)   # the stall that made it diverge: its backlog is still arriving
+        fresh.carry_totals(self.link)    # and what it received so far stays counted
         self.link = fresh
         self._restart()
 
@@ -382,7 +383,8 @@ class SideLoop:
                      "delay_p50_ms": ls["delay_p50_ms"], "delay_p99_ms": ls["delay_p99_ms"],
                      "delay_samples": ls["delay_samples"], "delay_unmeasured": ls["delay_unmeasured"],
                      "playout_delay_ms": ls["playout_delay_ms"], "stale": ls["stale"],
-                     "implausible": ls["implausible"], "limited": ls["limited"], "conflicts": ls["conflicts"]},
+                     "implausible": ls["implausible"], "limited": ls["limited"], "conflicts": ls["conflicts"],
+                     "total": ls["total"]},
             "state_sent": self.state_sent, "telemetry_sent": self.telemetry_sent,
             "telemetry_deferred_steps": self.telemetry_deferred,
             "publish_errors": self.publish_errors, "resets": self.resets, "divergences": self.divergences,

@@ -451,6 +451,7 @@ class Link:
         self._pre_reset: dict[int, int] = {}
         self._nonces: dict[int, int] = {}
         self.resets = 0
+        self._prior: dict = {}  # the counters of the sessions before the last reset (totals)
 
         # peer session: newest (time, index) seen, sequence tracking
         self._have_peer = False
@@ -753,9 +754,41 @@ class Link:
         while len(keep) > 2 * _NONCES_KEPT:  # bounded: the oldest bounds go first
             del keep[min(keep, key=keep.__getitem__)]
         resets = self.resets + 1
+        prior = self.totals()
         self.__init__(c, self.h_s, self.peer, self._key)
         self._pre_reset = keep
         self.resets = resets
+        self._prior = prior
+
+    def totals(self) -> dict:
+        """The counters since the link was made, across its resets (``reset`` starts the
+        per-session ones over; these keep the evidence of what came before).
+
+        Returns
+        -------
+        dict
+            ``received``, ``accepted``, ``lost``, ``reordered``, ``peer_restarts``,
+            ``safe_state_entries``, ``conflicts``, ``delay_unmeasured``, ``implausible``,
+            ``limited`` (int) and ``dropped`` (reason -> int).
+        """
+        prior = self._prior
+        out = {k: prior.get(k, 0) + getattr(self, k) for k in _TOTALED}
+        out["implausible"] = prior.get("implausible", 0) + self.limiter.implausible
+        out["limited"] = prior.get("limited", 0) + self.limiter.limited
+        before = prior.get("dropped", {})
+        out["dropped"] = {r: before.get(r, 0) + n for r, n in self.dropped.items()}
+        return out
+
+    def carry_totals(self, old: "Link") -> None:
+        """Count ``old``'s totals in this link's (a side that replaces its link after a
+        divergence keeps the evidence).
+
+        Parameters
+        ----------
+        old : Link
+            The link being replaced.
+        """
+        self._prior = old.totals()
 
     def _unwrap(self, seq: int) -> int:
         high = self._seq_high
@@ -1043,7 +1076,8 @@ class Link:
         dict
             Plain data: the counters, ``dropped`` by reason, the delay's p50 and p99
             (``delay_p50_ms``, ``delay_p99_ms``, ms), playout D (``playout_delay_ms``, ms, or
-            None in latest mode), the buffer's fill, the limiter's counts.
+            None in latest mode), the buffer's fill, the limiter's counts; all of these since
+            the last reset, and ``total``: the counters since the link was made (``totals``).
         """
         p50, p99 = self._delay_p50_p99_ns()
         return {
@@ -1070,7 +1104,12 @@ class Link:
             "pre_reset_nonces": len(self._pre_reset),
             "implausible": self.limiter.implausible,
             "limited": self.limiter.limited,
+            "total": self.totals(),
         }
+
+
+_TOTALED = ("received", "accepted", "lost", "reordered", "peer_restarts", "safe_state_entries", "conflicts",
+            "delay_unmeasured")
 
 
 def hold_reference(link: Link, x0: np.ndarray, now_ns: int):
