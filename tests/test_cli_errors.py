@@ -37,8 +37,10 @@ CASES = [
 
 
 def _run(cmd: str, extra: list[str], env_extra: dict | None = None) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    env.pop("BILATERAL_KEY", None)
+    from common.runtime.auth import generate_key
+
+    # a valid key: without one master and netem refuse to start before they check the rest
+    env = dict(os.environ, PYTHONPATH=str(ROOT), BILATERAL_KEY=generate_key())
     env.update(env_extra or {})
     # --duration-s 1 and a free base port: if validation were missing, the command would
     # start and stop by itself (and the test would fail on the exit code)

@@ -730,7 +730,8 @@ class Link:
     def reset(self, now_ns: int) -> None:
         """A run-level reset (both sides get the command).
 
-        The link starts over as a new one (counters included) but drops the peer's packets
+        The link starts over as a new one (its per-session counters included; ``totals``
+        keeps the counts since it was made) but drops the peer's packets
         sent before the reset, by nonce: the nonces it had take the drop reason
         ``pre_reset`` for packets stamped up to ``now_ns + reset_grace_ms +
         max_clock_skew_ms``. Not for the current nonce if its first packet is stamped within
