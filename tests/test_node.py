@@ -138,7 +138,8 @@ def test_hold_start_pose_then_follow_then_safe_when_stale():
     peer = StateSender(Side.MASTER, Codec(None), 7)
     node.step()
     assert not node.safe
-    x = (3.0, 3.2, 1.0, 0.0, 0.0, 0.0)
+    # near the start pose: a first sample further away is approached from it (test_limits)
+    x = tuple(float(v) for v in node.x0[:3] + np.array([0.001, -0.001, 0.002])) + (0.0, 0.0, 0.0)
     t = node.clock.now_ns()
     node.inbox.append((t, peer.encode(0, t, x, False)))
     node.step()
