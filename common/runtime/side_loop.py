@@ -74,7 +74,10 @@ class SideLoop:
 
         # before the loop, not in its first step (or at its first packet)
         self.kernel_load_s = compile_kernels(sc) + compile_limiter(sc.h_s)
-        self.key = resolve_key(sc.realtime)
+        # not the user's default key file: the process shell found the key and pinned it as
+        # key_file (common.runtime.auth.require_key); a SideLoop built directly (the tests)
+        # stays independent of the files of whoever runs it
+        self.key = resolve_key(sc.realtime, default_file=False)
         self.link = Link(sc.link, sc.h_s, self.peer, self.key)
         # a random nonce per process start: the peer's Link tells our restart from a replay
         self.sender = StateSender(self.side, Codec(self.key), nonce if nonce is not None
