@@ -95,6 +95,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     add_zenoh_arguments(parser)
     add_endpoint_defaults_argument(parser)
+    from common.runtime.auth import add_key_arguments
+
+    add_key_arguments(parser)  # the key its commands are tagged with, found as every process finds it
     g = parser.add_argument_group("dashboard")
     g.add_argument("--port", type=int, default=8080, help="HTTP/websocket port (default 8080)")
     g.add_argument("--host", default="127.0.0.1",
@@ -1119,6 +1122,20 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = zenoh_config_for("dashboard", args, None)
     keys = Keys.for_config(cfg)
+    from types import SimpleNamespace
+
+    from common.runtime import commands
+    from common.runtime.auth import find_key
+
+    if getattr(args, "insecure", False):
+        commands.set_default_key(None)
+    else:  # --key-file, then $BILATERAL_KEY (bilateral demo's), then the default key file
+        key, where = find_key(SimpleNamespace(key_file=getattr(args, "key_file", None) or "", key="",
+                                              default_key=True))
+        commands.set_default_key(key)
+        print(f"bilateral dashboard: commands tagged with the key from {where}" if key else
+              "bilateral dashboard: no key found: commands go untagged (sides with a key drop them; "
+              "`bilateral keygen`, --key-file, or --insecure to say so)", flush=True)
     session = open_session(cfg)
     try:
         # a token `bilateral demo` chose (so it can print the URL), taken out of the

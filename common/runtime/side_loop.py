@@ -74,7 +74,10 @@ class SideLoop:
 
         # before the loop, not in its first step (or at its first packet)
         self.kernel_load_s = compile_kernels(sc) + compile_limiter(sc.h_s)
-        self.key = resolve_key(sc.realtime)
+        # not the user's default key file: the process shell found the key and pinned it as
+        # key_file (common.runtime.auth.require_key); a SideLoop built directly (the tests)
+        # stays independent of the files of whoever runs it
+        self.key = resolve_key(sc.realtime, default_file=False)
         self.link = Link(sc.link, sc.h_s, self.peer, self.key)
         # a random nonce per process start: the peer's Link tells our restart from a replay
         self.sender = StateSender(self.side, Codec(self.key), nonce if nonce is not None
@@ -308,6 +311,7 @@ class SideLoop:
         # one-sided: the peer's stream is still the stream (no pre-reset drops), same nonce
         fresh = Link(self.scenario.link, self.scenario.h_s, self.peer, self.key)
         fresh.inherit_stall(self.link)   # the stall that made it diverge: its backlog is still arriving
+        fresh.carry_totals(self.link)    # and what it received so far stays counted
         self.link = fresh
         self._restart()
 
@@ -397,7 +401,8 @@ class SideLoop:
                      "delay_p50_ms": ls["delay_p50_ms"], "delay_p99_ms": ls["delay_p99_ms"],
                      "delay_samples": ls["delay_samples"], "delay_unmeasured": ls["delay_unmeasured"],
                      "playout_delay_ms": ls["playout_delay_ms"], "stale": ls["stale"],
-                     "implausible": ls["implausible"], "limited": ls["limited"], "conflicts": ls["conflicts"]},
+                     "implausible": ls["implausible"], "limited": ls["limited"], "conflicts": ls["conflicts"],
+                     "total": ls["total"]},
             "state_sent": self.state_sent, "telemetry_sent": self.telemetry_sent,
             "telemetry_deferred_steps": self.telemetry_deferred,
             "publish_errors": self.publish_errors, "resets": self.resets, "divergences": self.divergences,

@@ -207,6 +207,16 @@ class LinkConfig:
         ``implausible``.
     max_rate_radps, max_angular_accel_radps2 : float
         The same on phi, rad/s and rad/s^2.
+    max_mean_speed_mps, max_mean_rate_radps : float
+        The reference's sustained speed on x and y (m/s) and on phi (rad/s): its position
+        stays within the jitter band of an anchor that follows it at most this fast, and its
+        velocity is saturated to it (``common.wire.limiter``). What the arm can follow: with
+        only the per-step limits, a key holder's stream at their edge made the slave diverge.
+        The paper and contact scenarios' arms move at up to 0.2 m/s and 0.31 rad/s.
+    jitter_m, jitter_rad : float
+        How far the reference's position may be from its anchor (m on x and y, rad on phi):
+        the peer's sensor noise through its observer (the paper scenario's stays within
+        1.3 mm).
 
     Raises
     ------
@@ -232,6 +242,10 @@ class LinkConfig:
     max_accel_mps2: float = 300.0
     max_rate_radps: float = 3.0
     max_angular_accel_radps2: float = 300.0
+    max_mean_speed_mps: float = 0.5
+    max_mean_rate_radps: float = 0.4
+    jitter_m: float = 0.005
+    jitter_rad: float = 0.01
 
     def __post_init__(self):
         if self.mode not in ("latest", "playout"):
@@ -248,7 +262,8 @@ class LinkConfig:
         _check_count("playout_buffer_size", self.playout_buffer_size, 1)
         _check_count("seq_window", self.seq_window, 2)
         _check_count("delay_window", self.delay_window, 1)
-        for name in ("max_speed_mps", "max_accel_mps2", "max_rate_radps", "max_angular_accel_radps2"):
+        for name in ("max_speed_mps", "max_accel_mps2", "max_rate_radps", "max_angular_accel_radps2",
+                     "max_mean_speed_mps", "max_mean_rate_radps", "jitter_m", "jitter_rad"):
             _check_ms(name, getattr(self, name), allow_zero=False)
 
 
@@ -444,6 +459,7 @@ class Link:
         self._pre_reset: dict[int, int] = {}
         self._nonces: dict[int, int] = {}
         self.resets = 0
+        self._prior: dict = {}  # the counters of the sessions before the last reset (totals)
 
         # peer session: newest (time, index) seen, sequence tracking
         self._have_peer = False
@@ -490,7 +506,10 @@ class Link:
         c = config
         self.limiter = ReferenceLimiter((c.max_speed_mps, c.max_speed_mps, c.max_rate_radps),
                                         (c.max_accel_mps2, c.max_accel_mps2, c.max_angular_accel_radps2),
-                                        self.h_s, ("link.max_speed_mps", "link.max_accel_mps2"))
+                                        self.h_s, ("link.max_speed_mps", "link.max_accel_mps2"),
+                                        (c.max_mean_speed_mps, c.max_mean_speed_mps, c.max_mean_rate_radps),
+                                        (c.jitter_m, c.jitter_m, c.jitter_rad),
+                                        ("link.max_mean_speed_mps", "link.jitter_m"))
 
         # reference() cache: arrays rebuilt only when (cur, next) change
         self._cache_cur: tuple | None = None
@@ -721,7 +740,8 @@ class Link:
     def reset(self, now_ns: int) -> None:
         """A run-level reset (both sides get the command).
 
-        The link starts over as a new one (counters included) but drops the peer's packets
+        The link starts over as a new one (its per-session counters included; ``totals``
+        keeps the counts since it was made) but drops the peer's packets
         sent before the reset, by nonce: the nonces it had take the drop reason
         ``pre_reset`` for packets stamped up to ``now_ns + reset_grace_ms +
         max_clock_skew_ms``. Not for the current nonce if its first packet is stamped within
@@ -745,9 +765,41 @@ class Link:
         while len(keep) > 2 * _NONCES_KEPT:  # bounded: the oldest bounds go first
             del keep[min(keep, key=keep.__getitem__)]
         resets = self.resets + 1
+        prior = self.totals()
         self.__init__(c, self.h_s, self.peer, self._key)
         self._pre_reset = keep
         self.resets = resets
+        self._prior = prior
+
+    def totals(self) -> dict:
+        """The counters since the link was made, across its resets (``reset`` starts the
+        per-session ones over; these keep the evidence of what came before).
+
+        Returns
+        -------
+        dict
+            ``received``, ``accepted``, ``lost``, ``reordered``, ``peer_restarts``,
+            ``safe_state_entries``, ``conflicts``, ``delay_unmeasured``, ``implausible``,
+            ``limited`` (int) and ``dropped`` (reason -> int).
+        """
+        prior = self._prior
+        out = {k: prior.get(k, 0) + getattr(self, k) for k in _TOTALED}
+        out["implausible"] = prior.get("implausible", 0) + self.limiter.implausible
+        out["limited"] = prior.get("limited", 0) + self.limiter.limited
+        before = prior.get("dropped", {})
+        out["dropped"] = {r: before.get(r, 0) + n for r, n in self.dropped.items()}
+        return out
+
+    def carry_totals(self, old: "Link") -> None:
+        """Count ``old``'s totals in this link's (a side that replaces its link after a
+        divergence keeps the evidence).
+
+        Parameters
+        ----------
+        old : Link
+            The link being replaced.
+        """
+        self._prior = old.totals()
 
     def _unwrap(self, seq: int) -> int:
         high = self._seq_high
@@ -914,13 +966,16 @@ class Link:
         self._stall_sent_before_ns = old._stall_sent_before_ns
         self._stall_delay_ns = old._stall_delay_ns
 
-    def reference(self, now_ns: int) -> Reference:
+    def reference(self, now_ns: int, origin=None) -> Reference:
         """X_d(j), X_d(j+1) and link health now.
 
         Parameters
         ----------
         now_ns : int
             The controller's step time, ns on the shared clock.
+        origin : sequence of 6 float or None
+            What the receiver tracked before the first sample (its start pose): the
+            limiter approaches the first sample from it (``ReferenceLimiter.step``).
 
         Returns
         -------
@@ -931,7 +986,7 @@ class Link:
         if cur is None:
             return Reference(_ZEROS, _ZEROS, "none", 0, 0, 0, False, stale, False, self.peer_restarts)
         x_d, x_next, source = self._cache
-        x_d, x_next = self.limiter.step(x_d, x_next, now_ns)
+        x_d, x_next = self.limiter.step(x_d, x_next, now_ns, origin)
         t = cur[_T]
         return Reference(x_d, x_next, source, cur[_J], t, now_ns - t, True, stale,
                          bool(cur[_F] & FLAG_SAFE_STATE), self.peer_restarts)
@@ -943,7 +998,8 @@ class Link:
         Parameters
         ----------
         x0 : tuple of 6 float
-            The start pose (chi, chi_dot), returned until the first sample.
+            The start pose (chi, chi_dot), returned until the first sample; the limiter
+            approaches the first sample from it.
         now_ns : int
             The controller's step time, ns on the shared clock.
 
@@ -958,7 +1014,7 @@ class Link:
         if cur is None:
             return x0, x0, False
         c = self._cache
-        x_d, x_next = self.limiter.step(c[0], c[1], now_ns)
+        x_d, x_next = self.limiter.step(c[0], c[1], now_ns, x0)
         return x_d, x_next, stale
 
     def _values(self, cur: tuple, nxt: tuple | None) -> tuple[tuple, tuple, str]:
@@ -1031,7 +1087,8 @@ class Link:
         dict
             Plain data: the counters, ``dropped`` by reason, the delay's p50 and p99
             (``delay_p50_ms``, ``delay_p99_ms``, ms), playout D (``playout_delay_ms``, ms, or
-            None in latest mode), the buffer's fill, the limiter's counts.
+            None in latest mode), the buffer's fill, the limiter's counts; all of these since
+            the last reset, and ``total``: the counters since the link was made (``totals``).
         """
         p50, p99 = self._delay_p50_p99_ns()
         return {
@@ -1058,7 +1115,12 @@ class Link:
             "pre_reset_nonces": len(self._pre_reset),
             "implausible": self.limiter.implausible,
             "limited": self.limiter.limited,
+            "total": self.totals(),
         }
+
+
+_TOTALED = ("received", "accepted", "lost", "reordered", "peer_restarts", "safe_state_entries", "conflicts",
+            "delay_unmeasured")
 
 
 def hold_reference(link: Link, x0: np.ndarray, now_ns: int):
@@ -1080,7 +1142,7 @@ def hold_reference(link: Link, x0: np.ndarray, now_ns: int):
     safe : bool
         The link is stale (never before the first sample: nothing was lost yet).
     """
-    ref = link.reference(now_ns)
+    ref = link.reference(now_ns, x0)
     if not ref.valid:
         return x0, x0, False
     return ref.x_d, ref.x_d_next, ref.stale
