@@ -293,10 +293,11 @@ def _netem_args(*extra):
     return p.parse_args(["--duration-s", "0.1", *extra])
 
 
-def test_netem_beyond_loopback_without_a_key_refuses_before_opening_a_session(monkeypatch):
+def test_netem_beyond_loopback_without_a_key_refuses_before_opening_a_session(monkeypatch, tmp_path):
     import common.runtime.transport as transport
 
     monkeypatch.delenv("BILATERAL_KEY", raising=False)
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path))  # no default key file either
     opened = []
 
     class Opened(Exception):
@@ -313,11 +314,13 @@ def test_netem_beyond_loopback_without_a_key_refuses_before_opening_a_session(mo
     assert opened == []                                  # refused before any socket
     with pytest.raises(Opened):                          # --insecure: it goes on to open
         run(_netem_args("--listen", "tcp/0.0.0.0:7599", "--insecure"))
-    with pytest.raises(Opened):                          # loopback: it goes on to open (keyless, said so)
+    with pytest.raises(UserError, match="no key.*--insecure"):  # loopback too, since the default key file
         run(_netem_args("--listen", "tcp/127.0.0.1:7599"))
+    assert len(opened) == 1
+    monkeypatch.setenv("BILATERAL_KEY", KEY.decode())
     with pytest.raises(Opened):                          # a key: it goes on to open
-        run(_netem_args("--listen", "tcp/0.0.0.0:7599", "--set", f'realtime.key="{KEY.decode()}"'))
-    assert len(opened) == 3
+        run(_netem_args("--listen", "tcp/0.0.0.0:7599"))
+    assert len(opened) == 2
 
 
 def test_bilateral_netem_process_refuses_a_non_loopback_listen_without_a_key():
@@ -374,8 +377,8 @@ def test_relay_process_untagged_flood_drops_no_real_packet_and_config_needs_the_
     session = None
     try:
         procs.start("netem", ["-m", "netem", *endpoints(ports, "netem"), "--duration-s", "60",
-                              "--set", f'realtime.key="{key_text}"',
-                              "--set", 'network.m2s="delay 300ms"', "--spin-us", "0"])
+                              "--set", 'network.m2s="delay 300ms"', "--spin-us", "0"],
+                    env={"BILATERAL_KEY": key_text})
         session = _zenoh_peer(ports["test"], ports["netem"])
         assert wait_for_peer(session, KEYS, "netem", 20), procs.log("netem")
         lock, stats = threading.Lock(), []
@@ -447,7 +450,7 @@ def test_side_process_drops_an_untagged_reset_and_takes_the_tagged_one(tmp_path)
     session = None
     try:
         procs.start("slave", ["-m", "slave", *endpoints(ports, "slave"), "--duration-s", "60",
-                              "--set", f'realtime.key="{KEY.decode()}"', "--set", "realtime.use_netem=false"])
+                              "--set", "realtime.use_netem=false"], env={"BILATERAL_KEY": KEY.decode()})
         session = _zenoh_peer(ports["test"], ports["slave"])
         assert wait_for_peer(session, KEYS, "slave", 30), procs.log("slave")
         lock, tel = threading.Lock(), []

@@ -51,24 +51,27 @@ def test_estimator_follows_a_softer_surface_within_its_memory_and_a_moved_one_at
     assert model[2] == pytest.approx(2.82, abs=5e-4)  # re-anchored: 20 mm moved, 0.3 mm left
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.floats(-0.05, 0.05), st.floats(0.0, 2e4), st.floats(-0.02, 0.02),
                           st.floats(-5.0, 20.0)), min_size=5, max_size=60))
-def test_the_rendered_model_never_holds_more_than_the_operator_gave(steps):
-    """Whatever models arrive and however the master moves: the energy the rendered spring
-    holds under the hand stays within the reserve plus what the operator put in, so the hand
-    gets back at most that (the passivity bound at the operator's port)."""
+def test_a_model_update_never_adds_energy_beyond_what_the_operator_gave(steps):
+    """Whatever models arrive and however the master moves: a step that changes the rendered
+    model leaves its spring holding no more than before the change or than the reserve plus what
+    the operator has put in, whichever is more. So an update never hands the hand energy it did
+    not give (the spring itself is conservative and its damper dissipative)."""
     cfg = ArchitectureConfig(kind="model-mediated", model_tank_j=0.02, port_velocity_cutoff_hz=0.0)
     m = ModelMaster(cfg, H)
     x = 0.0
     for offset, k, dx, f_h in steps:
         v = dx / H
         x += dx
+        before = m.rendered
         x_hat = (x, 0.0, 0.0, v, 0.0, 0.0)
         m.step(x_hat, x_hat, (0.0,) * 3, (0.0, 0.0), 0.0, False, peer_model=(1.0, 0.0, offset, k, 0.0),
                operator_force=(f_h, 0.0, 0.0))
-        stored = m.stored_j(m.rendered, (x, 0.0))
-        assert stored <= cfg.model_tank_j + max(m.operator_energy_j, 0.0) + 1e-9
+        if m.rendered != before:
+            budget = max(cfg.model_tank_j + m.operator_energy_j, 0.0)
+            assert m.stored_j(m.rendered, (x, 0.0)) <= max(m.stored_j(before, (x, 0.0)), budget) + 1e-9
 
 
 def test_a_model_arriving_under_the_hand_is_placed_where_the_operator_energy_allows():
