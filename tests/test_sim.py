@@ -147,3 +147,16 @@ def test_sim_cli_exit_status_says_whether_the_run_diverged():
     assert "status                             ok" in stable.stdout
     help_text = subprocess.run(cmd + ["--help"], env=env, capture_output=True, text=True, timeout=60).stdout
     assert "3 the run diverged" in " ".join(help_text.split())
+
+
+def test_sim_refuses_a_key_on_the_command_line_and_never_writes_one(tmp_path):
+    """A key in a scenario file is a key the lockstep may use; metrics.json does not repeat it,
+    and `--set realtime.key=...` is refused as every command refuses it (issue 28)."""
+    from common.cli import main
+
+    secret = "sim-test-key-7f3a9c2e5b1d8f4a"
+    sc = tmp_path / "keyed.toml"
+    sc.write_text(f'[sim]\nduration_s = 0.2\n[realtime]\nkey = "{secret}"\n')
+    assert main(["sim", "--scenario", str(sc), "--out", str(tmp_path / "out"), "--no-plots"]) == 0
+    assert secret not in (tmp_path / "out" / "metrics.json").read_text()
+    assert main(["sim", "--set", f"realtime.key={secret}", "--duration-s", "0.2"]) == 2

@@ -153,6 +153,9 @@ def write_outputs(result, out: Path, plots: bool = True) -> None:
     metrics = dict(result.metrics)
     config = to_dict(result.scenario)
     config.get("zenoh", {}).pop("password", None)
+    for secret in ("key", "key_file"):  # never written: a key (or where it is) stays with its owner
+        if config.get("realtime", {}).get(secret):
+            config["realtime"][secret] = ""
     metrics["config"] = config
     metrics["link"] = result.link_stats
     metrics["emulator"] = result.emulator_stats
@@ -248,6 +251,9 @@ def compare_markdown(results, keys=None) -> str:
 
 
 def run(args) -> int:
+    from common.runtime.auth import refuse_key_overrides
+
+    refuse_key_overrides(args.overrides)  # a key on the command line is readable by every user
     if args.compare:
         return compare(args)
     from common.tools.sim import simulate

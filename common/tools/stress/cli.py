@@ -107,8 +107,10 @@ def sweep_from(settings: dict) -> tuple[Grid, list[dict]]:
 
 
 def run(args) -> int:
+    from common.runtime.auth import refuse_key_overrides
     from common.tools.executor import make_executor
 
+    refuse_key_overrides(args.overrides)  # a key on the command line is readable by every user
     settings = _settings(args)
     grid, jobs = sweep_from(settings)
     spec = grid.spec
