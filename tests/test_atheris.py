@@ -38,7 +38,7 @@ def test_saved_packet_corpus_is_the_current_format():
     fn = af.target("packet", outcomes=outcomes)
     for data in saved.values():
         fn(data)
-    assert outcomes == {"accepted": 8, "unexpected_tag": 1}, outcomes
+    assert outcomes == {"accepted": 8, "unexpected_tag": 1, "wrong_side": 1}, outcomes
 
 
 HEADER_REASONS = {"not_bytes", "short", "long", "bad_magic", "bad_version"}

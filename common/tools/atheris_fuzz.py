@@ -164,7 +164,9 @@ def packet_seeds() -> dict[str, bytes]:
     channel = dict(force=(1.5, -2.0, 0.25), wave=(0.5, -0.5), energy_j=0.75, flags=FLAG_SAFE_STATE)
     return {"seed0": pkts(0x00, {}), "seed1": pkts(0x14, {}, {}), "seed2": pkts(0x06, {}, {}),
             "seed3": pkts(0x15, {}, dict(seq=5100)), "seed4": pkts(0x17, channel),
-            "seed5": pkts(0x0c, {})}
+            "seed5": pkts(0x0c, {}),
+            # the other side's packet (wrong_side): reached by a seed, not by chance
+            "seed6": pkts(0x00, dict(side=Side.SLAVE))}
 
 
 def _netem_text_target():
