@@ -76,14 +76,10 @@ def test_invalid_fields_fail_at_start_with_name_and_reason(cmd):
 
 @pytest.mark.parametrize("cmd", COMMANDS)
 def test_a_key_on_the_command_line_is_refused(cmd):
-    """--set realtime.key=... would be readable in /proc/PID/cmdline by every user: master,
-    netem and demo refuse it, saying where a key goes instead (sim, which tags nothing that
-    leaves the process, only checks it)."""
+    """--set realtime.key=... would be readable in /proc/PID/cmdline by every user: every
+    command refuses it, saying where a key goes instead (sim and stress too: a sim --out would
+    otherwise have carried it into its outputs)."""
     for value in ("short", '"a-long-enough-key-0123456789"'):
-        if cmd == "sim":
-            if value == "short":
-                _check(cmd, ["--set", f"realtime.key={value}"], "realtime.key", "at least 16 bytes")
-            continue
         _check(cmd, ["--set", f"realtime.key={value}"], "--set realtime.key", "key file")
         _check(cmd, ["--set", f"realtime={{key={value}}}" if value != "short" else "realtime.key="],
                "--set realtime.key", "BILATERAL_KEY")
