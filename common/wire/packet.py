@@ -314,7 +314,7 @@ def _generated_source() -> str:
 
 
 GENERATED_SOURCE = _generated_source()
-_FILENAME = f"<{__name__} generated from FIELDS>"
+GENERATED_FILENAME = _FILENAME = f"<{__name__} generated from FIELDS>"  # tracebacks and profiles
 linecache.cache[_FILENAME] = (len(GENERATED_SOURCE), None, GENERATED_SOURCE.splitlines(True), _FILENAME)
 _generated: dict = {}
 exec(compile(GENERATED_SOURCE, _FILENAME, "exec"),  # noqa: S102 - our own text, from FIELDS

@@ -6,6 +6,7 @@ from array import array
 
 from common.tools.bench.machine import log
 from common.tools.bench.stats import step_stats
+from common.wire.packet import GENERATED_FILENAME as GENERATED_PACKET_FILE
 
 
 def _time_calls(fn, n: int, warmup: int = 200) -> array:
@@ -152,7 +153,9 @@ _PROFILE_PARTS = (
     ("side step glue (common/control/side.py)", lambda f, fn: f.endswith("common/control/side.py")),
     ("link (common/wire/link.py, sender.py)", lambda f, fn: f.endswith(("common/wire/link.py",
                                                                         "common/wire/sender.py"))),
-    ("packets (common/wire/packet.py)", lambda f, fn: f.endswith("common/wire/packet.py")),
+    # the codec's hot path is generated from packet.FIELDS at import, under its own file name
+    ("packets (common/wire/packet.py)", lambda f, fn: f.endswith("common/wire/packet.py")
+     or f == GENERATED_PACKET_FILE),
     ("emulator (netem/)", lambda f, fn: "/netem/" in f),
     ("lockstep loop, operator, environment (common/tools/sim.py, master/operator.py, slave/)",
      lambda f, fn: f.endswith(("common/tools/sim.py", "master/operator.py", "slave/wall.py",
