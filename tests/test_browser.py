@@ -447,7 +447,14 @@ def test_end_to_end_with_real_relay_and_master(chromium, tmp_path):
 
     base = free_port_block(4)  # the four processes' default ports, base .. base + 3
     session = f"e2e{os.getpid()}"
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    from common.runtime import commands
+    from common.runtime.auth import default_key_path, read_key_file
+    from tests.proc_util import key_home
+
+    # the processes find a default key as a user's do; the dashboard here signs its commands with it
+    env = dict(key_home(tmp_path), PYTHONPATH=str(ROOT))
+    signer_before = commands._default
+    commands.set_default_key(read_key_file(default_key_path(env)))
     # long enough for a slow browser: the processes are stopped at the end of the test anyway
     # (a clean-clone CI run took the page past 60 s before the drag, and the master had ended)
     common_args = ["--base-port", str(base), "--session", session, "--duration-s", "240"]
@@ -497,6 +504,7 @@ def test_end_to_end_with_real_relay_and_master(chromium, tmp_path):
         pg.screenshot(path=str(shot))
         _artifact(shot)
     finally:
+        commands._default = signer_before
         if pg is not None:
             pg.close()
         ops_sub.undeclare()
