@@ -39,6 +39,29 @@ class ForceSource(Protocol):
         """What the source adds to the side's telemetry and summary."""
 
 
+class CommandlessSource:
+    """A force source that takes no live commands and has nothing to reset (an environment):
+    subclasses give ``force`` and ``telemetry``."""
+
+    def reset(self) -> None:
+        """Nothing to reset."""
+
+    def handle(self, data: bytes) -> bool:
+        """Refuse a live command: this source takes none.
+
+        Parameters
+        ----------
+        data : bytes
+            A command message.
+
+        Returns
+        -------
+        bool
+            False (counted as invalid).
+        """
+        return False
+
+
 @dataclass(frozen=True)
 class SideParts:
     side: Side

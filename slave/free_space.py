@@ -4,9 +4,10 @@ from __future__ import annotations
 import numpy as np
 
 from common.kinds import EnvironmentKind
+from common.parts import CommandlessSource
 
 
-class FreeSpace:
+class FreeSpace(CommandlessSource):
     """F_e = 0, without reading the arm's state (``common.parts.ForceSource``).
 
     Parameters
@@ -33,24 +34,6 @@ class FreeSpace:
             Zeros (N, N, N m): the same array every call, not to be modified.
         """
         return self._zero
-
-    def reset(self) -> None:
-        pass
-
-    def handle(self, data: bytes) -> bool:
-        """Refuse a live command: free space takes none.
-
-        Parameters
-        ----------
-        data : bytes
-            A command message.
-
-        Returns
-        -------
-        bool
-            False (counted as invalid).
-        """
-        return False  # free space takes no live commands
 
     def telemetry(self) -> dict:
         """What free space adds to the slave's telemetry and summary.

@@ -14,6 +14,7 @@ import math
 import numpy as np
 
 from common.kinds import EnvironmentKind
+from common.parts import CommandlessSource
 
 
 def wall_geometry(env) -> tuple[float, float, float, float]:
@@ -77,7 +78,7 @@ def wall_force(env, chi, chi_dot) -> np.ndarray:
     return np.array([-mag * nx, -mag * ny, 0.0])
 
 
-class WallSource:
+class WallSource(CommandlessSource):
     """The wall's F_e(chi, chi_dot) as the slave loop's force source (``common.parts.ForceSource``).
 
     Parameters
@@ -104,24 +105,6 @@ class WallSource:
         """
         kin = arm.kinematics()
         return wall_force(self.env, kin[2], kin[3])
-
-    def reset(self) -> None:
-        pass
-
-    def handle(self, data: bytes) -> bool:
-        """Refuse a live command: the wall takes none.
-
-        Parameters
-        ----------
-        data : bytes
-            A command message.
-
-        Returns
-        -------
-        bool
-            False (counted as invalid).
-        """
-        return False  # the wall takes no live commands
 
     def telemetry(self) -> dict:
         """What the wall adds to the slave's telemetry and summary.

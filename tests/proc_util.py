@@ -104,3 +104,13 @@ def loopback_session_pair(prefix: str):
     a = open_session(ZenohConfig(listen=(ep,), session=session))
     b = open_session(ZenohConfig(connect=(ep,), session=session))
     return a, b, Keys(session)
+
+
+def wait_until(cond, timeout_s: float = 10.0, step_s: float = 0.05) -> bool:
+    """Poll ``cond()`` until it is true or ``timeout_s`` has passed; its last value."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(step_s)
+    return bool(cond())

@@ -107,6 +107,21 @@ def _write_users(tmp: Path) -> Path:
     return p
 
 
+def _router_client(ep: str, user: str, sessions: list):
+    """A client session of ``user`` (password ``pw-<user>``) to the router at ``ep``, retried
+    until the router listens (15 s); kept in ``sessions`` for the test to close."""
+    deadline = time.monotonic() + 15
+    while True:
+        try:
+            s = open_session(ZenohConfig(mode="client", connect=(ep,), user=user, password=f"pw-{user}"))
+            sessions.append(s)
+            return s
+        except UserError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 def test_router_acl_unauthorised_client_cannot_publish_state(tmp_path):
     port = free_tcp_port()
     procs = Procs(tmp_path)
@@ -181,16 +196,7 @@ def test_router_acl_each_arm_publishes_only_its_own_keys(tmp_path):
     sessions = []
 
     def client(user):
-        deadline = time.monotonic() + 15
-        while True:  # until the router listens
-            try:
-                s = open_session(ZenohConfig(mode="client", connect=(ep,), user=user, password=f"pw-{user}"))
-                sessions.append(s)
-                return s
-            except UserError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.2)
+        return _router_client(ep, user, sessions)
 
     try:
         procs.start("router", ["-m", "common.cli", "router", "--listen", ep, "--users-file", str(users),
@@ -248,16 +254,7 @@ def test_router_acl_each_process_declares_only_its_own_liveliness_token(tmp_path
     sessions = []
 
     def client(user):
-        deadline = time.monotonic() + 15
-        while True:  # until the router listens
-            try:
-                s = open_session(ZenohConfig(mode="client", connect=(ep,), user=user, password=f"pw-{user}"))
-                sessions.append(s)
-                return s
-            except UserError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.2)
+        return _router_client(ep, user, sessions)
 
     try:
         procs.start("router", ["-m", "common.cli", "router", "--listen", ep, "--users-file", str(users),

@@ -16,6 +16,7 @@ import pytest
 
 from common.dashboard import model as dm
 from common.runtime import telemetry
+from tests.proc_util import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -460,13 +461,7 @@ def peers():
     a.close()
 
 
-def _wait(cond, timeout_s=10.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return cond()
+_wait = wait_until  # tests.proc_util
 
 
 def test_dashboard_consumes_fake_telemetry_and_posts_settings(peers):

@@ -20,6 +20,7 @@ from types import SimpleNamespace
 import pytest
 
 from common.dashboard.app import control_allowed, is_loopback_host, origin_allowed
+from tests.proc_util import wait_until
 
 
 def test_loopback_hosts():
@@ -202,13 +203,7 @@ async def _client(port: int, path: str, origin: str | None, messages: list[bytes
             reader.cancel()
 
 
-def _wait(cond, timeout_s=10.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return cond()
+_wait = wait_until  # tests.proc_util
 
 
 @pytest.fixture
@@ -313,10 +308,11 @@ def test_each_viewer_has_its_own_pause_and_target_inputs(dashboard):
                         pass
                 readers.append(asyncio.create_task(drain()))
                 await ws.send(_msg("ViewerCameraMessage", **CAMERA))
-            for _ in range(100):
+            for _ in range(1200):  # both browsers registered (a loaded host takes seconds)
                 if len(dash._viewers) == 2:
                     break
                 await asyncio.sleep(0.05)
+            assert len(dash._viewers) == 2, f"{len(dash._viewers)} viewer(s) registered in 60 s"
             ctl_id, view_id = sorted(dash._viewers, key=lambda c: not dash.controls(c))
             vc, vv = dash._viewers[ctl_id], dash._viewers[view_id]
             seen["control"] = (vc.control, vv.control)

@@ -1122,16 +1122,14 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = zenoh_config_for("dashboard", args, None)
     keys = Keys.for_config(cfg)
-    from types import SimpleNamespace
-
     from common.runtime import commands
     from common.runtime.auth import find_key
+    from common.runtime.loop import RealtimeConfig
 
     if getattr(args, "insecure", False):
         commands.set_default_key(None)
     else:  # --key-file, then $BILATERAL_KEY (bilateral demo's), then the default key file
-        key, where = find_key(SimpleNamespace(key_file=getattr(args, "key_file", None) or "", key="",
-                                              default_key=True))
+        key, where = find_key(RealtimeConfig(key_file=getattr(args, "key_file", None) or ""))
         commands.set_default_key(key)
         print(f"bilateral dashboard: commands tagged with the key from {where}" if key else
               "bilateral dashboard: no key found: commands go untagged (sides with a key drop them; "
