@@ -839,3 +839,22 @@ def test_a_link_reset_after_a_long_stall_keeps_the_stall_backlog_out_of_d():
     assert after_reset(False) > 290.0                     # the failure: D stays at the backlog's delay
     # D follows the stream: its first measurement within the stall guard (5 ms) of the delay
     assert 104.0 < after_reset(True) < 100.0 + 5.0 + 5.0 + 1.0
+
+
+def test_a_surface_model_outside_its_ranges_is_out_of_range_and_a_valid_one_is_kept():
+    """Packet version 3's model field: a normal beyond a unit vector's components, a stiffness
+    above MAX_MODEL_STIFFNESS_NPM or a negative damping is dropped (``out_of_range``, never the
+    peer's model); a valid one becomes ``peer_model``."""
+    from common.wire.link import MAX_MODEL_STIFFNESS_NPM
+
+    lk = link()
+    now = DELAY
+    for j, model in enumerate([(1.5, 0.0, 2.8, 1e4, 0.0), (1.0, 0.0, 2.8, 2 * MAX_MODEL_STIFFNESS_NPM, 0.0),
+                               (1.0, 0.0, 2.8, 1e4, -1.0)]):
+        p = StatePacket(Side.MASTER, j, j, j * H_NS, x_of(j), 0, 0, model=model)
+        assert not lk.receive(encode(p), now)
+    assert lk.dropped["out_of_range"] == 3 and lk.peer_model == (0.0,) * 5
+    good = (0.6, 0.8, 2.8, 1e4, 50.0)
+    assert lk.receive(encode(StatePacket(Side.MASTER, 3, 3, 3 * H_NS, x_of(3), 0, 0, model=good)), now)
+    assert lk.peer_model == good
+    check_counts(lk)
